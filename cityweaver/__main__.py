@@ -1,0 +1,3 @@
+from cityweaver.cli import main
+
+main()

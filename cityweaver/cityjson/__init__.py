@@ -1,0 +1,7 @@
+"""CityJSON 2.0 in memory (one Feature per building), readers, writers and schema checks."""
+
+from cityweaver.cityjson.model import Feature, FeatureStream, ListStream
+from cityweaver.cityjson.reader import read_cityjson
+from cityweaver.cityjson.writer import CityJSONWriter, write_stream
+
+__all__ = ["Feature", "FeatureStream", "ListStream", "read_cityjson", "CityJSONWriter", "write_stream"]

@@ -1,0 +1,75 @@
+"""The in-memory shape every cityweaver command passes around.
+
+A :class:`Feature` is one top-level CityObject (a Building) together with its children
+(BuildingParts, BuildingInstallations), exactly as a CityJSONFeature holds them, except that
+``vertices`` are real coordinates (float64, in the stream's CRS, metres for projected CRSs)
+rather than quantised integers. Geometry boundaries index into ``vertices``. Keeping real
+coordinates in memory means geometry code never needs to know about ``transform``; the writer
+quantises once, at the end.
+
+A *feature stream* is any iterable of Features that also tells the CRS (``epsg``) and carries
+``metadata`` to merge into the output header. ``epsg`` may only be known once the first feature
+has been produced (the CityGML reader learns it from the first srsName), so writers pull the first
+feature before they write a header.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass
+class Feature:
+    """One building (the root CityObject ``id``) with its children, real-coordinate vertices."""
+
+    id: str
+    city_objects: dict[str, dict[str, Any]]
+    vertices: np.ndarray  # (n, 3) float64
+
+    @property
+    def root(self) -> dict[str, Any]:
+        return self.city_objects[self.id]
+
+    def geometries(self) -> Iterator[tuple[str, dict[str, Any]]]:
+        """Every (city object id, geometry) pair of the feature, root first."""
+        for oid, obj in self.city_objects.items():
+            for geom in obj.get("geometry", []) or []:
+                yield oid, geom
+
+
+class FeatureStream(Protocol):
+    """An iterable of Features with the stream's CRS and header metadata."""
+
+    epsg: int | None
+    metadata: dict[str, Any]
+
+    def __iter__(self) -> Iterator[Feature]: ...
+
+
+@dataclass
+class ListStream:
+    """A FeatureStream over features already in memory (tests, small transforms)."""
+
+    features: Iterable[Feature]
+    epsg: int | None = None
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    def __iter__(self) -> Iterator[Feature]:
+        return iter(self.features)
+
+
+def crs_url(epsg: int) -> str:
+    """The CityJSON 2.0 form of a CRS reference."""
+    return f"https://www.opengis.net/def/crs/EPSG/0/{epsg}"
+
+
+def epsg_from_url(url: str | None) -> int | None:
+    """Parse the EPSG code out of a CityJSON referenceSystem (1.x urn or 2.0 url forms)."""
+    if not url:
+        return None
+    tail = url.rstrip("/").replace("::", ":").split("/")[-1].split(":")[-1]
+    return int(tail) if tail.isdigit() else None

@@ -1,0 +1,203 @@
+"""Read CityJSON (1.0/1.1/2.0 documents) and CityJSONSeq into Features.
+
+Documents are split into one Feature per top-level CityObject (an object without ``parents``)
+with all its descendants; vertices are de-quantised with ``transform`` and re-indexed per
+feature. CityJSON 1.x is upgraded on read: the differences that matter here are the optional
+``transform`` and the CRS spelling, both handled below. CityJSONSeq is read line by line, so a
+sequence of any length streams in flat memory.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from cityweaver.cityjson.model import Feature, epsg_from_url
+from cityweaver.cityjson.writer import map_boundaries
+from cityweaver.errors import InputError
+
+SUPPORTED_VERSIONS = ("1.0", "1.1", "2.0")
+
+
+def _collect_indices(boundaries: Any, out: list[int]) -> None:
+    if isinstance(boundaries, list):
+        if boundaries and isinstance(boundaries[0], int):
+            out.extend(boundaries)
+        else:
+            for b in boundaries:
+                _collect_indices(b, out)
+
+
+def _real_vertices(doc: dict[str, Any]) -> np.ndarray:
+    verts = np.asarray(doc.get("vertices", []), dtype=np.float64).reshape(-1, 3)
+    tr = doc.get("transform")
+    if tr:
+        verts = verts * np.asarray(tr["scale"]) + np.asarray(tr["translate"])
+    return verts
+
+
+def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray) -> Feature:
+    """Copy objects, keeping only the vertices they use, re-indexed from 0."""
+    used: list[int] = []
+    for obj in objects.values():
+        for g in obj.get("geometry", []) or []:
+            _collect_indices(g.get("boundaries"), used)
+    uniq = np.unique(np.asarray(used, dtype=np.int64)) if used else np.zeros(0, np.int64)
+    remap = np.full(len(verts), -1, dtype=np.int64)
+    remap[uniq] = np.arange(len(uniq))
+    out: dict[str, dict] = {}
+    for oid, obj in objects.items():
+        obj = dict(obj)
+        geoms = obj.get("geometry")
+        if geoms:
+            obj["geometry"] = [
+                {**g, "boundaries": map_boundaries(g["boundaries"], remap)}
+                for g in geoms if g.get("type") != "GeometryInstance"
+            ]
+        out[oid] = obj
+    return Feature(root_id, out, verts[uniq])
+
+
+def _descendants(root: str, objects: dict[str, dict]) -> dict[str, dict]:
+    picked: dict[str, dict] = {}
+    todo = [root]
+    while todo:
+        oid = todo.pop(0)
+        if oid in picked or oid not in objects:
+            continue
+        picked[oid] = objects[oid]
+        todo.extend(objects[oid].get("children", []) or [])
+    return picked
+
+
+def _check_version(doc: dict[str, Any], path: str) -> None:
+    version = str(doc.get("version", ""))
+    if not any(version == v or version.startswith(v + ".") for v in SUPPORTED_VERSIONS):
+        raise InputError(f"unsupported CityJSON version {version!r} (expected 1.0, 1.1 or 2.0)",
+                         path)
+
+
+class CityJSONStream:
+    """FeatureStream over a CityJSON document or a CityJSONSeq file / stdin (``-``)."""
+
+    def __init__(self, path: str | Path):
+        self.path = str(path)
+        self.epsg: int | None = None
+        self.metadata: dict[str, Any] = {}
+        self.header: dict[str, Any] = {}
+        self.stats = {"files": 1, "buildings": 0, "features": 0}
+
+    def __iter__(self) -> Iterator[Feature]:
+        fh = _open_text(self.path)
+        try:
+            first, one_line = _first_json_value(fh, self.path)
+            if first is None:
+                raise InputError("empty file: no CityJSON found", self.path)
+            if not isinstance(first, dict) or first.get("type") != "CityJSON":
+                kind = first.get("type") if isinstance(first, dict) else type(first).__name__
+                raise InputError(f"not CityJSON (type {kind!r})", self.path)
+            yield from self._iter_document(first)
+            if one_line:  # a CityJSONSeq: the header line, then one CityJSONFeature a line
+                yield from self._iter_seq(first, fh)
+        finally:
+            if fh is not sys.stdin:
+                fh.close()
+
+    def _set_header(self, doc: dict[str, Any]) -> None:
+        _check_version(doc, self.path)
+        self.header = {k: v for k, v in doc.items() if k not in ("CityObjects", "vertices")}
+        meta = doc.get("metadata") or {}
+        crs = meta.get("referenceSystem")
+        if crs is None and isinstance(meta.get("crs"), dict):  # CityJSON 1.0
+            crs = str(meta["crs"].get("epsg", ""))
+        self.epsg = epsg_from_url(crs)
+        self.metadata = {k: v for k, v in meta.items()
+                         if k not in ("referenceSystem", "geographicalExtent")}
+
+    def _iter_document(self, doc: dict[str, Any]) -> Iterator[Feature]:
+        self._set_header(doc)
+        objects = doc.get("CityObjects", {})
+        verts = _real_vertices(doc)
+        for oid, obj in objects.items():
+            if obj.get("parents"):
+                continue
+            self.stats["features"] += 1
+            if obj.get("type") == "Building":
+                self.stats["buildings"] += 1
+            yield _make_feature(oid, _descendants(oid, objects), verts)
+
+    def _iter_seq(self, header: dict[str, Any], fh: IO[str]) -> Iterator[Feature]:
+        self._set_header(header)
+        tr = header.get("transform")
+        for lineno, line in enumerate(fh, start=2):
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                feat = json.loads(line)
+            except json.JSONDecodeError as e:
+                raise InputError(f"malformed JSON in CityJSONSeq: {e.msg}", self.path, lineno)
+            if feat.get("type") != "CityJSONFeature":
+                raise InputError(f"expected a CityJSONFeature, got {feat.get('type')!r}",
+                                 self.path, lineno)
+            if tr and "transform" not in feat:
+                feat["transform"] = tr
+            verts = _real_vertices(feat)
+            objects = feat.get("CityObjects", {})
+            root = feat.get("id") or next(
+                (k for k, o in objects.items() if not o.get("parents")), None)
+            if root is None:
+                continue
+            self.stats["features"] += 1
+            if objects.get(root, {}).get("type") == "Building":
+                self.stats["buildings"] += 1
+            yield _make_feature(root, _descendants(root, objects), verts)
+
+
+def _open_text(path: str) -> IO[str]:
+    if path == "-":
+        return sys.stdin
+    try:
+        return open(path, encoding="utf-8")
+    except OSError as e:
+        raise InputError(f"cannot open: {e.strerror}", path) from None
+
+
+def _first_json_value(fh: IO[str], path: str) -> tuple[Any, bool]:
+    """Read the first JSON value: a CityJSONSeq header line, or a whole (pretty) document.
+
+    Returns the value and whether it came from a single line (then further lines, if any, are
+    CityJSONFeatures).
+    """
+    first_line = fh.readline()
+    while first_line and not first_line.strip():
+        first_line = fh.readline()
+    if not first_line:
+        return None, False
+    try:
+        return json.loads(first_line), True
+    except json.JSONDecodeError:
+        pass
+    text = first_line + fh.read()
+    try:
+        return json.loads(text), False
+    except json.JSONDecodeError as e:
+        raise InputError(f"malformed JSON: {e.msg}", path, e.lineno) from None
+
+
+def read_cityjson(path: str | Path) -> CityJSONStream:
+    """A FeatureStream over a CityJSON or CityJSONSeq file (or ``-`` for stdin)."""
+    return CityJSONStream(path)
+
+
+def is_cityjson_path(path: str | Path) -> bool:
+    p = str(path).lower()
+    return p == "-" or p.endswith((".json", ".jsonl", ".city.json", ".city.jsonl", ".cjseq"))
+
+
+__all__ = ["read_cityjson", "CityJSONStream", "is_cityjson_path"]

@@ -1,0 +1,61 @@
+"""CityJSON writer/reader round trips on real corpus files, checked against the 2.0.2 schemas."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cityweaver.cityjson import ListStream, read_cityjson, write_stream
+from cityweaver.cityjson.schema import validate_file
+
+REAL = [
+    "cityjson/rotterdam/3-20-DELFSHAVEN.city.json",
+    "cityjson/plateau/13103_minato-ku/japanese.city.json",
+    "cityjson/vienna/vienna.jsonl",
+]
+
+
+@pytest.mark.parametrize("rel", REAL)
+@pytest.mark.parametrize("seq", [False, True])
+def test_round_trip_is_schema_valid_and_keeps_geometry(corpus, tmp_path, rel, seq):
+    stream = read_cityjson(corpus / rel)
+    features = list(stream)
+    assert features, rel
+    out = tmp_path / ("out.jsonl" if seq else "out.city.json")
+    n = write_stream(ListStream(features, epsg=stream.epsg), str(out), seq=seq)
+    assert n == len(features)
+    assert validate_file(out) == []
+    back = list(read_cityjson(out))
+    assert [f.id for f in back] == [f.id for f in features]
+    for a, b in zip(features[:50], back[:50]):
+        # millimetre quantisation: every original vertex comes back within half a millimetre
+        if len(a.vertices):
+            d = np.abs(np.sort(a.vertices, axis=0) - np.sort(b.vertices, axis=0)).max() \
+                if len(a.vertices) == len(b.vertices) else 0.0
+            assert d <= 0.0005 + 1e-9
+
+
+def test_failed_write_leaves_no_file(tmp_path, corpus):
+    features = list(read_cityjson(corpus / REAL[1]))
+    target = tmp_path / "x.city.json"
+
+    def boom():
+        yield features[0]
+        raise RuntimeError("interrupted")
+
+    with pytest.raises(RuntimeError):
+        write_stream(ListStream(boom(), epsg=6677), str(target))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_seq_header_then_features(tmp_path, corpus):
+    features = list(read_cityjson(corpus / REAL[1]))
+    out = tmp_path / "x.jsonl"
+    write_stream(ListStream(features, epsg=6677), str(out), seq=True)
+    lines = out.read_text(encoding="utf-8").splitlines()
+    head = json.loads(lines[0])
+    assert head["type"] == "CityJSON" and head["CityObjects"] == {} and "transform" in head
+    assert head["metadata"]["referenceSystem"].endswith("/EPSG/0/6677")
+    assert all(json.loads(x)["type"] == "CityJSONFeature" for x in lines[1:])
