@@ -1,0 +1,4 @@
+"""Tokenizer, transformer, image encoders, training loop and sampler.
+
+Kept free of imports so that ``cityweaver.model.tokenizer`` (numpy only) loads without torch.
+"""
