@@ -1,0 +1,292 @@
+"""BuildingMesh: a building's LoD≥2 surfaces as one triangle mesh with surface types.
+
+Built from CityJSON geometries by :func:`mesh_from_geometry` / :func:`mesh_from_feature`:
+vertices are merged within ``snap`` (default 1 mm, val3dity's snap tolerance), consecutive
+duplicate ring points dropped, polygons triangulated in their own plane, and each triangle keeps
+the index of its source polygon (``face_poly``) and that polygon's surface type.
+
+Surface types without semantics (``semantic=False``) — the rule, kept in ``CLASSIFY`` and written
+into BMQI metadata, deliberately does not use verticality for facades (otherwise a facade
+verticality score would be 1 by construction):
+
+1. *ground*: polygons facing down (unit normal z < ``ground_max_nz``) whose highest point is
+   within ``ground_z_tol`` of the mesh's lowest point;
+2. the *ground ring*: the vertices of ground polygons, or where there are none the vertices within
+   ``ground_z_tol`` of the lowest point;
+3. *wall* (facade): every other polygon that touches the ground ring (has a vertex on it),
+   whatever its tilt;
+4. of the rest, polygons facing up more than ``roof_min_nz`` are *roof*, near-vertical ones
+   (|z| ≤ ``roof_min_nz``) are upper walls (steps between roof levels), downward ones *other*.
+
+With semantics, GroundSurface / WallSurface / RoofSurface map to ground / wall / roof, every
+other type (ClosureSurface, OuterCeilingSurface, ...) to other; surfaces with no semantic value
+are classified by the rule above.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components as _cc
+
+from cityweaver.geometry.surfaces import (
+    MESH_TYPES, SOLID_TYPES, MULTISOLID_TYPES, SURFACE_GROUND, SURFACE_OTHER, SURFACE_ROOF,
+    SURFACE_WALL, SurfaceSet, flatten_geometries)
+from cityweaver.geometry.triangulate import triangulate_rings
+
+SNAP_TOLERANCE = 0.001
+CLASSIFY = {
+    "ground_max_nz": -0.9,   # unit normal z below this = facing down (within ~26° of nadir)
+    "ground_z_tol": 0.5,     # m above the lowest point that still counts as the ground level
+    "roof_min_nz": 0.17,     # sin(10°): non-ground-touching faces steeper than this are walls
+}
+
+
+@dataclass
+class BuildingMesh:
+    """Triangles of a building with the semantic type of the surface each came from."""
+
+    vertices: np.ndarray                 # (n, 3) float64, merged within the snap tolerance
+    faces: np.ndarray                    # (m, 3) int64, oriented like the source polygon
+    face_type: np.ndarray                # (m,) int8 SURFACE_*
+    face_poly: np.ndarray                # (m,) int64 index of the source polygon
+    semantic: bool = False               # face_type came from semantics (else classified)
+    surfaces: SurfaceSet = field(default_factory=SurfaceSet)  # rings in *mesh* vertex indices
+    poly_type: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))
+    poly_object: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    objects: list[str] = field(default_factory=list)   # city object id per poly_object value
+    geometries: list[int] = field(default_factory=list)  # geometry index in its object, per geom
+
+    # per-face quantities -------------------------------------------------------------------
+    @cached_property
+    def _cross(self) -> np.ndarray:
+        v = self.vertices
+        f = self.faces
+        return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+    @cached_property
+    def face_areas(self) -> np.ndarray:
+        return 0.5 * np.linalg.norm(self._cross, axis=1)
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """Unit normals; zero vectors for zero-area faces."""
+        n = np.linalg.norm(self._cross, axis=1, keepdims=True)
+        return np.divide(self._cross, n, out=np.zeros_like(self._cross), where=n > 0)
+
+    # topology ------------------------------------------------------------------------------
+    @cached_property
+    def edges(self) -> np.ndarray:
+        """Unique undirected edges (k, 2), smaller vertex index first."""
+        return self._edge_data[0]
+
+    @cached_property
+    def edge_face_count(self) -> np.ndarray:
+        """Number of faces using each edge of :attr:`edges`."""
+        return self._edge_data[2]
+
+    @cached_property
+    def face_edges(self) -> np.ndarray:
+        """(m, 3) index into :attr:`edges` of each face's edges (v0v1, v1v2, v2v0)."""
+        return self._edge_data[1].reshape(-1, 3)
+
+    @cached_property
+    def _edge_data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        f = self.faces
+        e = np.stack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]], axis=1).reshape(-1, 2)
+        e = np.sort(e, axis=1)
+        if len(e) == 0:
+            z = np.zeros(0, np.int64)
+            return np.zeros((0, 2), np.int64), z, z
+        key = e[:, 0] * (len(self.vertices) + 1) + e[:, 1]
+        uniq, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True,
+                                                 return_counts=True)
+        return e[first], inverse.reshape(-1), counts
+
+    @cached_property
+    def components(self) -> np.ndarray:
+        """Connected component label per face (faces sharing a vertex are connected)."""
+        n_v = len(self.vertices)
+        if len(self.faces) == 0:
+            return np.zeros(0, np.int64)
+        e = self.edges
+        g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_v, n_v))
+        _, labels = _cc(g, directed=False)
+        used = np.unique(self.faces)
+        remap = np.full(n_v, -1, np.int64)
+        remap_vals = np.unique(labels[used], return_inverse=True)[1]
+        remap[used] = remap_vals.reshape(-1)
+        return remap[self.faces[:, 0]]
+
+    @property
+    def n_components(self) -> int:
+        c = self.components
+        return int(c.max()) + 1 if len(c) else 0
+
+    def select(self, mask: np.ndarray) -> np.ndarray:
+        """Faces (k, 3) of a boolean face mask (convenience for tests and scores)."""
+        return self.faces[mask]
+
+
+# construction --------------------------------------------------------------------------------
+def _snap(vertices: np.ndarray, used: np.ndarray, snap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge the used vertices on a ``snap`` grid; returns (new vertices, old → new index)."""
+    remap = np.full(len(vertices), -1, np.int64)
+    if len(used) == 0:
+        return np.zeros((0, 3)), remap
+    pts = vertices[used]
+    key = np.round(pts / snap).astype(np.int64) if snap > 0 else pts
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    remap[used] = inverse.reshape(-1)
+    return pts[first], remap
+
+
+def clean_rings(ss: SurfaceSet, remap: np.ndarray) -> SurfaceSet:
+    """Rings in snapped indices without consecutive duplicates (or a closing repeat)."""
+    rv = remap[ss.ring_verts]
+    n = len(ss.ring_len)
+    if n == 0:
+        return SurfaceSet(rv, ss.ring_len.copy(), ss.ring_poly.copy(), ss.poly_solid,
+                          ss.poly_shell, ss.poly_face, ss.poly_sem, ss.poly_type, ss.poly_geom)
+    start = ss.ring_start
+    ring_of = np.repeat(np.arange(n), ss.ring_len)
+    pos = np.arange(len(rv)) - start[ring_of]
+    nxt = start[ring_of] + (pos + 1) % ss.ring_len[ring_of]
+    keep = rv != rv[nxt]
+    keep |= ss.ring_len[ring_of] == 1
+    rv2 = rv[keep]
+    len2 = np.bincount(ring_of[keep], minlength=n)
+    ok = len2 >= 3
+    ring_keep = np.repeat(ok, len2)
+    return SurfaceSet(rv2[ring_keep], len2[ok], ss.ring_poly[ok], ss.poly_solid, ss.poly_shell,
+                      ss.poly_face, ss.poly_sem, ss.poly_type, ss.poly_geom)
+
+
+def _poly_normals(mesh_v: np.ndarray, faces: np.ndarray, fpoly: np.ndarray, n_polys: int
+                  ) -> np.ndarray:
+    cross = np.cross(mesh_v[faces[:, 1]] - mesh_v[faces[:, 0]],
+                     mesh_v[faces[:, 2]] - mesh_v[faces[:, 0]])
+    s = np.zeros((n_polys, 3))
+    np.add.at(s, fpoly, cross)
+    ln = np.linalg.norm(s, axis=1, keepdims=True)
+    return np.divide(s, ln, out=np.zeros_like(s), where=ln > 0)
+
+
+def classify_polygons(vertices: np.ndarray, faces: np.ndarray, face_poly: np.ndarray,
+                      n_polys: int, c: dict[str, float] | None = None) -> np.ndarray:
+    """SURFACE_* per polygon by the semantics-free rule in the module docstring."""
+    c = {**CLASSIFY, **(c or {})}
+    out = np.full(n_polys, SURFACE_OTHER, np.int8)
+    if len(faces) == 0:
+        return out
+    nz = _poly_normals(vertices, faces, face_poly, n_polys)[:, 2]
+    zmin = vertices[faces].reshape(-1, 3)[:, 2].min()
+    fz_max = vertices[faces][:, :, 2].max(axis=1)
+    pz_max = np.full(n_polys, -np.inf)
+    np.maximum.at(pz_max, face_poly, fz_max)
+    ground = (nz < c["ground_max_nz"]) & (pz_max <= zmin + c["ground_z_tol"])
+    on_ring = np.zeros(len(vertices), bool)
+    if ground.any():
+        on_ring[faces[ground[face_poly]].reshape(-1)] = True
+    else:
+        on_ring = vertices[:, 2] <= zmin + c["ground_z_tol"]
+    touches = np.zeros(n_polys, bool)
+    np.logical_or.at(touches, face_poly, on_ring[faces].any(axis=1))
+    out[nz > c["roof_min_nz"]] = SURFACE_ROOF
+    out[np.abs(nz) <= c["roof_min_nz"]] = SURFACE_WALL
+    out[touches] = SURFACE_WALL
+    out[ground] = SURFACE_GROUND
+    return out
+
+
+def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_TOLERANCE,
+                       classify: dict[str, float] | None = None) -> BuildingMesh:
+    """Mesh of an already flattened SurfaceSet (indices into ``vertices``)."""
+    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
+    used = np.unique(ss.ring_verts) if len(ss.ring_verts) else np.zeros(0, np.int64)
+    mesh_v, remap = _snap(vertices, used, snap)
+    clean = clean_rings(ss, remap)
+    faces, fpoly = triangulate_rings(mesh_v, clean.ring_verts, clean.ring_len, clean.ring_poly,
+                                     ss.n_polys)
+    degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) \
+        | (faces[:, 0] == faces[:, 2])
+    faces, fpoly = faces[~degenerate], fpoly[~degenerate]
+    ptype = ss.poly_type.astype(np.int8).copy()
+    semantic = bool((ptype >= 0).any())
+    missing = ptype < 0
+    if missing.any():
+        ptype[missing] = classify_polygons(mesh_v, faces, fpoly, ss.n_polys, classify)[missing]
+    return BuildingMesh(vertices=mesh_v, faces=faces, face_type=ptype[fpoly], face_poly=fpoly,
+                        semantic=semantic, surfaces=clean, poly_type=ptype,
+                        poly_object=np.zeros(ss.n_polys, np.int64))
+
+
+def mesh_from_geometry(geometry: dict[str, Any], vertices: np.ndarray,
+                       snap: float = SNAP_TOLERANCE) -> BuildingMesh:
+    """Mesh of one CityJSON surface or solid geometry whose boundaries index ``vertices``."""
+    if geometry.get("type") not in MESH_TYPES:
+        raise ValueError(f"not a surface or solid geometry: {geometry.get('type')!r}")
+    return mesh_from_surfaces(flatten_geometries([geometry]), vertices, snap)
+
+
+# feature level ---------------------------------------------------------------------------------
+def lod_value(lod: Any) -> float:
+    """Numeric value of a CityJSON ``lod`` ("2", "2.2", 2.2, ...); -1 when unreadable."""
+    try:
+        return float(lod)
+    except (TypeError, ValueError):
+        return -1.0
+
+
+def pick_geometry(obj: dict[str, Any], min_lod: float = 2) -> int | None:
+    """Index of the object's highest-LoD (≥ ``min_lod``) surface/solid geometry, solids first."""
+    best, best_key = None, None
+    for i, g in enumerate(obj.get("geometry") or []):
+        if g.get("type") not in MESH_TYPES:
+            continue
+        lod = lod_value(g.get("lod"))
+        if lod < min_lod:
+            continue
+        key = (lod, g.get("type") in SOLID_TYPES + MULTISOLID_TYPES)
+        if best_key is None or key > best_key:
+            best, best_key = i, key
+    return best
+
+
+BUILDING_TYPES = ("Building", "BuildingPart")
+
+
+def feature_geometries(feature: Any, min_lod: float = 2) -> list[tuple[str, int]]:
+    """(object id, geometry index) of the geometry that represents each Building/BuildingPart."""
+    picked = []
+    for oid, obj in feature.city_objects.items():
+        if obj.get("type") not in BUILDING_TYPES:
+            continue
+        gi = pick_geometry(obj, min_lod)
+        if gi is not None:
+            picked.append((oid, gi))
+    return picked
+
+
+def mesh_from_feature(feature: Any, min_lod: float = 2, snap: float = SNAP_TOLERANCE
+                      ) -> BuildingMesh | None:
+    """One mesh of the highest-LoD (≥ ``min_lod``) geometry of the building and its parts.
+
+    Returns None when neither the building nor any BuildingPart has such a geometry.
+    ``poly_object`` / ``objects`` and ``surfaces.poly_geom`` / ``geometries`` tell where each
+    polygon came from.
+    """
+    picked = feature_geometries(feature, min_lod)
+    if not picked:
+        return None
+    geoms = [feature.city_objects[oid]["geometry"][gi] for oid, gi in picked]
+    ss = flatten_geometries(geoms)
+    mesh = mesh_from_surfaces(ss, feature.vertices, snap)
+    mesh.objects = [oid for oid, _ in picked]
+    mesh.geometries = [gi for _, gi in picked]
+    mesh.poly_object = ss.poly_geom.copy()
+    return mesh

@@ -1,0 +1,150 @@
+"""Triangulate planar polygons with holes in their own plane.
+
+Each polygon gets an orthonormal frame (u, v, n) from its Newell normal n, its rings are
+expressed in (u, v) around the exterior's centroid (so large projected coordinates lose no
+precision) and earcut triangulates them. Two shapes are handled without earcut, vectorised,
+because they are most of a LoD2 building: triangles (kept as they are) and hole-less quads
+(split along the diagonal that keeps both halves' area positive and largest, which also avoids
+zero-area halves where a quad has a collinear vertex). Every output triangle is oriented like its
+source polygon (its normal points the way the polygon's Newell normal does).
+"""
+
+from __future__ import annotations
+
+import mapbox_earcut
+import numpy as np
+
+
+def newell_normals(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray
+                   ) -> np.ndarray:
+    """Unnormalised Newell normal of every ring (length = twice the ring's area)."""
+    if len(ring_len) == 0:
+        return np.zeros((0, 3))
+    start = np.concatenate([[0], np.cumsum(ring_len)[:-1]])
+    ring_of = np.repeat(np.arange(len(ring_len)), ring_len)
+    pos = np.arange(len(ring_verts)) - start[ring_of]
+    nxt = start[ring_of] + (pos + 1) % ring_len[ring_of]
+    centre = np.add.reduceat(points[ring_verts], start, axis=0) / ring_len[:, None]
+    a = points[ring_verts] - centre[ring_of]
+    b = points[ring_verts[nxt]] - centre[ring_of]
+    return np.add.reduceat(np.cross(a, b), start, axis=0)
+
+
+def plane_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Right-handed orthonormal (u, v, n) per normal; zero normals get an arbitrary frame."""
+    length = np.linalg.norm(normals, axis=1, keepdims=True)
+    n = np.where(length > 0, normals / np.where(length > 0, length, 1), [0.0, 0.0, 1.0])
+    helper = np.where(np.abs(n[:, 2:3]) < 0.9, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
+    u = np.cross(n, helper)
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return u, np.cross(n, u), n
+
+
+def _earcut(xy: np.ndarray, ring_len: np.ndarray) -> np.ndarray:
+    ends = np.cumsum(ring_len).astype(np.uint32)
+    return np.asarray(mapbox_earcut.triangulate_float64(xy, ends), dtype=np.int64).reshape(-1, 3)
+
+
+def triangulate_polygon(rings: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    """Triangles (t, 3) of one planar 3D polygon given as [exterior, hole, ...] point arrays.
+
+    Indices refer to the rings' points concatenated in order. Rings must not repeat their first
+    point at the end.
+    """
+    if isinstance(rings, np.ndarray):
+        rings = [rings]
+    pts = np.concatenate([np.asarray(r, dtype=np.float64).reshape(-1, 3) for r in rings])
+    lens = np.array([len(r) for r in rings], dtype=np.int64)
+    faces, _ = triangulate_rings(pts, np.arange(len(pts)), lens,
+                                 np.zeros(len(lens), np.int64), 1)
+    return faces
+
+
+def _signed_area2(points: np.ndarray, tri: np.ndarray, n: np.ndarray) -> np.ndarray:
+    a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), n)
+
+
+def _quads(points: np.ndarray, q: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Split quads (k, 4) along the better diagonal; returns (2k, 3) triangles and an ok mask."""
+    a1 = np.stack([q[:, [0, 1, 2]], q[:, [0, 2, 3]]], axis=1)
+    b1 = np.stack([q[:, [0, 1, 3]], q[:, [1, 2, 3]]], axis=1)
+    sa = np.minimum(_signed_area2(points, a1[:, 0], n), _signed_area2(points, a1[:, 1], n))
+    sb = np.minimum(_signed_area2(points, b1[:, 0], n), _signed_area2(points, b1[:, 1], n))
+    tris = np.where((sa >= sb)[:, None, None], a1, b1)
+    return tris, np.maximum(sa, sb) > 0
+
+
+def triangulate_rings(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray,
+                      ring_poly: np.ndarray, n_polys: int) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate every polygon; returns faces (m, 3) into ``points`` and face → polygon.
+
+    Rings of one polygon must be contiguous, exterior first. Rings with < 3 points are skipped.
+    """
+    if len(ring_len) == 0:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    start = np.concatenate([[0], np.cumsum(ring_len)[:-1]])
+    first_ring = np.full(n_polys, -1, np.int64)
+    first_ring[ring_poly[::-1]] = np.arange(len(ring_poly))[::-1]
+    nrings = np.bincount(ring_poly, minlength=n_polys)
+    has = first_ring >= 0
+    normal = np.zeros((n_polys, 3))
+    ext = first_ring[has]
+    normal[has] = newell_normals(points, ring_verts, ring_len)[ext]
+    ext_len = np.zeros(n_polys, np.int64)
+    ext_len[has] = ring_len[ext]
+
+    out_f: list[np.ndarray] = []
+    out_p: list[np.ndarray] = []
+    tri = np.flatnonzero(has & (nrings == 1) & (ext_len == 3))
+    if len(tri):
+        s = start[first_ring[tri]]
+        out_f.append(ring_verts[s[:, None] + np.arange(3)])
+        out_p.append(tri)
+    quad = np.flatnonzero(has & (nrings == 1) & (ext_len == 4))
+    rest_mask = has & ~((nrings == 1) & ((ext_len == 3) | (ext_len == 4))) & (ext_len >= 3)
+    if len(quad):
+        s = start[first_ring[quad]]
+        tris, ok = _quads(points, ring_verts[s[:, None] + np.arange(4)], normal[quad])
+        out_f.append(tris[ok].reshape(-1, 3))
+        out_p.append(np.repeat(quad[ok], 2))
+        rest_mask[quad[~ok]] = True
+    rest = np.flatnonzero(rest_mask)
+    if len(rest):
+        f, p = _earcut_polys(points, ring_verts, ring_len, ring_poly, start, normal, rest)
+        out_f.append(f)
+        out_p.append(p)
+    faces = np.concatenate(out_f) if out_f else np.zeros((0, 3), np.int64)
+    fpoly = np.concatenate(out_p) if out_p else np.zeros(0, np.int64)
+    order = np.argsort(fpoly, kind="stable")
+    faces, fpoly = faces[order], fpoly[order]
+    flip = _signed_area2(points, faces, normal[fpoly]) < 0
+    faces[flip] = faces[flip][:, [0, 2, 1]]
+    return faces.astype(np.int64), fpoly.astype(np.int64)
+
+
+def _earcut_polys(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray,
+                  ring_poly: np.ndarray, start: np.ndarray, normal: np.ndarray,
+                  polys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Earcut the given polygons in their planes (the one per-polygon Python loop)."""
+    u, v, _ = plane_frames(normal)
+    ring_ok = ring_len >= 3
+    out_f, out_p = [], []
+    rings_of = np.split(np.arange(len(ring_poly)), np.flatnonzero(np.diff(ring_poly)) + 1)
+    poly_rings = {int(ring_poly[r[0]]): r for r in rings_of}
+    for p in polys.tolist():
+        rr = poly_rings[p]
+        rr = rr[ring_ok[rr]]
+        if len(rr) == 0:
+            continue
+        idx = np.concatenate([ring_verts[start[r]:start[r] + ring_len[r]] for r in rr])
+        pts = points[idx]
+        pts = pts - pts[: ring_len[rr[0]]].mean(axis=0)
+        xy = np.stack([pts @ u[p], pts @ v[p]], axis=1)
+        t = _earcut(xy, ring_len[rr])
+        if len(t):
+            out_f.append(idx[t])
+            out_p.append(np.full(len(t), p, np.int64))
+    if not out_f:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_f), np.concatenate(out_p)
