@@ -1,0 +1,264 @@
+"""GML 3.1 geometry of one CityGML building → CityJSON boundaries with real coordinates.
+
+A :class:`GeometryBuilder` lives for one ``cityObjectMember``: it collects ring coordinates as
+numpy arrays (one ``float`` parse per ``posList``, no Python loop over numbers) and hands out
+vertex indices; the caller concatenates and reprojects all of a building's vertices at once.
+``xlink:href`` surface members are resolved through an index of the member's ``gml:id``-bearing
+surfaces, built once per member, so a ``lod2Solid`` that points at its ``boundedBy`` polygons
+gets their coordinates and their semantics.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from lxml import etree
+
+from cityweaver.errors import InputError
+
+GML = "http://www.opengis.net/gml"
+XLINK_HREF = "{http://www.w3.org/1999/xlink}href"
+GML_ID = f"{{{GML}}}id"
+
+T_POLYGON = f"{{{GML}}}Polygon"
+T_SURFACE_MEMBER = f"{{{GML}}}surfaceMember"
+T_SURFACE_MEMBERS = f"{{{GML}}}surfaceMembers"
+T_COMPOSITE_SURFACE = f"{{{GML}}}CompositeSurface"
+T_MULTI_SURFACE = f"{{{GML}}}MultiSurface"
+T_ORIENTABLE = f"{{{GML}}}OrientableSurface"
+T_BASE_SURFACE = f"{{{GML}}}baseSurface"
+T_SURFACE = f"{{{GML}}}Surface"
+T_PATCHES = f"{{{GML}}}patches"
+T_TRIANGLE = f"{{{GML}}}Triangle"
+T_TRIANGULATED = f"{{{GML}}}TriangulatedSurface"
+T_SOLID = f"{{{GML}}}Solid"
+T_COMPOSITE_SOLID = f"{{{GML}}}CompositeSolid"
+T_MULTI_SOLID = f"{{{GML}}}MultiSolid"
+T_SOLID_MEMBER = f"{{{GML}}}solidMember"
+T_EXTERIOR = f"{{{GML}}}exterior"
+T_INTERIOR = f"{{{GML}}}interior"
+T_OUTER = f"{{{GML}}}outerBoundaryIs"
+T_INNER = f"{{{GML}}}innerBoundaryIs"
+T_LINEAR_RING = f"{{{GML}}}LinearRing"
+T_POSLIST = f"{{{GML}}}posList"
+T_POS = f"{{{GML}}}pos"
+T_COORDINATES = f"{{{GML}}}coordinates"
+T_TEXTURED = "TexturedSurface"  # CityGML 1.0/2.0 tex:TexturedSurface (local name)
+
+# Elements an xlink may point at when it stands for a surface.
+SURFACE_TAGS = (T_POLYGON, T_COMPOSITE_SURFACE, T_ORIENTABLE, T_MULTI_SURFACE, T_SURFACE,
+                T_TRIANGULATED)
+
+Rings = list[list[int]]  # one surface: exterior ring then interiors (vertex indices)
+
+
+def _floats(text: str | None, el: etree._Element, path: str | None) -> np.ndarray:
+    try:
+        return np.array((text or "").split(), dtype=np.float64)
+    except ValueError:
+        raise InputError(f"bad number in <{etree.QName(el).localname}>", path,
+                         el.sourceline) from None
+
+
+def ring_coordinates(ring: etree._Element, path: str | None = None) -> np.ndarray:
+    """(k, 3) float64 of a LinearRing from posList, pos children or the GML 2 coordinates."""
+    pl = ring.find(T_POSLIST)
+    if pl is not None:
+        vals = _floats(pl.text, pl, path)
+        dim = int(pl.get("srsDimension") or ring.get("srsDimension") or 3)
+    else:
+        coords = ring.find(T_COORDINATES)
+        if coords is not None:
+            cs = coords.get("cs", ",")
+            vals = _floats((coords.text or "").replace(cs, " "), coords, path)
+            dim = 3 if len((coords.text or "").split()[0].split(cs)) >= 3 else 2
+        else:
+            pos = ring.findall(T_POS)
+            vals = _floats(" ".join(p.text or "" for p in pos), ring, path)
+            dim = len((pos[0].text or "").split()) if pos else 3
+    if dim not in (2, 3) or len(vals) % dim:
+        raise InputError(f"ring with {len(vals)} numbers is not a list of {dim}D points", path,
+                         ring.sourceline)
+    pts = vals.reshape(-1, dim)
+    if dim == 2:
+        pts = np.column_stack([pts, np.zeros(len(pts))])
+    return pts
+
+
+class GeometryBuilder:
+    """Vertex store and GML → CityJSON boundary conversion for one cityObjectMember."""
+
+    def __init__(self, member: etree._Element, path: str | None, stats: dict[str, Any]):
+        self.path = path
+        self.stats = stats
+        self.chunks: list[np.ndarray] = []
+        self.count = 0
+        self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
+        self.index: dict[str, etree._Element] = {}
+        for el in member.iter(*SURFACE_TAGS):
+            gid = el.get(GML_ID)
+            if gid:
+                self.index[gid] = el
+
+    # vertices --------------------------------------------------------------------------
+    def vertices(self) -> np.ndarray:
+        if not self.chunks:
+            return np.zeros((0, 3))
+        return np.concatenate(self.chunks)
+
+    def _ring(self, ring: etree._Element) -> list[int] | None:
+        pts = ring_coordinates(ring, self.path)
+        if len(pts) > 1 and np.array_equal(pts[0], pts[-1]):
+            pts = pts[:-1]
+        if len(pts) < 3:
+            self.stats["geometry_problems"] += 1
+            self.stats["degenerate_rings"] += 1
+            return None
+        self.chunks.append(pts)
+        idx = list(range(self.count, self.count + len(pts)))
+        self.count += len(pts)
+        return idx
+
+    # surfaces ---------------------------------------------------------------------------
+    def polygon(self, poly: etree._Element, reverse: bool = False) -> Rings | None:
+        """Rings of a gml:Polygon (exterior first); None when the exterior is unusable."""
+        rings: Rings = []
+        for child in poly:
+            tag = child.tag
+            if tag in (T_EXTERIOR, T_OUTER, T_INTERIOR, T_INNER):
+                lr = child.find(T_LINEAR_RING)
+                if lr is None:
+                    continue
+                idx = self._ring(lr)
+                if idx is None:
+                    if tag in (T_EXTERIOR, T_OUTER):
+                        return None
+                    continue
+                if tag in (T_EXTERIOR, T_OUTER):
+                    rings.insert(0, idx)
+                else:
+                    rings.append(idx)
+        if not rings:
+            return None
+        return [r[::-1] for r in rings] if reverse else rings
+
+    def surfaces(self, el: etree._Element, reverse: bool = False,
+                 depth: int = 0) -> Iterator[tuple[str | None, Rings]]:
+        """Every polygon under a surface-ish element as (polygon gml:id, rings).
+
+        Follows surfaceMember (inline or ``xlink:href``), CompositeSurface, MultiSurface,
+        OrientableSurface (``orientation="-"`` reverses), TexturedSurface, Triangle patches.
+        """
+        if depth > 32:
+            raise InputError("surface references nest too deep (xlink cycle?)", self.path,
+                             el.sourceline)
+        tag = el.tag
+        if tag == T_POLYGON or tag == T_TRIANGLE:
+            rings = self.polygon(el, reverse)
+            if rings is not None:
+                yield el.get(GML_ID), rings
+            return
+        href = el.get(XLINK_HREF)
+        if href is not None and len(el) == 0:
+            target = self.index.get(href.lstrip("#"))
+            if target is None:
+                self.stats["geometry_problems"] += 1
+                self.stats["unresolved_xlinks"] += 1
+                return
+            yield from self.surfaces(target, reverse, depth + 1)
+            return
+        if tag == T_ORIENTABLE or etree.QName(tag).localname == T_TEXTURED:
+            reverse = reverse ^ (el.get("orientation", "+") == "-")
+        for child in el:
+            if isinstance(child.tag, str):
+                yield from self.surfaces(child, reverse, depth + 1)
+
+    def multi_surface(self, prop: etree._Element) -> tuple[list[Rings], list[str | None]]:
+        """Surfaces (and their semantic types, if known) of a MultiSurface-like property."""
+        surfaces: list[Rings] = []
+        sem: list[str | None] = []
+        for gid, rings in self.surfaces(prop):
+            surfaces.append(rings)
+            sem.append(self.semantic_of.get(gid) if gid else None)
+        return surfaces, sem
+
+    def solid(self, solid: etree._Element) -> tuple[list[list[Rings]], list[list[str | None]]]:
+        """Shells of a gml:Solid: exterior first, then interior shells."""
+        shells: list[list[Rings]] = []
+        sems: list[list[str | None]] = []
+        for child in solid:
+            if child.tag in (T_EXTERIOR, T_INTERIOR):
+                surfaces, sem = self.multi_surface(child)
+                if surfaces:
+                    if child.tag == T_EXTERIOR:
+                        shells.insert(0, surfaces)
+                        sems.insert(0, sem)
+                    else:
+                        shells.append(surfaces)
+                        sems.append(sem)
+        return shells, sems
+
+
+def semantics(values: list[Any]) -> dict[str, Any] | None:
+    """CityJSON semantics for nested per-surface type lists (None where no type is known)."""
+    types: list[str] = []
+
+    def index(v: Any) -> Any:
+        if isinstance(v, list):
+            return [index(x) for x in v]
+        if v is None:
+            return None
+        if v not in types:
+            types.append(v)
+        return types.index(v)
+
+    mapped = index(values)
+    if not types:
+        return None
+    return {"surfaces": [{"type": t} for t in types], "values": mapped}
+
+
+def canonical_ids(verts: np.ndarray, tol: float) -> np.ndarray:
+    """Per-vertex id shared by vertices that coincide within ``tol`` (one np.unique)."""
+    if len(verts) == 0:
+        return np.zeros(0, dtype=np.int64)
+    _, canon = np.unique(np.round(verts / tol).astype(np.int64), axis=0, return_inverse=True)
+    return np.asarray(canon).reshape(-1)
+
+
+def _edges(rings: list[list[int]], canon: np.ndarray) -> tuple[np.ndarray, int]:
+    """Undirected edges (canonical vertex ids, sorted pairs) of rings; and zero-length ones."""
+    if not rings:
+        return np.zeros((0, 2), dtype=np.int64), 0
+    a = np.concatenate([np.asarray(r, dtype=np.int64) for r in rings])
+    b = np.concatenate([np.roll(np.asarray(r, dtype=np.int64), -1) for r in rings])
+    a, b = canon[a], canon[b]
+    same = a == b
+    return np.sort(np.column_stack([a[~same], b[~same]]), axis=1), int(same.sum())
+
+
+def geometry_problems(geom: dict[str, Any], canon: np.ndarray) -> tuple[int, int]:
+    """(open shells, duplicate consecutive points) of one CityJSON geometry.
+
+    A closed 2-manifold shell uses every undirected edge exactly twice; anything else is an
+    open (or non-manifold) shell. Only Solids have shells; duplicates are counted everywhere.
+    """
+    b = geom["boundaries"]
+    if geom["type"] == "Solid":
+        shells = b
+    elif geom["type"] in ("MultiSolid", "CompositeSolid"):
+        shells = [sh for solid in b for sh in solid]
+    else:
+        _, dups = _edges([r for surface in b for r in surface], canon)
+        return 0, dups
+    open_shells = dups = 0
+    for shell in shells:
+        edges, d = _edges([r for surface in shell for r in surface], canon)
+        dups += d
+        if len(edges) == 0:
+            continue
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        open_shells += int(np.any(counts != 2))
+    return open_shells, dups

@@ -1,0 +1,491 @@
+"""Streaming CityGML 1.0 / 2.0 building reader (PLATEAU uro ADE, AdV/NRW, Den Haag, ...).
+
+lxml ``iterparse`` hands us one ``cityObjectMember`` at a time; each is converted to a
+:class:`~cityweaver.cityjson.model.Feature` (Building + BuildingParts + BuildingInstallations),
+then the element and everything before it are removed from the tree, so memory does not grow
+with the file. Entities are never resolved and nothing is fetched: a DOCTYPE is refused outright
+(XXE and entity-expansion bombs), because CityGML never needs one.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from lxml import etree
+
+from cityweaver.citygml.attributes import AttributeReader, address_text, is_uro
+from cityweaver.citygml.geometry import (
+    GML,
+    GML_ID,
+    T_POLYGON,
+    GeometryBuilder,
+    canonical_ids,
+    geometry_problems,
+    semantics,
+)
+from cityweaver.citygml.sources import GMLSource, expand_inputs
+from cityweaver.cityjson.model import Feature
+from cityweaver.crs import (
+    Reprojector,
+    SourceCRS,
+    choose_target,
+    crs_is_geographic,
+    parse_epsg_option,
+    parse_srs_name,
+)
+from cityweaver.errors import InputError
+
+CITYGML_VERSIONS = ("1.0", "2.0")
+CORE_NS = [f"http://www.opengis.net/citygml/{v}" for v in CITYGML_VERSIONS]
+BLDG_NS = {f"http://www.opengis.net/citygml/building/{v}" for v in CITYGML_VERSIONS}
+GEN_NS = {f"http://www.opengis.net/citygml/generics/{v}" for v in CITYGML_VERSIONS}
+APP_NS = [f"http://www.opengis.net/citygml/appearance/{v}" for v in CITYGML_VERSIONS]
+MEMBER_TAGS = [f"{{{ns}}}cityObjectMember" for ns in CORE_NS] + [f"{{{GML}}}featureMember"]
+ITER_TAGS = MEMBER_TAGS + [f"{{{GML}}}Envelope"] + [f"{{{ns}}}appearanceMember" for ns in APP_NS]
+CJ_TYPES = {"Building": "Building", "BuildingPart": "BuildingPart",
+            "BuildingInstallation": "BuildingInstallation"}
+SEMANTIC_TYPES = {"RoofSurface", "WallSurface", "GroundSurface", "ClosureSurface",
+                  "OuterCeilingSurface", "OuterFloorSurface", "FloorSurface",
+                  "InteriorWallSurface", "CeilingSurface", "Window", "Door"}
+GEOM_PROP = re.compile(r"^lod(\d)(Solid|MultiSurface|FootPrint|RoofEdge|Geometry|MultiCurve|"
+                       r"TerrainIntersection|ImplicitRepresentation)$")
+SKIPPED = {"interiorBuildingInstallation", "interiorRoom", "appearance",
+           "generalizesTo", "boundedBy_envelope"}
+_LOD_ORDER = {"highest", "all", "0", "1", "2", "3", "4"}
+
+
+def new_stats() -> dict[str, Any]:
+    """The counters of an import; the summary prints them."""
+    keys = ("files", "bytes", "buildings", "parts", "installations", "other_objects",
+            "geometries", "surfaces", "lod0", "lod1", "lod2", "lod3", "lod4", "attributes",
+            "attributes_decoded", "unknown_elements", "skipped_elements", "warnings",
+            "geometry_problems", "degenerate_rings", "unresolved_xlinks", "open_shells",
+            "duplicate_points", "surfaces_outside_solid", "without_geometry")
+    stats: dict[str, Any] = dict.fromkeys(keys, 0)
+    stats["unknown_tags"] = Counter()
+    stats["warning_messages"] = []
+    return stats
+
+
+def _local(tag: str) -> str:
+    return tag.rsplit("}", 1)[-1]
+
+
+def _ns(tag: str) -> str:
+    return tag[1:].split("}", 1)[0] if tag.startswith("{") else ""
+
+
+def sniff(source: GMLSource) -> str:
+    """Check the document's head before parsing; return the CityGML version ("1.0"/"2.0")."""
+    with source.open() as fh:
+        head = fh.read(1 << 16)
+    if not head.strip(b" \t\r\n\xef\xbb\xbf\x00"):
+        raise InputError("empty file", source.name)
+    for marker in (b"<!DOCTYPE", b"<!ENTITY"):
+        pos = head.find(marker)
+        if pos >= 0:
+            raise InputError("DOCTYPE / entity declarations are refused (external entities and "
+                             "entity expansion are never resolved)", source.name,
+                             head[:pos].count(b"\n") + 1)
+    found = set(re.findall(rb'"http://www\.opengis\.net/citygml/(\d\.\d)"', head))
+    if b"3.0" in found and not found & {b"1.0", b"2.0"}:
+        raise InputError("CityGML 3.0 is not supported (namespace "
+                         "http://www.opengis.net/citygml/3.0); this importer reads CityGML 1.0 "
+                         "and 2.0 — convert with citygml-tools 'downgrade' first", source.name)
+    if b"2.0" in found:
+        return "2.0"
+    if b"1.0" in found:
+        return "1.0"
+    raise InputError("not CityGML 1.0/2.0 (no http://www.opengis.net/citygml/ namespace)",
+                     source.name)
+
+
+class CityGMLStream:
+    """FeatureStream over the buildings of CityGML inputs; see :func:`read_citygml`."""
+
+    def __init__(self, inputs: list[str], lod: str = "highest", crs: str = "auto",
+                 crs_override: str | None = None):
+        if str(lod) not in _LOD_ORDER:
+            raise InputError(f"--lod must be highest, all or 0-4, not {lod!r}")
+        if crs.strip().lower() not in ("auto", "keep"):
+            parse_epsg_option(crs)  # fail early on a bad --crs
+        self.inputs = [str(i) for i in inputs]
+        self.lod = str(lod)
+        self.crs = crs
+        self.override = parse_epsg_option(crs_override) if crs_override else None
+        self.sources = expand_inputs(self.inputs)
+        self.epsg: int | None = None
+        self.metadata: dict[str, Any] = {}
+        self.stats = new_stats()
+        self._projectors: dict[int, Reprojector] = {}
+        self._versions: set[str] = set()
+
+    # public ---------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[Feature]:
+        for source in self.sources:
+            yield from self._iter_source(source)
+        if self.stats["buildings"] == 0:
+            self.warn(f"no buildings found in {', '.join(self.inputs)}")
+
+    def warn(self, message: str) -> None:
+        self.stats["warnings"] += 1
+        if len(self.stats["warning_messages"]) < 50:
+            self.stats["warning_messages"].append(message)
+
+    # per file ---------------------------------------------------------------------------------
+    def _iter_source(self, source: GMLSource) -> Iterator[Feature]:
+        version = sniff(source)
+        self._versions.add(version)
+        self.stats["files"] += 1
+        self.stats["bytes"] += source.size
+        resolver = source.codelists()
+        attrs = AttributeReader(resolver, self.stats)
+        srs: SourceCRS | None = None
+        if self.override is not None:
+            srs = SourceCRS(f"EPSG:{self.override}", self.override, self.override)
+        counter = [0]
+        with source.open() as fh:
+            context = etree.iterparse(
+                fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
+                load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True)
+            try:
+                for _, el in context:
+                    if _local(el.tag) == "Envelope":
+                        if srs is None and el.get("srsName"):
+                            srs = self._parse_srs(el.get("srsName"), source, el.sourceline)
+                        continue
+                    if el.tag in MEMBER_TAGS:
+                        if srs is None:
+                            srs = self._srs_in(el, source)
+                        yield from self._member(el, source, srs, attrs, counter)
+                    _release(el)
+            except etree.XMLSyntaxError as e:
+                raise InputError(f"malformed XML: {e.msg}", source.name, e.lineno) from None
+
+    def _parse_srs(self, name: str, source: GMLSource, line: int | None) -> SourceCRS:
+        try:
+            return parse_srs_name(name, source.name)
+        except InputError as e:
+            raise InputError(str(e).split(": ", 1)[-1], source.name, line) from None
+
+    def _srs_in(self, member: etree._Element, source: GMLSource) -> SourceCRS | None:
+        for el in member.iter():
+            name = el.get("srsName") if isinstance(el.tag, str) else None
+            if name:
+                return self._parse_srs(name, source, el.sourceline)
+        return None
+
+    # per member ----------------------------------------------------------------------------------
+    def _member(self, member: etree._Element, source: GMLSource, srs: SourceCRS | None,
+                attrs: AttributeReader, counter: list[int]) -> Iterator[Feature]:
+        for child in member:
+            if not isinstance(child.tag, str):
+                continue
+            if _local(child.tag) != "Building" or _ns(child.tag) not in BLDG_NS:
+                self.stats["other_objects"] += 1
+                continue
+            if srs is None:
+                raise InputError("no srsName on the envelope or the geometry; give the CRS "
+                                 "with --crs-override EPSG:N", source.name, child.sourceline)
+            geom = GeometryBuilder(child, source.name, self.stats)
+            conv = _Converter(geom, attrs, self.lod, self.stats, source.name, counter)
+            root_id = conv.convert(child, "Building", None)
+            objects = conv.objects
+            verts = geom.vertices()
+            verts = self._project(verts, srs, objects[root_id], source)
+            self._check(objects, verts)
+            yield Feature(root_id, objects, verts)
+
+    def _project(self, verts: np.ndarray, srs: SourceCRS, root: dict[str, Any],
+                 source: GMLSource) -> np.ndarray:
+        if self.epsg is None:
+            first = (float(verts[0, 0]), float(verts[0, 1])) if len(verts) else None
+            self.epsg = choose_target(srs, self.crs, first, _prefecture(root, source.name))
+            self.metadata = self._header_metadata(srs)
+        proj = self._projectors.get(srs.epsg)
+        if proj is None:
+            proj = self._projectors[srs.epsg] = Reprojector(srs, self.epsg)
+        if not np.all(np.isfinite(verts)):
+            raise InputError("coordinates are not finite numbers", source.name)
+        return proj(verts)
+
+    def _header_metadata(self, srs: SourceCRS) -> dict[str, Any]:
+        src: dict[str, Any] = {"inputs": self.inputs, "srsName": srs.srs_name,
+                               "sourceCRS": f"EPSG:{srs.epsg}",
+                               "citygmlVersion": sorted(self._versions)}
+        if srs.vertical:
+            src["heightCRS"] = f"EPSG:{srs.vertical}"
+        return {"cw_import": src}
+
+    def _check(self, objects: dict[str, dict[str, Any]], verts: np.ndarray) -> None:
+        """Count open shells / duplicate points as they are; nothing is repaired."""
+        tol = 1e-9 if self.epsg is not None and crs_is_geographic(self.epsg) else 1e-3
+        canon = None
+        for obj in objects.values():
+            for g in obj.get("geometry", []):
+                if canon is None:
+                    canon = canonical_ids(verts, tol)
+                shells, dups = geometry_problems(g, canon)
+                self.stats["open_shells"] += shells
+                self.stats["duplicate_points"] += dups
+                self.stats["geometry_problems"] += shells + dups
+
+
+def _release(el: etree._Element) -> None:
+    """Free a processed element and its already-processed siblings (flat memory)."""
+    el.clear(keep_tail=False)
+    parent = el.getparent()
+    if parent is not None:
+        while el.getprevious() is not None:
+            del parent[0]
+
+
+def _prefecture(root: dict[str, Any], name: str) -> int | None:
+    """The PLATEAU prefecture code of a building (uro ID attributes, else the path)."""
+    attrs = root.get("attributes", {})
+    bid = attrs.get("uro:buildingIDAttribute")
+    if isinstance(bid, list):
+        bid = bid[0] if bid else None
+    if isinstance(bid, dict):
+        for key in ("uro:prefecture_code", "uro:prefecture", "uro:city_code", "uro:city",
+                    "uro:buildingID"):
+            val = str(bid.get(key, ""))
+            if val[:2].isdigit():
+                return int(val[:2])
+    m = re.search(r"(?:^|[/\\!])(\d{2})\d{3}_[a-z]", name)
+    return int(m.group(1)) if m else None
+
+
+class _Converter:
+    """Building / BuildingPart / BuildingInstallation element → CityJSON CityObjects."""
+
+    def __init__(self, geom: GeometryBuilder, attrs: AttributeReader, lod: str,
+                 stats: dict[str, Any], path: str, counter: list[int]):
+        self.geom = geom
+        self.attrs = attrs
+        self.lod = lod
+        self.stats = stats
+        self.path = path
+        self.counter = counter
+        self.objects: dict[str, dict[str, Any]] = {}
+
+    def _id(self, el: etree._Element) -> str:
+        gid = el.get(GML_ID)
+        if gid and gid not in self.objects:
+            return gid
+        self.counter[0] += 1
+        return f"{gid or 'object'}-{self.counter[0]}"
+
+    def convert(self, el: etree._Element, cj_type: str, parent: str | None) -> str:
+        """Convert ``el`` and its parts/installations into ``self.objects``; return its id."""
+        oid = self._id(el)
+        obj: dict[str, Any] = {"type": cj_type}
+        self.objects[oid] = obj
+        if parent is not None:
+            obj["parents"] = [parent]
+        self.stats[{"Building": "buildings", "BuildingPart": "parts",
+                    "BuildingInstallation": "installations"}[cj_type]] += 1
+        attributes: dict[str, Any] = {}
+        geoms: dict[int, list[tuple[str, etree._Element]]] = {}
+        bounded: list[etree._Element] = []
+        children: list[tuple[etree._Element, str]] = []
+        for child in el:
+            if isinstance(child.tag, str):
+                self._property(child, obj, attributes, geoms, bounded, children)
+        self.stats["attributes"] += len(attributes)
+        if attributes:
+            obj["attributes"] = attributes
+        obj["geometry"] = self._geometry(geoms, bounded)
+        if not obj["geometry"]:
+            self.stats["without_geometry"] += 1
+        kids = [self.convert(child_el, child_type, oid) for child_el, child_type in children]
+        if kids:
+            obj["children"] = kids
+        return oid
+
+    def _property(self, child: etree._Element, obj: dict[str, Any], attributes: dict[str, Any],
+                  geoms: dict[int, list[tuple[str, etree._Element]]],
+                  bounded: list[etree._Element],
+                  children: list[tuple[etree._Element, str]]) -> None:
+        tag = child.tag
+        ns, name = _ns(tag), _local(tag)
+        if ns in BLDG_NS:
+            m = GEOM_PROP.match(name)
+            if m:
+                kind = m.group(2)
+                if kind in ("MultiCurve", "TerrainIntersection", "ImplicitRepresentation"):
+                    self.stats["skipped_elements"] += 1
+                else:
+                    geoms.setdefault(int(m.group(1)), []).append((kind, child))
+            elif name == "boundedBy":
+                bounded.extend(c for c in child if isinstance(c.tag, str))
+            elif name == "consistsOfBuildingPart":
+                children += [(c, "BuildingPart") for c in child
+                             if isinstance(c.tag, str) and _local(c.tag) == "BuildingPart"]
+            elif name == "outerBuildingInstallation":
+                children += [(c, "BuildingInstallation") for c in child
+                             if isinstance(c.tag, str)
+                             and _local(c.tag) == "BuildingInstallation"]
+            elif name == "address":
+                for a in child:
+                    if isinstance(a.tag, str):
+                        obj.setdefault("address", []).append(address_text(a))
+            elif name in SKIPPED:
+                self.stats["skipped_elements"] += 1
+            elif not self.attrs.bldg(child, attributes):
+                self._unknown(child)
+        elif ns == GML:
+            if name in ("name", "description"):
+                text = (child.text or "").strip()
+                if text:
+                    attributes[name] = text if name not in attributes else \
+                        f"{attributes[name]}; {text}"
+            elif name != "boundedBy":
+                self._unknown(child)
+        elif ns in GEN_NS:
+            self.attrs.generic(child, attributes)
+        elif is_uro(ns):
+            self.attrs.uro(child, attributes)
+        elif ns in CORE_NS:
+            if name in SKIPPED:
+                self.stats["skipped_elements"] += 1
+            elif not self.attrs.bldg(child, attributes):
+                self._unknown(child)
+        elif "/appearance/" in ns:
+            self.stats["skipped_elements"] += 1
+        else:
+            self._unknown(child)
+
+    def _unknown(self, el: etree._Element) -> None:
+        self.stats["unknown_elements"] += 1
+        prefix = el.prefix or _ns(el.tag)
+        self.stats["unknown_tags"][f"{prefix}:{_local(el.tag)}"] += 1
+
+    # geometry ----------------------------------------------------------------------------------
+    def _semantic_index(self, bounded: list[etree._Element]) -> dict[int, list]:
+        """Map boundary polygons to their semantic type; group boundary surfaces by LoD."""
+        by_lod: dict[int, list] = {}
+        for surface in bounded:
+            stype = _local(surface.tag)
+            if stype not in SEMANTIC_TYPES:
+                self._unknown(surface)
+                continue
+            for prop in surface:
+                if not isinstance(prop.tag, str):
+                    continue
+                m = GEOM_PROP.match(_local(prop.tag))
+                if m and m.group(2) == "MultiSurface":
+                    by_lod.setdefault(int(m.group(1)), []).append((stype, prop))
+                    for poly in prop.iter(T_POLYGON):
+                        gid = poly.get(GML_ID)
+                        if gid:
+                            self.geom.semantic_of[gid] = stype
+                elif _local(prop.tag) == "opening":
+                    for opening in prop:
+                        if isinstance(opening.tag, str):
+                            self._semantic_index([opening])
+        return by_lod
+
+    def _wanted(self, lods: set[int]) -> list[int]:
+        if not lods:
+            return []
+        if self.lod == "highest":
+            return [max(lods)]
+        if self.lod == "all":
+            return sorted(lods)
+        return [int(self.lod)] if int(self.lod) in lods else []
+
+    def _geometry(self, geoms: dict[int, list[tuple[str, etree._Element]]],
+                  bounded: list[etree._Element]) -> list[dict[str, Any]]:
+        by_lod = self._semantic_index(bounded)
+        out: list[dict[str, Any]] = []
+        for lod in self._wanted(set(geoms) | set(by_lod)):
+            props = geoms.get(lod, [])
+            solids = [p for k, p in props if k == "Solid"]
+            for prop in solids:
+                g = self._solid(prop, lod)
+                if g is not None:
+                    out.append(g)
+            for kind, prop in props:
+                if kind != "Solid":
+                    surfaces, sem = self.geom.multi_surface(prop)
+                    if surfaces:
+                        out.append(self._multi(surfaces, sem, lod))
+            if lod in by_lod and not solids:
+                surfaces, sem = [], []
+                for stype, prop in by_lod[lod]:
+                    s, _ = self.geom.multi_surface(prop)
+                    surfaces += s
+                    sem += [stype] * len(s)
+                if surfaces:
+                    out.append(self._multi(surfaces, sem, lod))
+            elif lod in by_lod:
+                self._outside_solid(by_lod[lod], solids)
+        for g in out:
+            self.stats[f"lod{g['lod']}"] += 1
+            self.stats["geometries"] += 1
+        return out
+
+    def _multi(self, surfaces: list, sem: list, lod: int) -> dict[str, Any]:
+        g: dict[str, Any] = {"type": "MultiSurface", "lod": str(lod), "boundaries": surfaces}
+        s = semantics(sem)
+        if s:
+            g["semantics"] = s
+        self.stats["surfaces"] += len(surfaces)
+        return g
+
+    def _solid(self, prop: etree._Element, lod: int) -> dict[str, Any] | None:
+        body = next((c for c in prop if isinstance(c.tag, str)), None)
+        if body is None:
+            return None
+        name = _local(body.tag)
+        if name == "Solid":
+            shells, sems = self.geom.solid(body)
+            if not shells:
+                return None
+            g: dict[str, Any] = {"type": "Solid", "lod": str(lod), "boundaries": shells}
+            self.stats["surfaces"] += sum(len(s) for s in shells)
+        elif name in ("CompositeSolid", "MultiSolid"):
+            solids, sems = [], []
+            for member in body.iter(f"{{{GML}}}Solid"):
+                sh, se = self.geom.solid(member)
+                if sh:
+                    solids.append(sh)
+                    sems.append(se)
+            if not solids:
+                return None
+            g = {"type": name, "lod": str(lod), "boundaries": solids}
+            self.stats["surfaces"] += sum(len(s) for sol in solids for s in sol)
+        else:
+            self._unknown(body)
+            return None
+        s = semantics(sems)
+        if s:
+            g["semantics"] = s
+        return g
+
+    def _outside_solid(self, surfaces: list, solids: list[etree._Element]) -> None:
+        """Count boundary polygons that no solid of the same LoD refers to (not written)."""
+        used = {h.lstrip("#") for s in solids for h in
+                (e.get("{http://www.w3.org/1999/xlink}href") for e in s.iter())
+                if h}
+        used |= {p.get(GML_ID) for s in solids for p in s.iter(T_POLYGON)}
+        for _, prop in surfaces:
+            for poly in prop.iter(T_POLYGON):
+                if poly.get(GML_ID) not in used:
+                    self.stats["surfaces_outside_solid"] += 1
+
+
+def read_citygml(inputs: list[str], lod: str = "highest", crs: str = "auto",
+                 crs_override: str | None = None) -> CityGMLStream:
+    """A FeatureStream over every building in CityGML 1.0/2.0 files, folders or zips.
+
+    ``lod``: ``highest`` (per object), ``all`` or one LoD. ``crs``: ``auto`` (geographic input
+    → JGD2011 plane-rectangular zone / UTM; projected kept), ``keep`` or ``EPSG:N``.
+    ``crs_override``: ``EPSG:N`` to use instead of (or where there is no) srsName.
+    """
+    return CityGMLStream(list(inputs), lod=lod, crs=crs, crs_override=crs_override)

@@ -1,0 +1,76 @@
+"""Where CityGML comes from: files, folders (PLATEAU ``udx/bldg``) and zips read in place.
+
+Every input becomes a list of :class:`GMLSource` objects that can be opened as a binary stream
+and know how to find the dataset's code lists (``codeSpace`` paths are relative to the GML file,
+inside the zip or on disk). Zip members are streamed with ``ZipFile.open``; nothing is unpacked.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+from cityweaver.citygml.codelists import CodelistResolver, folder_resolver, zip_resolver
+from cityweaver.errors import InputError
+
+
+@dataclass
+class GMLSource:
+    """One CityGML document: a display name, an opener, its size and its code lists."""
+
+    name: str
+    open: Callable[[], IO[bytes]]
+    size: int
+    codelists: Callable[[], CodelistResolver]
+
+
+
+def _prefer_bldg(names: list[str]) -> list[str]:
+    """PLATEAU datasets hold many themes; buildings live in ``udx/bldg/``."""
+    bldg = [n for n in names if "/udx/bldg/" in "/" + n.replace("\\", "/")]
+    return bldg or names
+
+
+def _file_source(path: Path) -> GMLSource:
+    return GMLSource(str(path), lambda: open(path, "rb"), path.stat().st_size,
+                     lambda: folder_resolver(str(path)))
+
+
+def _zip_sources(path: Path) -> list[GMLSource]:
+    try:
+        zf = zipfile.ZipFile(path)
+    except zipfile.BadZipFile:
+        raise InputError("not a zip archive (or a damaged one)", str(path)) from None
+    infos = [i for i in zf.infolist() if not i.is_dir() and i.filename.lower().endswith(".gml")]
+    names = _prefer_bldg(sorted(i.filename for i in infos))
+    if not names:
+        raise InputError("zip archive has no CityGML (.gml) file", str(path))
+    sizes = {i.filename: i.file_size for i in infos}
+    return [GMLSource(f"{path}!{n}", (lambda n=n: zf.open(n)), sizes[n],
+                      (lambda n=n: zip_resolver(zf, n))) for n in names]
+
+
+def expand_inputs(inputs: list[str]) -> list[GMLSource]:
+    """Files, folders (recursively, ``udx/bldg/*.gml`` when present) and zips → sources."""
+    out: list[GMLSource] = []
+    for raw in inputs:
+        p = Path(raw)
+        if not p.exists():
+            raise InputError("no such file or folder", raw)
+        if p.is_dir():
+            files = sorted(str(f) for f in p.rglob("*") if f.is_file()
+                           and f.suffix.lower() == ".gml")
+            zips = sorted(f for f in p.rglob("*.zip") if f.is_file())
+            if not files and not zips:
+                raise InputError("folder has no CityGML (.gml) or zip file", raw)
+            out += [_file_source(Path(f)) for f in _prefer_bldg(files)]
+            for z in zips:
+                out += _zip_sources(z)
+        elif p.suffix.lower() == ".zip":
+            out += _zip_sources(p)
+        else:
+            out.append(_file_source(p))
+    return out
