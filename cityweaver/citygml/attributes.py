@@ -28,6 +28,9 @@ BLDG_LIST = {"storeyHeightsAboveGround", "storeyHeightsBelowGround"}
 URO_ALIASES = {"buildingDetails": "buildingDetailAttribute",
                "extendedAttribute": "keyValuePairAttribute"}
 NO_VALUE = -9999
+# PLATEAU's product specification codes "unknown" as 9999 storeys and year 0001.
+UNKNOWN = {"storeysAboveGround": 9999, "storeysBelowGround": 9999, "yearOfConstruction": 1,
+           "yearOfDemolition": 1}
 _NUM = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 
 
@@ -115,6 +118,8 @@ class AttributeReader:
         name = _local(el.tag)
         if name in BLDG_INT:
             self.scalar(el, name, out, int)
+            if out.get(name) == UNKNOWN.get(name):
+                out[name] = None
         elif name in BLDG_FLOAT:
             self.scalar(el, name, out, float)
         elif name in BLDG_CODED:

@@ -123,6 +123,7 @@ class CityGMLStream:
         self.stats = new_stats()
         self._projectors: dict[int, Reprojector] = {}
         self._versions: set[str] = set()
+        self._center: tuple[float, float] | None = None  # of the first envelope, source CRS
 
     # public ---------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Feature]:
@@ -157,6 +158,8 @@ class CityGMLStream:
                     if _local(el.tag) == "Envelope":
                         if srs is None and el.get("srsName"):
                             srs = self._parse_srs(el.get("srsName"), source, el.sourceline)
+                        if self._center is None:
+                            self._center = _envelope_center(el)
                         continue
                     if el.tag in MEMBER_TAGS:
                         if srs is None:
@@ -203,8 +206,10 @@ class CityGMLStream:
     def _project(self, verts: np.ndarray, srs: SourceCRS, root: dict[str, Any],
                  source: GMLSource) -> np.ndarray:
         if self.epsg is None:
-            first = (float(verts[0, 0]), float(verts[0, 1])) if len(verts) else None
-            self.epsg = choose_target(srs, self.crs, first, _prefecture(root, source.name))
+            where = self._center
+            if where is None and len(verts):
+                where = (float(np.median(verts[:, 0])), float(np.median(verts[:, 1])))
+            self.epsg = choose_target(srs, self.crs, where, _prefecture(root, source.name))
             self.metadata = self._header_metadata(srs)
         proj = self._projectors.get(srs.epsg)
         if proj is None:
@@ -242,6 +247,18 @@ def _release(el: etree._Element) -> None:
     if parent is not None:
         while el.getprevious() is not None:
             del parent[0]
+
+
+def _envelope_center(env: etree._Element) -> tuple[float, float] | None:
+    """Centre (first two coordinates) of a gml:Envelope; None when it is unreadable."""
+    try:
+        lo = [float(v) for v in (env.findtext("{*}lowerCorner") or "").split()]
+        hi = [float(v) for v in (env.findtext("{*}upperCorner") or "").split()]
+    except ValueError:
+        return None
+    if len(lo) < 2 or len(hi) < 2:
+        return None
+    return (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
 
 
 def _prefecture(root: dict[str, Any], name: str) -> int | None:
