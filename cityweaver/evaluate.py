@@ -15,8 +15,9 @@ for every pair, computes surface-to-surface distances on triangle arrays:
   sampled distance in either direction (a sampled estimate, hence a lower bound of the exact
   Hausdorff distance).
 
-Volumes (divergence theorem, meaningful for closed meshes; ``closed`` says whether every edge
-has exactly two faces), roof area (faces typed roof), roof relief (height span of the roof
+Volumes (:func:`building_volume`: divergence theorem for closed, consistently oriented meshes,
+2.5D roof-minus-ground integral otherwise; ``closed`` says whether every edge has exactly two
+faces), roof area (faces typed roof), roof relief (height span of the roof
 faces), BMQI of both sides (when ``cityweaver.quality.bmqi`` is installed) and validity (when
 ``cityweaver.quality.validate`` is) complete each row. Buildings present on one side only are
 kept as rows with a ``status`` so that the tables count them instead of silently dropping them.
@@ -40,13 +41,17 @@ SAMPLES = 2048
 SEED = 0
 # Point x triangle box tests done at once when pruning candidates; bounds memory (~10 MB).
 PAIR_CHUNK = 100_000
-SURFACE_ROOF = 2
+SURFACE_GROUND, SURFACE_ROOF = 0, 2  # cityweaver.geometry's face_type codes
 
 STATUS_OK = "ok"
 STATUS_MISSING_GENERATED = "missing_generated"  # in the ground truth, not generated
 STATUS_MISSING_GROUND_TRUTH = "missing_ground_truth"  # generated, not in the ground truth
 STATUS_NO_MESH_GENERATED = "no_mesh_generated"  # generated feature without usable geometry
 STATUS_NO_MESH_GROUND_TRUTH = "no_mesh_ground_truth"  # ground truth without LoD2 geometry
+
+STATUS_ERROR = "error"  # the measurement raised; the message is kept in the row
+STATUS_DUPLICATE = "duplicate_generated"  # a second generated building with the same id
+GENERATED_ONLY = (STATUS_MISSING_GROUND_TRUTH, STATUS_DUPLICATE)  # rows without ground truth
 
 # Per-building numbers summarised in the tables (mean and median over the area's pairs).
 METRICS = ("rmse", "chamfer", "hausdorff", "volume_diff", "volume_rel_diff", "roof_area_diff",
@@ -215,13 +220,51 @@ def signed_volume(tris: np.ndarray) -> float:
     return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0)
 
 
+def _directed_edges(faces: np.ndarray) -> np.ndarray:
+    return faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+
+
 def is_closed(faces: np.ndarray) -> bool:
     """Whether every undirected edge of the triangles is shared by exactly two of them."""
     if len(faces) == 0:
         return False
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
+    _, counts = np.unique(np.sort(_directed_edges(faces), axis=1), axis=0, return_counts=True)
     return bool(np.all(counts == 2))
+
+
+def is_oriented_closed(faces: np.ndarray) -> bool:
+    """Closed, and every edge is walked once in each direction (consistent orientation)."""
+    if not is_closed(faces):
+        return False
+    _, counts = np.unique(_directed_edges(faces), axis=0, return_counts=True)
+    return bool(np.all(counts == 1))
+
+
+def _projected_areas(tris: np.ndarray) -> np.ndarray:
+    d1, d2 = tris[:, 1, :2] - tris[:, 0, :2], tris[:, 2, :2] - tris[:, 0, :2]
+    return 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+
+
+def building_volume(vertices: np.ndarray, faces: np.ndarray, face_type: np.ndarray) -> float:
+    """Enclosed volume (m^3) of a building mesh.
+
+    Closed, consistently oriented meshes use the divergence theorem (exact, overhangs
+    included). Real LoD2 data often is neither (open MultiSurfaces, party walls left out,
+    flipped rings), where that formula is meaningless; those use the 2.5D volume instead: the
+    roof faces' projected area times their mean height, minus the same for the ground faces
+    (or the lowest z under the roof when there are none).
+    """
+    tris = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
+    if len(tris) == 0:
+        return 0.0
+    if is_oriented_closed(np.asarray(faces)):
+        return abs(signed_volume(tris))
+    ft = np.asarray(face_type)
+    z0 = float(tris[:, :, 2].min())
+    roof, ground = tris[ft == SURFACE_ROOF], tris[ft == SURFACE_GROUND]
+    up = float((_projected_areas(roof) * (roof[:, :, 2].mean(axis=1) - z0)).sum())
+    down = float((_projected_areas(ground) * (ground[:, :, 2].mean(axis=1) - z0)).sum())
+    return up - down
 
 
 # --------------------------------------------------------------------------- meshes
@@ -248,7 +291,8 @@ def compare_meshes(generated: Any, ground_truth: Any, samples: int = SAMPLES,
     """Every geometric metric of one generated / ground-truth mesh pair (no BMQI)."""
     tg, tt = mesh_triangles(generated), mesh_triangles(ground_truth)
     row: dict[str, float | bool] = dict(distance_metrics(tg, tt, samples, seed))
-    vg, vt = abs(signed_volume(tg)), abs(signed_volume(tt))
+    vg = building_volume(generated.vertices, generated.faces, generated.face_type)
+    vt = building_volume(ground_truth.vertices, ground_truth.faces, ground_truth.face_type)
     rag, _ = roof_stats(generated)
     rat, relief = roof_stats(ground_truth)
     row.update({
@@ -436,6 +480,9 @@ class Evaluation:
     seed: int = SEED
     generated: list[str] = field(default_factory=list)
     ground_truth: list[str] = field(default_factory=list)
+    # kept for the figures (footprint maps, renders); not part of the reports
+    refs: dict[str, Reference] = field(default_factory=dict, repr=False)
+    features: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
     def areas(self) -> list[str]:
@@ -475,6 +522,7 @@ def evaluate_features(generated: Iterable[tuple[str, Any]], refs: dict[str, Refe
     ground-truth one become rows with a ``status`` so that tables count them. A building whose
     evaluation raises is recorded as ``error`` with the message, not allowed to stop the run.
     """
+    generated = list(generated)
     rows: list[dict[str, Any]] = []
     seen: set[str] = set()
     for area, feature in generated:
@@ -483,17 +531,19 @@ def evaluate_features(generated: Iterable[tuple[str, Any]], refs: dict[str, Refe
             rows.append({"id": feature.id, "area": area, "status": STATUS_MISSING_GROUND_TRUTH})
             continue
         if feature.id in seen:
-            rows.append({"id": feature.id, "area": ref.area, "status": "duplicate_generated"})
+            rows.append({"id": feature.id, "area": ref.area, "status": STATUS_DUPLICATE})
             continue
         seen.add(feature.id)
         try:
             rows.append(evaluate_pair(feature, ref, samples, seed))
         except (ValueError, IndexError, ArithmeticError) as e:
-            rows.append({"id": feature.id, "area": ref.area, "status": "error",
+            rows.append({"id": feature.id, "area": ref.area, "status": STATUS_ERROR,
                          "error": f"{type(e).__name__}: {e}"})
-    rows.extend({"id": i, "area": ref.area, "status": STATUS_MISSING_GENERATED}
+    rows.extend({"id": i, "area": ref.area, "status": STATUS_MISSING_GENERATED
+                 if ref.mesh() is not None else STATUS_NO_MESH_GROUND_TRUTH}
                 for i, ref in refs.items() if i not in seen)
-    return Evaluation(method, rows, samples, seed)
+    features = {f.id: f for _, f in generated}
+    return Evaluation(method, rows, samples, seed, refs=refs, features=features)
 
 
 def method_of(features: Sequence[Any]) -> str | None:
@@ -556,8 +606,9 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         counts[r["status"]] = counts.get(r["status"], 0) + 1
     pairs = [r for r in rows if r["status"] == STATUS_OK]
     out: dict[str, Any] = {
-        "ground_truth": sum(v for k, v in counts.items() if k != STATUS_MISSING_GROUND_TRUTH
-                            and k != "duplicate_generated"),
+        "ground_truth": sum(v for k, v in counts.items() if k not in GENERATED_ONLY),
+        "ground_truth_lod2": sum(v for k, v in counts.items()
+                                 if k not in GENERATED_ONLY + (STATUS_NO_MESH_GROUND_TRUTH,)),
         "pairs": len(pairs),
         "status": dict(sorted(counts.items())),
     }
@@ -578,7 +629,8 @@ DEFINITION = {
     "rmse": "sqrt(mean(d^2)) over both directions' distances, metres",
     "chamfer": "mean of the two directions' mean distances, metres",
     "hausdorff": "largest sampled distance in either direction, metres (lower bound)",
-    "volume_diff": "generated minus ground-truth volume (divergence theorem), m^3",
+    "volume_diff": "generated minus ground-truth volume, m^3 (divergence theorem when closed and "
+                   "consistently oriented, else roof-minus-ground 2.5D integral)",
     "roof_area_diff": "generated minus ground-truth area of roof-typed faces, m^2",
     "bmqi": "cityweaver.quality.bmqi.score(mesh, ground-truth footprint).bmqi",
     "generated_geometry": "highest LoD of the generated building (at least 1)",
@@ -609,20 +661,20 @@ def _missing(s: dict[str, Any]) -> str:
 
 def _failed(s: dict[str, Any]) -> int:
     st = s["status"]
-    return sum(st.get(k, 0) for k in (STATUS_NO_MESH_GENERATED, STATUS_NO_MESH_GROUND_TRUTH,
-                                      "error", "duplicate_generated"))
+    return sum(st.get(k, 0) for k in (STATUS_NO_MESH_GENERATED, STATUS_ERROR, STATUS_DUPLICATE))
 
 
 def markdown_table(ev: Evaluation) -> str:
     """Per-area and overall table, each cell ``mean / median`` like the paper's Table 1."""
     summary = ev.summary()
     cols = [c for c in TABLE_COLUMNS if any(c[0] in s for s in summary.values())]
-    head = ["area", "ground truth", "pairs", "missing gen / GT", "no mesh / error"]
+    head = ["area", "GT (with LoD2)", "pairs", "missing gen / GT", "unusable gen"]
     head += [c[1] for c in cols]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for area, s in summary.items():
         name = f"**{area}**" if area == "overall" else area
-        cells = [name, str(s["ground_truth"]), str(s["pairs"]), _missing(s), str(_failed(s))]
+        cells = [name, f"{s['ground_truth']} ({s['ground_truth_lod2']})", str(s["pairs"]),
+                 _missing(s), str(_failed(s))]
         cells += [_cell(s.get(m), fmt) for m, _, fmt in cols]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -636,14 +688,17 @@ def markdown_report(ev: Evaluation, plots: Sequence[str] = ()) -> str:
         "",
         f"- generated: {', '.join(ev.generated) or '(in memory)'}",
         f"- ground truth: {', '.join(ev.ground_truth) or '(in memory)'}",
-        f"- {ev.samples} points per surface, seed {ev.seed}; cells are mean / median over the "
-        "matched pairs; distances in metres.",
+        (f"- {ev.samples} points per surface, seed {ev.seed}; cells are mean / median over the "
+         "matched pairs; distances in metres."),
+        ("- missing gen / GT: ground-truth buildings with LoD2 that were not generated / "
+         "generated ids absent from the ground truth; unusable gen: generated without geometry, "
+         "failed measurement or duplicate id."),
         "",
         markdown_table(ev),
         "",
-        "RMSE: sqrt(mean(d²)) of exact point-to-surface distances of area-uniform samples, both "
-        "directions. Chamfer: mean of the two directions' mean distances. Hausdorff: largest "
-        "sampled distance. BMQI uses the ground-truth footprint.",
+        ("RMSE: sqrt(mean(d²)) of exact point-to-surface distances of area-uniform samples, both "
+         "directions. Chamfer: mean of the two directions' mean distances. Hausdorff: largest "
+         "sampled distance. BMQI uses the ground-truth footprint."),
     ]
     if worst:
         parts += ["", "## Largest RMSE", "", "| id | area | RMSE (m) | Hausdorff (m) |",
@@ -672,6 +727,10 @@ def _jsonable(value: Any) -> Any:
 
 def json_report(ev: Evaluation) -> dict[str, Any]:
     """The machine-readable report: definition, summary per area, every building's row."""
+    bmqi = _bmqi_module()
+    definition = dict(DEFINITION)
+    if bmqi is not None and hasattr(bmqi, "definition"):
+        definition["bmqi_definition"] = bmqi.definition()
     return _jsonable({
         "cityweaver_evaluation": 1,
         "method": ev.method,
@@ -679,7 +738,7 @@ def json_report(ev: Evaluation) -> dict[str, Any]:
         "ground_truth": ev.ground_truth,
         "samples": ev.samples,
         "seed": ev.seed,
-        "definition": DEFINITION,
+        "definition": definition,
         "summary": ev.summary(),
         "buildings": ev.rows,
     })
@@ -705,7 +764,7 @@ def methods_table(results: dict[str, Evaluation | str]) -> str:
     """
     areas: list[str] = sorted({a for ev in results.values() if isinstance(ev, Evaluation)
                                for a in ev.areas})
-    head = ["method", "area", "pairs / GT", "RMSE (m)", "Chamfer (m)", "BMQI", "valid"]
+    head = ["method", "area", "pairs / GT with LoD2", "RMSE (m)", "Chamfer (m)", "BMQI", "valid"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for method, ev in results.items():
         if not isinstance(ev, Evaluation):
@@ -718,7 +777,7 @@ def methods_table(results: dict[str, Evaluation | str]) -> str:
                 continue
             name = f"**{area}**" if area == "overall" else area
             lines.append("| " + " | ".join([
-                method, name, f"{s['pairs']} / {s['ground_truth']}",
+                method, name, f"{s['pairs']} / {s['ground_truth_lod2']}",
                 _cell(s.get("rmse"), "{:.3f}"), _cell(s.get("chamfer"), "{:.3f}"),
                 _cell(s.get("bmqi_generated"), "{:.3f}"),
                 _cell(s.get("valid_generated"), "{:.0%}")]) + " |")
@@ -758,18 +817,24 @@ def _prism_solid(polygon: Any, z0: float, z1: float, base: int
     return verts, surfaces, [0, 1] + [2] * len(walls)
 
 
+def _polygons(geom: Any) -> list[Any]:
+    """The polygons of a shapely geometry (footprints can come out as collections)."""
+    if geom is None or geom.is_empty:
+        return []
+    if geom.geom_type == "Polygon":
+        return [geom]
+    return [p for g in getattr(geom, "geoms", []) for p in _polygons(g)]
+
+
 def lod1_extrusion(feature_id: str, footprint: Any, z0: float, z1: float) -> Any:
     """A LoD1 Feature: the footprint extruded from ``z0`` to ``z1``, with semantics.
 
     This is the LoD1 baseline of the experiment and the tests (footprint plus maximum height,
-    nothing else); a MultiPolygon footprint becomes a CompositeSolid of one prism per part.
+    nothing else); a multi-part footprint becomes a CompositeSolid of one prism per part.
     """
-    from shapely.geometry import MultiPolygon, Polygon
-
     from cityweaver.cityjson.model import Feature
 
-    parts = list(footprint.geoms) if isinstance(footprint, MultiPolygon) else [footprint]
-    parts = [p for p in parts if isinstance(p, Polygon) and p.area > 0]
+    parts = [p for p in _polygons(footprint) if p.area > 0]
     if not parts:
         raise ValueError(f"{feature_id}: empty footprint")
     verts: list[np.ndarray] = []

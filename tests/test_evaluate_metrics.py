@@ -7,6 +7,8 @@ bounds, orderings of the metrics, exact offsets of flat triangles) check the sam
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import trimesh
@@ -139,7 +141,7 @@ def test_distance_grows_with_a_roof_raised_above_the_box() -> None:
         roof = v[[[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]]
         tris = np.concatenate([box.triangles[box.face_normals[:, 2] < 0.5], roof])
         rmse.append(distance_metrics(tris, box.triangles, samples=1500)["rmse"])
-    assert all(a < b for a, b in zip(rmse, rmse[1:]))
+    assert all(a < b for a, b in itertools.pairwise(rmse))
     assert rmse[0] > 0.05
 
 
