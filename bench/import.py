@@ -1,0 +1,199 @@
+"""Benchmark and whole-corpus check of ``cityweaver import``.
+
+    python bench/import.py                 # throughput + peak RSS (largest PLATEAU file,
+                                           # largest NRW tile, synthetic >= 200 MB file)
+    python bench/import.py --corpus-check  # also: every CityGML file of ../shared/corpus
+                                           # imports schema-valid with the GML's counts
+    python bench/import.py --plateaukit /tmp/pkenv/bin/python   # compare with plateaukit
+
+Each timed run is a fresh ``python -m cityweaver import ... --seq`` subprocess, and its peak
+RSS comes from ``os.wait4`` for that child alone. The synthetic file repeats the members of the
+largest PLATEAU file (ids prefixed per copy so they stay unique) and is written to /tmp, never
+to the repository.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+CORPUS = ROOT.parent / "shared" / "corpus"
+
+
+def timed(cmd: list[str]) -> tuple[float, float, int, str]:
+    """(seconds, peak RSS in MB, exit code, stderr) of one subprocess."""
+    start = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    err = proc.stderr.read().decode("utf-8", "replace")
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return time.perf_counter() - start, usage.ru_maxrss / 1024, proc.returncode, err
+
+
+def run_import(path: Path, out: Path) -> dict[str, float]:
+    secs, rss, code, err = timed([sys.executable, "-m", "cityweaver", "import", str(path),
+                                  "--seq", "-o", str(out)])
+    if code != 0:
+        raise SystemExit(f"import failed on {path}: {err.strip()}")
+    m = re.search(r"buildings (\d+)", err)
+    buildings = int(m.group(1)) if m else 0
+    mb = path.stat().st_size / 1e6
+    return {"seconds": secs, "rss_mb": rss, "buildings": buildings, "mb": mb,
+            "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
+
+
+def report(label: str, r: dict[str, float]) -> None:
+    print(f"{label:<44} {r['mb']:8.1f} MB {r['buildings']:7.0f} bldg {r['seconds']:7.1f} s "
+          f"{r['buildings_per_s']:8.0f} bldg/s {r['mb_per_s']:6.2f} MB/s "
+          f"peak RSS {r['rss_mb']:6.0f} MB", flush=True)
+
+
+def synthetic(source: Path, target_mb: float, dest: Path) -> Path:
+    """Write a CityGML file of >= target_mb by repeating ``source``'s members."""
+    text = source.read_text(encoding="utf-8-sig")
+    first = text.index("<core:cityObjectMember")
+    last = text.rindex("</core:cityObjectMember>") + len("</core:cityObjectMember>")
+    head, body, tail = text[:first], text[first:last], text[last:]
+    copies = int(target_mb * 1e6 // len(body.encode("utf-8"))) + 1
+    with open(dest, "w", encoding="utf-8") as fh:
+        fh.write(head)
+        for i in range(copies):
+            fh.write(body.replace('gml:id="', f'gml:id="r{i}_')
+                     .replace('xlink:href="#', f'xlink:href="#r{i}_') + "\n")
+        fh.write(tail)
+    return dest
+
+
+def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
+    """plateaukit's CityGML reader on ``path`` (in its own interpreter/venv), if installed."""
+    code = ("import sys, time\n"
+            "from plateaukit.parsers import PLATEAUCityGMLParser\n"
+            "p = PLATEAUCityGMLParser()\n"
+            "n = sum(1 for _ in p.iterparse(sys.argv[1]))\n"
+            "print(n)\n")
+    try:
+        secs, rss, rc, err = timed([python, "-c", code, str(path)])
+    except FileNotFoundError:
+        return None
+    if rc != 0:
+        print(f"plateaukit run failed: {err.strip().splitlines()[-1:]}")
+        return None
+    mb = path.stat().st_size / 1e6
+    return {"seconds": secs, "rss_mb": rss, "buildings": float("nan"), "mb": mb,
+            "buildings_per_s": float("nan"), "mb_per_s": mb / secs}
+
+
+def corpus_check(corpus: Path, tmp: Path) -> bool:
+    """Every CityGML 1.0/2.0 file of the corpus: schema-valid, counts equal to the GML's."""
+    from lxml import etree
+
+    from cityweaver.citygml import read_citygml
+    from cityweaver.cityjson import write_stream
+    from cityweaver.cityjson.schema import validate_file
+
+    files = [f for f in sorted((corpus / "plateau").rglob("*.gml")) if "citygml3" not in f.parts]
+    files += sorted((corpus / "citygml-de").rglob("*.gml"))
+    files += sorted((corpus / "citygml-nl").rglob("*.gml"))
+    ok = True
+    totals = {"files": 0, "buildings": 0, "parts": 0, "lod2": 0}
+    by_source: dict[str, list[int]] = {}
+    start = time.perf_counter()
+    for f in files:
+        tree = etree.parse(str(f), etree.XMLParser(resolve_entities=False, no_network=True))
+        b = int(tree.xpath("count(//*[local-name()='Building'])"))
+        p = int(tree.xpath("count(//*[local-name()='BuildingPart'])"))
+        del tree
+        out = tmp / "check.city.json"
+        stream = read_citygml([str(f)])
+        write_stream(stream, str(out))
+        errors = validate_file(out)
+        doc = json.loads(out.read_text(encoding="utf-8"))
+        types = [o["type"] for o in doc["CityObjects"].values()]
+        lod2 = sum(1 for o in doc["CityObjects"].values() if o["type"] == "Building" and (
+            any(g["lod"] == "2" for g in o.get("geometry", [])) or any(
+                g["lod"] == "2" for c in o.get("children", [])
+                for g in doc["CityObjects"][c].get("geometry", []))))
+        good = not errors and types.count("Building") == b and types.count("BuildingPart") == p
+        ok &= good
+        src = f.relative_to(corpus).parts[0]
+        agg = by_source.setdefault(src, [0, 0, 0, 0])
+        for i, v in enumerate((1, b, p, lod2)):
+            agg[i] += v
+        totals["files"] += 1
+        totals["buildings"] += b
+        totals["parts"] += p
+        totals["lod2"] += lod2
+        if not good:
+            print(f"MISMATCH {f}: Building {types.count('Building')}/{b}, "
+                  f"BuildingPart {types.count('BuildingPart')}/{p}, schema errors {errors[:3]}")
+    secs = time.perf_counter() - start
+    for src, (n, b, p, l2) in by_source.items():
+        print(f"corpus {src:<12} files {n:4d}  buildings {b:6d}  parts {p:6d}  "
+              f"buildings with LoD2 {l2:6d}")
+    print(f"corpus check: {totals['files']} files, {totals['buildings']} buildings, "
+          f"{totals['parts']} parts, {totals['lod2']} with LoD2 — "
+          f"{'all schema-valid with equal counts' if ok else 'MISMATCHES above'} "
+          f"({secs:.0f} s)")
+    return ok
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--corpus", type=Path, default=CORPUS)
+    ap.add_argument("--corpus-check", action="store_true")
+    ap.add_argument("--synthetic-mb", type=float, default=200.0)
+    ap.add_argument("--no-synthetic", action="store_true")
+    ap.add_argument("--plateaukit", default=None, metavar="PYTHON",
+                    help="interpreter with plateaukit installed (default: this one, if it has it)")
+    args = ap.parse_args()
+    corpus = args.corpus
+    ok = True
+    with tempfile.TemporaryDirectory(prefix="cw-bench-") as td:
+        tmp = Path(td)
+        if args.corpus_check:
+            ok = corpus_check(corpus, tmp)
+        plateau = max((f for f in (corpus / "plateau").rglob("*.gml")
+                       if "citygml3" not in f.parts), key=lambda f: f.stat().st_size)
+        nrw = max((corpus / "citygml-de").rglob("*.gml"), key=lambda f: f.stat().st_size)
+        out = tmp / "out.city.jsonl"
+        report(f"largest PLATEAU {plateau.name}", run_import(plateau, out))
+        report(f"largest NRW {nrw.name}", run_import(nrw, out))
+        big = None
+        if not args.no_synthetic:
+            big = synthetic(plateau, args.synthetic_mb, Path(tempfile.gettempdir())
+                            / "cw-synthetic-plateau.gml")
+            try:
+                r = run_import(big, out)
+                report(f"synthetic {big.name}", r)
+                print(f"peak RSS target < 300 MB on the synthetic file: "
+                      f"{'met' if r['rss_mb'] < 300 else 'NOT met'} ({r['rss_mb']:.0f} MB)")
+            finally:
+                pass
+        python = args.plateaukit or sys.executable
+        pk = plateaukit_run(python, plateau)
+        if pk is None:
+            print("plateaukit: not installed (or failed) — no comparison")
+        else:
+            report(f"plateaukit {plateau.name}", pk)
+            ours = run_import(plateau, out)
+            print(f"throughput ratio cityweaver / plateaukit: "
+                  f"{ours['mb_per_s'] / pk['mb_per_s']:.1f}x")
+            if big is not None:
+                pkb = plateaukit_run(python, big)
+                if pkb is not None:
+                    report(f"plateaukit {big.name}", pkb)
+        if big is not None:
+            big.unlink(missing_ok=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
