@@ -22,3 +22,19 @@ def corpus() -> Path:
     if not CORPUS.is_dir():
         pytest.skip("../shared/corpus not present")
     return CORPUS
+
+
+@pytest.fixture(scope="session")
+def sample_dataset(tmp_path_factory) -> Path:
+    """A small dataset built from data/samples/ with rendered stand-in tiles (gsd 0.5 m).
+
+    Returns the dataset folder; its tiles are in the sibling folder ``tiles``.
+    """
+    from cityweaver.dataset import BuildOptions, build_dataset
+    from cityweaver.imagery.render import render_ortho
+
+    root = tmp_path_factory.mktemp("sample_dataset")
+    render_ortho([SAMPLES], root / "tiles", gsd=0.5)
+    out = root / "dataset"
+    build_dataset([SAMPLES], out, BuildOptions(images=str(root / "tiles"), progress=False))
+    return out

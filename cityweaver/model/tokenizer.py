@@ -112,6 +112,7 @@ class Encoded(NamedTuple):
     prompt_len: int
     box: NormBox
     dropped: int  # degenerate or duplicate triangles left out
+    n_groups: np.ndarray  # (4,) triangles kept per group: floor, wall, roof, other
 
 
 class Decoded(NamedTuple):
@@ -212,9 +213,10 @@ class MeshTokenizer:
         q = self.quantise(box.normalise(tris))
         group = np.where(floor, 0, np.where(ftype == WALL, 1, np.where(ftype == ROOF, 2, 3)))
         q, group, dropped = self.canonical(q, group)
-        nf = int((group == 0).sum())
+        n_groups = np.bincount(group, minlength=4)[:4]
+        nf = int(n_groups[0])
         ids = np.concatenate([[BOS], self._tokens(q[:nf]), [SEP], self._tokens(q[nf:]), [EOS]])
-        return Encoded(ids.astype(np.int64), 1 + 9 * nf + 1, box, dropped)
+        return Encoded(ids.astype(np.int64), 1 + 9 * nf + 1, box, dropped, n_groups)
 
     def encode(self, mesh: Any) -> tuple[np.ndarray, int, NormBox]:
         """Encode a ``cityweaver.geometry.BuildingMesh``: ground faces are the prompt."""

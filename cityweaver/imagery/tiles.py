@@ -1,0 +1,296 @@
+"""A tile index over a folder of aerial images: where each image lies, in which CRS.
+
+Three ways an image is placed, tried in this order:
+
+1. a world file beside it (``x.pgw`` / ``x.jgw`` / ``x.tfw`` / ``x.wld``, or ``x.png.wld``), with
+   the CRS from a ``.prj`` beside it, else the ``crs`` option of the index;
+2. GeoTIFF tags (through rasterio when installed, else a small reader of the standard
+   ModelPixelScale / ModelTiepoint / ModelTransformation tags and the EPSG GeoKeys);
+3. a JIS X 0410 mesh-code name (``53394525.png``): the image spans the code's cell in
+   JGD2011 geographic coordinates (EPSG:6668), north up.
+
+Every tile is described by a pixel-centre affine ``x = a*col + b*row + c, y = d*col + e*row + f``
+(the world-file convention: ``c, f`` is the centre of the upper-left pixel).
+"""
+
+from __future__ import annotations
+
+import collections
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cityweaver import meshcode
+from cityweaver.errors import InputError
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+WORLD_SUFFIXES = {".png": (".pgw", ".pngw"), ".jpg": (".jgw", ".jpgw"),
+                  ".jpeg": (".jgw", ".jpegw"), ".tif": (".tfw", ".tifw"),
+                  ".tiff": (".tfw", ".tiffw")}
+MESH_CRS = 6668  # JGD2011 geographic: the frame mesh codes are defined in
+
+
+@dataclass
+class Tile:
+    """One georeferenced image: its file, size, pixel-centre affine and CRS (None: unknown)."""
+
+    path: Path
+    width: int
+    height: int
+    affine: np.ndarray  # (2, 3): [[a, b, c], [d, e, f]]
+    crs: Any = None  # pyproj.CRS or None
+    how: str = "worldfile"
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the pixel edges, in the tile's CRS."""
+        cols = np.array([-0.5, self.width - 0.5, -0.5, self.width - 0.5])
+        rows = np.array([-0.5, -0.5, self.height - 0.5, self.height - 0.5])
+        x, y = self.to_world(cols, rows)
+        return float(x.min()), float(y.min()), float(x.max()), float(y.max())
+
+    def to_world(self, col: np.ndarray, row: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        (a, b, c), (d, e, f) = self.affine
+        return a * col + b * row + c, d * col + e * row + f
+
+    def to_pixel(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World → fractional (col, row), pixel centres at integers."""
+        (a, b, c), (d, e, f) = self.affine
+        det = a * e - b * d
+        dx, dy = np.asarray(x) - c, np.asarray(y) - f
+        return (e * dx - b * dy) / det, (-d * dx + a * dy) / det
+
+
+def read_world_file(path: str | Path) -> np.ndarray:
+    """The 6 numbers of a world file as a (2, 3) pixel-centre affine."""
+    try:
+        vals = [float(t) for t in Path(path).read_text(encoding="ascii").split()]
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"cannot read world file: {e}", str(path)) from None
+    except ValueError:
+        raise InputError("a world file holds 6 numbers", str(path)) from None
+    if len(vals) != 6:
+        raise InputError(f"a world file holds 6 numbers, found {len(vals)}", str(path))
+    a, d, b, e, c, f = vals
+    if a * e - b * d == 0:
+        raise InputError("world file describes a degenerate (zero-area) pixel", str(path))
+    return np.array([[a, b, c], [d, e, f]])
+
+
+def world_file_text(affine: np.ndarray) -> str:
+    (a, b, c), (d, e, f) = np.asarray(affine, dtype=np.float64)
+    return "".join(f"{float(v)!r}\n" for v in (a, d, b, e, c, f))
+
+
+def parse_crs(value: Any) -> Any:
+    """A pyproj CRS from an EPSG int, ``EPSG:N``, WKT or a CRS; None stays None."""
+    if value is None:
+        return None
+    import pyproj
+
+    try:
+        if isinstance(value, int):
+            return pyproj.CRS.from_epsg(value)
+        return pyproj.CRS.from_user_input(value)
+    except pyproj.exceptions.CRSError as e:
+        raise InputError(f"unknown CRS {str(value)[:60]!r}: {e}") from None
+
+
+def _find_world_file(img: Path) -> Path | None:
+    for suffix in WORLD_SUFFIXES.get(img.suffix.lower(), ()) + (".wld",):
+        for cand in (img.with_suffix(suffix), img.with_suffix(suffix.upper()),
+                     img.with_name(img.name + ".wld")):
+            if cand.is_file():
+                return cand
+    return None
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (OSError, SyntaxError) as e:
+        raise InputError(f"cannot read image: {e}", str(path)) from None
+
+
+def _mesh_affine(code: str, width: int, height: int) -> np.ndarray:
+    b = meshcode.bounds(code)
+    a = (b.east - b.west) / width
+    e = -(b.north - b.south) / height
+    return np.array([[a, 0.0, b.west + a / 2], [0.0, e, b.north + e / 2]])
+
+
+def _geotiff_pillow(path: Path) -> tuple[np.ndarray, int | None] | None:
+    """(affine, EPSG) from GeoTIFF tags read with Pillow; None when the file has none."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        tags = dict(im.tag_v2) if hasattr(im, "tag_v2") else {}
+    scale, tie, matrix = tags.get(33550), tags.get(33922), tags.get(34264)
+    keys = tags.get(34735)
+    geo = {}
+    if keys:
+        k = list(keys)
+        for i in range(4, 4 + 4 * int(k[3]), 4):
+            if k[i + 1] == 0:  # value stored inline
+                geo[k[i]] = k[i + 3]
+    point = geo.get(1025) == 2  # RasterPixelIsPoint: tiepoints at pixel centres
+    half = 0.0 if point else 0.5
+    if matrix and len(matrix) >= 8:
+        m = [float(v) for v in matrix]
+        a, b, c, d, e, f = m[0], m[1], m[3], m[4], m[5], m[7]
+        affine = np.array([[a, b, c + half * (a + b)], [d, e, f + half * (d + e)]])
+    elif scale and tie and len(tie) >= 6:
+        sx, sy = float(scale[0]), float(scale[1])
+        i, j, x, y = (float(v) for v in (tie[0], tie[1], tie[3], tie[4]))
+        affine = np.array([[sx, 0.0, x + (half - i) * sx], [0.0, -sy, y - (half - j) * sy]])
+    else:
+        return None
+    epsg = geo.get(3072) or geo.get(2048)
+    return affine, (int(epsg) if epsg and int(epsg) not in (0, 32767) else None)
+
+
+def _geotiff(path: Path) -> tuple[np.ndarray, Any, int, int] | None:
+    try:
+        import rasterio
+    except ImportError:
+        rasterio = None
+    if rasterio is not None:
+        with rasterio.open(path) as ds:
+            t = ds.transform
+            affine = np.array([[t.a, t.b, t.c + (t.a + t.b) / 2], [t.d, t.e, t.f + (t.d + t.e) / 2]])
+            crs = parse_crs(ds.crs.to_wkt()) if ds.crs else None
+            return affine, crs, ds.width, ds.height
+    got = _geotiff_pillow(path)
+    if got is None:
+        return None
+    w, h = _image_size(path)
+    return got[0], parse_crs(got[1]), w, h
+
+
+def open_tile(path: str | Path, crs: Any = None) -> Tile | None:
+    """Describe one image file, or None when nothing places it (no world file, tags or code)."""
+    p = Path(path)
+    wf = _find_world_file(p)
+    if wf is not None:
+        w, h = _image_size(p)
+        prj = p.with_suffix(".prj")
+        tile_crs = parse_crs(prj.read_text(encoding="utf-8", errors="replace")) \
+            if prj.is_file() else crs
+        return Tile(p, w, h, read_world_file(wf), tile_crs, "worldfile")
+    if p.suffix.lower() in (".tif", ".tiff"):
+        got = _geotiff(p)
+        if got is not None:
+            affine, tile_crs, w, h = got
+            return Tile(p, w, h, affine, tile_crs if tile_crs is not None else crs, "geotiff")
+    code = meshcode.code_from_name(p.name)
+    if code is not None:
+        w, h = _image_size(p)
+        return Tile(p, w, h, _mesh_affine(code, w, h), parse_crs(MESH_CRS), "meshcode")
+    return None
+
+
+def _crs_key(crs: Any) -> str:
+    return "" if crs is None else crs.to_wkt()
+
+
+@dataclass
+class TileIndex:
+    """Every placed image under a folder, grouped by CRS, with a small cache of pixels.
+
+    ``crs`` is the CRS of world-file images that have no ``.prj``; a tile whose CRS stays
+    unknown is assumed to be in the buildings' CRS.
+    """
+
+    root: Path
+    crs: Any = None
+    cache_size: int = 4
+    tiles: list[Tile] = field(default_factory=list)
+    unplaced: list[Path] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+        if not self.root.is_dir():
+            raise InputError("not a folder of image tiles", str(self.root))
+        self.crs = parse_crs(self.crs)
+        for p in sorted(self.root.rglob("*")):
+            if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file():
+                tile = open_tile(p, self.crs)
+                (self.tiles.append(tile) if tile else self.unplaced.append(p))
+        if self.unplaced:
+            warnings.warn(f"{len(self.unplaced)} image(s) in {self.root} have no world file, "
+                          f"GeoTIFF tags or mesh-code name and are ignored", stacklevel=2)
+        self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {}
+        for i, t in enumerate(self.tiles):
+            key = _crs_key(t.crs)
+            crs, idx, _ = self._groups.get(key, (t.crs, [], None))
+            idx.append(i)
+            self._groups[key] = (crs, idx, None)
+        for key, (crs, idx, _) in self._groups.items():
+            b = np.array([self.tiles[i].bounds for i in idx]).reshape(-1, 4)
+            self._groups[key] = (crs, idx, b)
+        self._pixels: collections.OrderedDict[Path, np.ndarray] = collections.OrderedDict()
+        self._transformers: dict[tuple[str, str], Any] = {}
+
+    def __len__(self) -> int:
+        return len(self.tiles)
+
+    def __iter__(self) -> Iterator[Tile]:
+        return iter(self.tiles)
+
+    def transformer(self, src: Any, dst: Any) -> Any:
+        """A cached pyproj transformer src → dst (x/y order), None when no reprojection."""
+        if src is None or dst is None:
+            return None
+        key = (_crs_key(src), _crs_key(dst))
+        if key[0] == key[1]:
+            return None
+        if key not in self._transformers:
+            import pyproj
+
+            self._transformers[key] = pyproj.Transformer.from_crs(src, dst, always_xy=True)
+        return self._transformers[key]
+
+    def candidates(self, x: np.ndarray, y: np.ndarray, src_crs: Any
+                   ) -> Iterator[tuple[Tile, np.ndarray, np.ndarray]]:
+        """Tiles whose bounds meet the points (x, y) given in ``src_crs``, with the points in
+        each tile's CRS."""
+        for crs, idx, b in self._groups.values():
+            tr = self.transformer(src_crs, crs)
+            tx, ty = (x, y) if tr is None else tr.transform(x, y)
+            tx, ty = np.asarray(tx, dtype=np.float64), np.asarray(ty, dtype=np.float64)
+            ok = np.isfinite(tx) & np.isfinite(ty)
+            if not ok.any():
+                continue
+            lo_x, hi_x = tx[ok].min(), tx[ok].max()
+            lo_y, hi_y = ty[ok].min(), ty[ok].max()
+            hit = (b[:, 0] <= hi_x) & (b[:, 2] >= lo_x) & (b[:, 1] <= hi_y) & (b[:, 3] >= lo_y)
+            for j in np.flatnonzero(hit):
+                yield self.tiles[idx[j]], tx, ty
+
+    def pixels(self, tile: Tile) -> np.ndarray:
+        """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
+        if tile.path in self._pixels:
+            self._pixels.move_to_end(tile.path)
+            return self._pixels[tile.path]
+        from PIL import Image
+
+        try:
+            with Image.open(tile.path) as im:
+                arr = np.asarray(im.convert("RGB"))
+        except (OSError, SyntaxError) as e:
+            raise InputError(f"cannot read image: {e}", str(tile.path)) from None
+        self._pixels[tile.path] = arr
+        while len(self._pixels) > self.cache_size:
+            self._pixels.popitem(last=False)
+        return arr
+
+
+__all__ = ["Tile", "TileIndex", "open_tile", "read_world_file", "world_file_text", "parse_crs",
+           "MESH_CRS", "IMAGE_SUFFIXES"]
