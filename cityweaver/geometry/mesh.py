@@ -30,8 +30,6 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components as _cc
 
 from cityweaver.geometry.surfaces import (
     MESH_TYPES, SOLID_TYPES, MULTISOLID_TYPES, SURFACE_GROUND, SURFACE_OTHER, SURFACE_ROOF,
@@ -110,17 +108,10 @@ class BuildingMesh:
     @cached_property
     def components(self) -> np.ndarray:
         """Connected component label per face (faces sharing a vertex are connected)."""
-        n_v = len(self.vertices)
         if len(self.faces) == 0:
             return np.zeros(0, np.int64)
-        e = self.edges
-        g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_v, n_v))
-        _, labels = _cc(g, directed=False)
-        used = np.unique(self.faces)
-        remap = np.full(n_v, -1, np.int64)
-        remap_vals = np.unique(labels[used], return_inverse=True)[1]
-        remap[used] = remap_vals.reshape(-1)
-        return remap[self.faces[:, 0]]
+        labels = vertex_components(len(self.vertices), self.edges)
+        return np.unique(labels[self.faces[:, 0]], return_inverse=True)[1].reshape(-1)
 
     @property
     def n_components(self) -> int:
@@ -132,6 +123,26 @@ class BuildingMesh:
         return self.faces[mask]
 
 
+def vertex_components(n: int, edges: np.ndarray) -> np.ndarray:
+    """Smallest vertex index of each vertex's component (hook-and-jump union-find, vectorised;
+    a few iterations for building meshes, cheaper than building a scipy sparse graph)."""
+    lab = np.arange(n)
+    if len(edges) == 0:
+        return lab
+    a, b = edges[:, 0], edges[:, 1]
+    while True:
+        la, lb = lab[a], lab[b]
+        diff = la != lb
+        if not diff.any():
+            return lab
+        np.minimum.at(lab, np.maximum(la[diff], lb[diff]), np.minimum(la[diff], lb[diff]))
+        while True:
+            nxt = lab[lab]
+            if np.array_equal(nxt, lab):
+                break
+            lab = nxt
+
+
 # construction --------------------------------------------------------------------------------
 def _snap(vertices: np.ndarray, used: np.ndarray, snap: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge the used vertices on a ``snap`` grid; returns (new vertices, old → new index)."""
@@ -139,8 +150,13 @@ def _snap(vertices: np.ndarray, used: np.ndarray, snap: float) -> tuple[np.ndarr
     if len(used) == 0:
         return np.zeros((0, 3)), remap
     pts = vertices[used]
-    key = np.round(pts / snap).astype(np.int64) if snap > 0 else pts
-    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    q = np.round((pts - pts.min(axis=0)) / (snap if snap > 0 else 1e-9)).astype(np.int64)
+    span = q.max(axis=0) + 1
+    if np.prod(span.astype(np.float64)) < 2.0 ** 62:  # one int64 key: 1-D unique is fast
+        key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    else:
+        _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
     remap[used] = inverse.reshape(-1)
     return pts[first], remap
 
@@ -177,23 +193,32 @@ def _poly_normals(mesh_v: np.ndarray, faces: np.ndarray, fpoly: np.ndarray, n_po
 
 
 def classify_polygons(vertices: np.ndarray, faces: np.ndarray, face_poly: np.ndarray,
-                      n_polys: int, c: dict[str, float] | None = None) -> np.ndarray:
-    """SURFACE_* per polygon by the semantics-free rule in the module docstring."""
+                      n_polys: int, c: dict[str, float] | None = None,
+                      group: np.ndarray | None = None) -> np.ndarray:
+    """SURFACE_* per polygon by the semantics-free rule in the module docstring.
+
+    ``group`` (per polygon, e.g. the BuildingPart) gives each group its own ground level, so
+    parts standing on sloping terrain each find their ground.
+    """
     c = {**CLASSIFY, **(c or {})}
     out = np.full(n_polys, SURFACE_OTHER, np.int8)
     if len(faces) == 0:
         return out
+    group = np.zeros(n_polys, np.int64) if group is None else np.asarray(group, np.int64)
     nz = _poly_normals(vertices, faces, face_poly, n_polys)[:, 2]
-    zmin = vertices[faces].reshape(-1, 3)[:, 2].min()
-    fz_max = vertices[faces][:, :, 2].max(axis=1)
+    fz = vertices[faces][:, :, 2]
+    gzmin = np.full(group.max() + 1, np.inf)
+    np.minimum.at(gzmin, group[face_poly], fz.min(axis=1))
     pz_max = np.full(n_polys, -np.inf)
-    np.maximum.at(pz_max, face_poly, fz_max)
-    ground = (nz < c["ground_max_nz"]) & (pz_max <= zmin + c["ground_z_tol"])
+    np.maximum.at(pz_max, face_poly, fz.max(axis=1))
+    level = gzmin[group] + c["ground_z_tol"]
+    ground = (nz < c["ground_max_nz"]) & (pz_max <= level)
     on_ring = np.zeros(len(vertices), bool)
     if ground.any():
         on_ring[faces[ground[face_poly]].reshape(-1)] = True
     else:
-        on_ring = vertices[:, 2] <= zmin + c["ground_z_tol"]
+        low = fz <= level[face_poly][:, None]
+        on_ring[faces[low]] = True
     touches = np.zeros(n_polys, bool)
     np.logical_or.at(touches, face_poly, on_ring[faces].any(axis=1))
     out[nz > c["roof_min_nz"]] = SURFACE_ROOF
@@ -204,7 +229,8 @@ def classify_polygons(vertices: np.ndarray, faces: np.ndarray, face_poly: np.nda
 
 
 def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_TOLERANCE,
-                       classify: dict[str, float] | None = None) -> BuildingMesh:
+                       classify: dict[str, float] | None = None,
+                       group: np.ndarray | None = None) -> BuildingMesh:
     """Mesh of an already flattened SurfaceSet (indices into ``vertices``)."""
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     used = np.unique(ss.ring_verts) if len(ss.ring_verts) else np.zeros(0, np.int64)
@@ -219,7 +245,8 @@ def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_
     semantic = bool((ptype >= 0).any())
     missing = ptype < 0
     if missing.any():
-        ptype[missing] = classify_polygons(mesh_v, faces, fpoly, ss.n_polys, classify)[missing]
+        ptype[missing] = classify_polygons(mesh_v, faces, fpoly, ss.n_polys, classify,
+                                           group)[missing]
     return BuildingMesh(vertices=mesh_v, faces=faces, face_type=ptype[fpoly], face_poly=fpoly,
                         semantic=semantic, surfaces=clean, poly_type=ptype,
                         poly_object=np.zeros(ss.n_polys, np.int64))
@@ -243,7 +270,10 @@ def lod_value(lod: Any) -> float:
 
 
 def pick_geometry(obj: dict[str, Any], min_lod: float = 2) -> int | None:
-    """Index of the object's highest-LoD (≥ ``min_lod``) surface/solid geometry, solids first."""
+    """Index of the object's highest-LoD (≥ ``min_lod``) surface/solid geometry.
+
+    At equal LoD a geometry with semantics wins (its surface types are known rather than
+    guessed), then a solid over a surface collection."""
     best, best_key = None, None
     for i, g in enumerate(obj.get("geometry") or []):
         if g.get("type") not in MESH_TYPES:
@@ -251,7 +281,8 @@ def pick_geometry(obj: dict[str, Any], min_lod: float = 2) -> int | None:
         lod = lod_value(g.get("lod"))
         if lod < min_lod:
             continue
-        key = (lod, g.get("type") in SOLID_TYPES + MULTISOLID_TYPES)
+        key = (lod, bool((g.get("semantics") or {}).get("values")),
+               g.get("type") in SOLID_TYPES + MULTISOLID_TYPES)
         if best_key is None or key > best_key:
             best, best_key = i, key
     return best
@@ -285,7 +316,7 @@ def mesh_from_feature(feature: Any, min_lod: float = 2, snap: float = SNAP_TOLER
         return None
     geoms = [feature.city_objects[oid]["geometry"][gi] for oid, gi in picked]
     ss = flatten_geometries(geoms)
-    mesh = mesh_from_surfaces(ss, feature.vertices, snap)
+    mesh = mesh_from_surfaces(ss, feature.vertices, snap, group=ss.poly_geom)
     mesh.objects = [oid for oid, _ in picked]
     mesh.geometries = [gi for _, gi in picked]
     mesh.poly_object = ss.poly_geom.copy()

@@ -1,0 +1,1 @@
+"""Quality: BMQI and the LoD2.0 validator."""
