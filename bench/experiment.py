@@ -1,0 +1,503 @@
+"""The paper's experiment (Table 1) on held-out areas of our corpus, with baselines and ablations.
+
+For each held-out area: the ground truth's LoD2 is stripped to what a user has (a LoD0
+footprint per Building / BuildingPart and ``measuredHeight``), stand-in ortho tiles are
+rendered from the ground truth (``cityweaver render-ortho``), every method generates LoD2.0
+from the stripped input, and ``cityweaver evaluate`` measures RMSE and BMQI against the ground
+truth. Methods:
+
+    model (full)                 shipped model, images, BMQI loop (generate defaults)
+    model, unified vocabulary    a checkpoint trained with the MeshXL-style unified vocabulary
+    model, no image              shipped model without --images
+    model, one round             shipped model, --max-rounds 1 --candidates 1 (no BMQI loop)
+    procedural                   --method procedural (straight-skeleton roofs)
+    lod1                         --method lod1 (footprint extruded to the height)
+
+A method that cannot run here (no checkpoint, missing module) is a "not available" row with
+the reason; nothing is substituted for it. Buildings where the model fell back to the
+procedural baseline are counted in the table's "fallback" column.
+
+Held-out areas: the validation areas of the dataset manifest given with ``--dataset`` (or found
+next to the model as ``dataset-manifest.json``); otherwise the split ``cityweaver dataset``
+makes by default (``cityweaver.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
+code or source file) over the corpus's LoD2 folders. From those, every PLATEAU area and the
+first area of each other source are used (conformance fixtures excluded), ``--max-buildings``
+buildings with LoD2 per area (file order), so that the run stays within an hour on CPU.
+
+    python bench/experiment.py -o bench/out/experiment            # everything available
+    python bench/experiment.py --methods procedural,lod1 --max-buildings 10 -o /tmp/exp
+
+Writes OUT/experiment.md (the table, with date, command, model hash and the paper's numbers
+for comparison), OUT/experiment.json, OUT/reports/<method>.json and OUT/figures/*.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import shlex
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from cityweaver import evaluate as ev  # noqa: E402
+from cityweaver.cityjson import write_stream  # noqa: E402
+from cityweaver.cityjson.model import Feature, ListStream  # noqa: E402
+from cityweaver.errors import InputError  # noqa: E402
+
+CORPUS = ROOT.parent / "shared" / "corpus"
+LOD2_FOLDERS = ("plateau", "cityjson", "citygml-de", "citygml-nl")
+EXCLUDED_SOURCES = ("conformance",)
+TRAIN_SHARE = 0.9
+BUILDING_TYPES = ("Building", "BuildingPart")
+
+METHODS = ("model (full)", "model, unified vocabulary", "model, no image", "model, one round",
+           "procedural", "lod1")
+SHORT = {"full": "model (full)", "unified": "model, unified vocabulary",
+         "noimage": "model, no image", "oneround": "model, one round",
+         "procedural": "procedural", "lod1": "lod1"}
+
+PAPER = """| method (paper, Kyoto, 3 areas of 400 m²) | RMSE (m) a / b / c | BMQI a / b / c |
+|---|---|---|
+| MeshXL | 0.35 / 0.41 / 0.36 | 0.79 / 0.69 / 0.65 |
+| BldgWeaver | 0.25 / 0.27 / 0.25 | 0.86 / 0.86 / 0.92 |
+| paper's method | 0.22 / 0.25 / 0.23 | 0.99 / 0.96 / 0.98 |"""
+
+
+def log(msg: str) -> None:
+    print(f"experiment: {msg}", file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------- held-out areas
+
+
+def val_files_from_manifest(manifest: Path) -> list[str]:
+    """Files whose area the dataset manifest put in the validation split."""
+    from cityweaver.dataset import area_of
+
+    data = json.loads(manifest.read_text(encoding="utf-8"))
+    areas = data.get("split", {}).get("areas", {})
+    files = [s if isinstance(s, str) else s.get("path", "") for s in data.get("sources", [])]
+    return [f for f in files if f and areas.get(area_of(f)) == "val" and Path(f).exists()]
+
+
+def val_files_default(corpus: Path) -> list[str]:
+    """The validation files of ``cityweaver dataset``'s default split over the corpus."""
+    from cityweaver.dataset import area_of, assign_splits, expand_inputs
+
+    files = expand_inputs([corpus / f for f in LOD2_FOLDERS if (corpus / f).is_dir()])
+    splits = assign_splits(files, TRAIN_SHARE)
+    return [f for f in files if splits[area_of(f)] == "val"]
+
+
+def pick_areas(files: list[str], max_areas: int | None) -> list[str]:
+    """Every PLATEAU file, then the first file of every other source (conformance excluded)."""
+    from cityweaver.dataset import source_label
+
+    chosen, seen = [], set()
+    for f in files:
+        src = source_label(f)
+        if src in EXCLUDED_SOURCES or (src != "PLATEAU" and src in seen):
+            continue
+        seen.add(src)
+        chosen.append(f)
+    return chosen[:max_areas] if max_areas else chosen
+
+
+# --------------------------------------------------------------------------- stripping
+
+
+def _footprint_surface(fp: Any, z: float, base: int) -> tuple[list, list[np.ndarray]]:
+    """MultiSurface boundaries of a footprint at height z (one surface per polygon)."""
+    from shapely.geometry.polygon import orient
+
+    surfaces, verts, n = [], [], base
+    for poly in ev._polygons(fp):
+        poly = orient(poly, 1.0)
+        rings = []
+        for ring in [poly.exterior, *poly.interiors]:
+            xy = ev._ring_coords(ring)
+            verts.append(np.c_[xy, np.full(len(xy), z)])
+            rings.append(list(range(n, n + len(xy))))
+            n += len(xy)
+        surfaces.append(rings)
+    return surfaces, verts
+
+
+def strip_feature(feature: Feature) -> Feature | None:
+    """The building as a user without LoD2 has it: LoD0 footprints plus measuredHeight.
+
+    Per Building / BuildingPart with LoD2 geometry: its footprint (from its own LoD2 mesh) at
+    its lowest z, and ``measuredHeight`` = its LoD2 height span; every other geometry and every
+    other child (installations) is dropped. None when no object has LoD2.
+    """
+    from cityweaver.geometry import footprint, mesh_from_geometry, pick_geometry
+
+    objects: dict[str, dict] = {}
+    verts: list[np.ndarray] = []
+    for oid, obj in feature.city_objects.items():
+        if obj.get("type") not in BUILDING_TYPES:
+            continue
+        new = {k: v for k, v in obj.items() if k not in ("geometry", "children", "parents")}
+        new["attributes"] = dict(obj.get("attributes") or {})
+        gi = pick_geometry(obj, 2)
+        if gi is not None:
+            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
+            if len(mesh.faces):
+                z = mesh.vertices[:, 2]
+                surfaces, v = _footprint_surface(footprint(mesh), float(z.min()),
+                                                 sum(len(x) for x in verts))
+                if surfaces:
+                    verts += v
+                    new["geometry"] = [{"type": "MultiSurface", "lod": "0",
+                                        "boundaries": surfaces}]
+                    new["attributes"]["measuredHeight"] = round(float(np.ptp(z)), 3)
+        objects[oid] = new
+    if not any(o.get("geometry") for o in objects.values()):
+        return None
+    for oid, obj in feature.city_objects.items():  # keep the Building/BuildingPart hierarchy
+        if oid in objects:
+            kids = [c for c in obj.get("children") or [] if c in objects]
+            if kids:
+                objects[oid]["children"] = kids
+            parents = [p for p in obj.get("parents") or [] if p in objects]
+            if parents:
+                objects[oid]["parents"] = parents
+    return Feature(feature.id, objects, np.concatenate(verts))
+
+
+# --------------------------------------------------------------------------- one area
+
+
+@dataclass
+class Area:
+    name: str
+    source: str
+    truth: Path
+    stripped: list[Feature]
+    epsg: int | None
+    refs: dict[str, ev.Reference]
+
+
+def _string_lods(feature: Feature) -> None:
+    """CityJSON 1.x writes ``lod`` as a number; 2.0 requires a string (the copy must validate)."""
+    for obj in feature.city_objects.values():
+        for g in obj.get("geometry") or []:
+            if isinstance(g.get("lod"), (int, float)):
+                g["lod"] = format(g["lod"], "g")
+
+
+def prepare_area(path: str, out: Path, max_buildings: int) -> Area | None:
+    """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy, on disk."""
+    from cityweaver.sources import open_buildings
+
+    name = ev.area_name(path)
+    stream = open_buildings([path])
+    truth, stripped = [], []
+    for f in stream:
+        s = strip_feature(f)
+        if s is None:
+            continue
+        truth.append(f)
+        stripped.append(s)
+        if len(truth) >= max_buildings:
+            break
+    if not truth:
+        log(f"{name}: no LoD2 building, skipped")
+        return None
+    for f in truth:
+        _string_lods(f)
+    (out / "truth").mkdir(parents=True, exist_ok=True)
+    (out / "input").mkdir(parents=True, exist_ok=True)
+    tpath = out / "truth" / f"{name}.city.json"
+    write_stream(ListStream(truth, epsg=stream.epsg), str(tpath))
+    write_stream(ListStream(copy.deepcopy(stripped), epsg=stream.epsg),
+                 str(out / "input" / f"{name}.city.json"))
+    refs, _ = ev.load_references([tpath])
+    return Area(name, path, tpath, stripped, stream.epsg, refs)
+
+
+def render_tiles(areas: list[Area], out: Path) -> tuple[Path | None, str]:
+    """Stand-in ortho tiles of every area's ground truth; (folder, note)."""
+    try:
+        from cityweaver.imagery.render import render_ortho
+    except ImportError as e:
+        return None, f"render-ortho not available ({e})"
+    tiles = out / "tiles"
+    t0 = time.perf_counter()
+    try:
+        summary = render_ortho([a.truth for a in areas], tiles)
+    except InputError as e:
+        return None, f"render-ortho failed: {e}"
+    return tiles, f"{summary.buildings} buildings rendered in {time.perf_counter() - t0:.0f} s"
+
+
+# --------------------------------------------------------------------------- methods
+
+
+@dataclass
+class Run:
+    """What one method produced over all areas: evaluation or reason, and generation facts."""
+
+    evaluation: ev.Evaluation | str
+    seconds: float = 0.0
+    fallbacks: int = 0
+    generated: int = 0
+    model: dict[str, str] | None = None
+
+
+def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
+                    ) -> dict[str, Any] | str:
+    """generate_stream arguments of a method, or why it cannot run."""
+    if name == "procedural":
+        return {"method": "procedural"}
+    if name == "lod1":
+        return {"method": "lod1"}
+    model = args.model
+    if name == "model, unified vocabulary":
+        if args.unified_model is None:
+            return "no unified-vocabulary checkpoint (train one with the unified tokenizer " \
+                   "and pass --unified-model)"
+        model = args.unified_model
+    settings: dict[str, Any] = {"method": "model", "model": model, "images": tiles}
+    if name in ("model (full)", "model, unified vocabulary", "model, one round") and not tiles:
+        return "no ortho tiles to condition on"
+    if name == "model, no image":
+        settings["images"] = None
+    if name == "model, one round":
+        settings["max_rounds"], settings["candidates"] = 1, 1
+    return settings
+
+
+def generate_area(area: Area, settings: dict[str, Any]) -> tuple[list[Feature], int, dict | None]:
+    """Generated features of one area (input copied, so methods never see each other's output)."""
+    from cityweaver.generate import GenerateOptions, generate_stream
+
+    options = GenerateOptions()
+    for key in ("max_rounds", "candidates"):
+        if key in settings:
+            setattr(options, key, settings[key])
+    gen = generate_stream(ListStream(copy.deepcopy(area.stripped), epsg=area.epsg),
+                          images=settings.get("images"), method=settings["method"],
+                          model=settings.get("model"), options=options)
+    gen.warn = lambda msg: None
+    feats = list(gen)
+    model = gen.runner.identity if gen.runner is not None else None
+    return feats, gen.summary.fallbacks, model
+
+
+def run_method(name: str, areas: list[Area], settings: dict[str, Any] | str, samples: int,
+               out: Path) -> Run:
+    if isinstance(settings, str):
+        return Run(settings)
+    t0 = time.perf_counter()
+    pairs, fallbacks, model = [], 0, None
+    try:
+        for area in areas:
+            feats, fb, model = generate_area(area, settings)
+            fallbacks += fb
+            pairs += [(area.name, f) for f in feats]
+            (out / "generated").mkdir(parents=True, exist_ok=True)
+            write_stream(ListStream(feats, epsg=area.epsg),
+                         str(out / "generated" / f"{_slug(name)}-{area.name}.city.json"))
+    except (InputError, ImportError) as e:  # ModelUnavailable is an InputError
+        return Run(f"{type(e).__name__}: {e}")
+    seconds = time.perf_counter() - t0
+    refs = {k: r for a in areas for k, r in a.refs.items()}
+    evaluation = ev.evaluate_features(pairs, refs, name, samples)
+    evaluation.generated = [str(out / "generated")]
+    evaluation.ground_truth = [str(a.truth) for a in areas]
+    return Run(evaluation, seconds, fallbacks, len(pairs), model)
+
+
+def _rel(path: str | Path) -> str:
+    """A path as seen from the repository root (shorter, and the same on every machine)."""
+    import os
+
+    return os.path.relpath(path, ROOT)
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "-" for c in text).strip("-")
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _cell(stat: dict | None, fmt: str = "{:.3f}") -> str:
+    if not stat or stat.get("mean") is None:
+        return "–"
+    return f"{fmt.format(stat['mean'])} / {fmt.format(stat['median'])}"
+
+
+def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
+    """Method x area: RMSE and BMQI (mean / median), like Table 1, plus what else matters."""
+    head = ["method", "area", "pairs / GT", "RMSE (m)", "BMQI", "BMQI GT", "valid",
+            "fallback", "gen. s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, run in runs.items():
+        if isinstance(run.evaluation, str):
+            lines.append(f"| {name} | all | – | not available | – | – | – | – | "
+                         f"{run.evaluation} |")
+            continue
+        summary = run.evaluation.summary()
+        for key in [a.name for a in areas] + ["overall"]:
+            s = summary.get(key)
+            if s is None:
+                continue
+            last = key == "overall"
+            lines.append("| " + " | ".join([
+                name, f"**{key}**" if last else key, f"{s['pairs']} / {s['ground_truth_lod2']}",
+                _cell(s.get("rmse")), _cell(s.get("bmqi_generated")),
+                _cell(s.get("bmqi_ground_truth")), _cell(s.get("valid_generated"), "{:.0%}"),
+                (f"{run.fallbacks}" if last else ""),
+                (f"{run.seconds:.0f}" if last else "")]) + " |")
+    return "\n".join(lines)
+
+
+def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list[str],
+                 figures: list[str], command: str, seconds: float) -> None:
+    model = next((r.model for r in runs.values() if r.model), None)
+    text = "\n".join([
+        "# cityweaver experiment: generated LoD2 against held-out ground truth",
+        "",
+        f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; total "
+        f"{seconds / 60:.1f} min on CPU",
+        f"- command: `{command}`",
+        f"- model: {model['name']} sha256 {model['sha256']}" if model else
+        "- model: none available",
+        f"- areas: {', '.join(f'{a.name} ({len(a.refs)} buildings, {_rel(a.source)})' for a in areas)}",
+        *[f"- {n}" for n in notes],
+        "- cells: mean / median per building; RMSE over area-uniform surface samples in both "
+        "directions (see `cityweaver evaluate`); BMQI of the generated building with the "
+        "ground-truth footprint; 'fallback' = buildings where the model produced no closed "
+        "solid and the procedural baseline was used.",
+        "",
+        results_table(runs, areas),
+        "",
+        "For comparison only (different data, areas and training set):",
+        "",
+        PAPER,
+        "",
+        *[f"![{Path(f).stem}](figures/{Path(f).name})" for f in figures],
+        "",
+    ])
+    ev.write_text(out / "experiment.md", text)
+    data = {"areas": [{"name": a.name, "source": a.source, "buildings": len(a.refs)}
+                      for a in areas],
+            "notes": notes, "command": command, "model": model,
+            "methods": {n: (r.evaluation if isinstance(r.evaluation, str) else
+                            {"summary": r.evaluation.summary(), "seconds": r.seconds,
+                             "fallbacks": r.fallbacks})
+                        for n, r in runs.items()}}
+    ev.write_text(out / "experiment.json",
+                  json.dumps(ev._jsonable(data), indent=1, ensure_ascii=False) + "\n")
+    for n, r in runs.items():
+        if not isinstance(r.evaluation, str):
+            ev.write_json(out / "reports" / f"{_slug(n)}.json", r.evaluation)
+
+
+# --------------------------------------------------------------------------- main
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("-o", "--out", type=Path, default=ROOT / "bench" / "out" / "experiment")
+    p.add_argument("--corpus", type=Path, default=CORPUS)
+    p.add_argument("--dataset", type=Path, default=None,
+                   help="dataset folder whose manifest's validation areas are held out")
+    p.add_argument("--areas", nargs="*", default=None,
+                   help="ground-truth files to use instead of the held-out split")
+    p.add_argument("--max-areas", type=int, default=None)
+    p.add_argument("--max-buildings", type=int, default=40)
+    p.add_argument("--samples", type=int, default=1024, help="points per surface")
+    p.add_argument("--model", type=Path, default=None, help="default: the shipped model")
+    p.add_argument("--unified-model", type=Path, default=None)
+    p.add_argument("--methods", default="all",
+                   help="comma list of full,unified,noimage,oneround,procedural,lod1")
+    p.add_argument("--no-render", action="store_true", help="skip the ortho tiles")
+    p.add_argument("--no-figures", action="store_true")
+    return p.parse_args(argv)
+
+
+def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
+    if args.areas:
+        return list(args.areas), "areas given on the command line"
+    manifest = args.dataset / "manifest.json" if args.dataset else None
+    if manifest is None:
+        from cityweaver.generate import DEFAULT_MODEL
+
+        cand = Path(args.model or DEFAULT_MODEL) / "dataset-manifest.json"
+        manifest = cand if cand.is_file() else None
+    if manifest is not None and manifest.is_file():
+        files = val_files_from_manifest(manifest)
+        if files:
+            return pick_areas(files, args.max_areas), f"validation areas of {manifest}"
+    files = val_files_default(args.corpus)
+    return (pick_areas(files, args.max_areas),
+            f"validation areas of the default dataset split (train share {TRAIN_SHARE}) "
+            f"over {_rel(args.corpus)}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    t0 = time.perf_counter()
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    files, how = held_out(args)
+    log(f"{len(files)} held-out areas ({how})")
+    notes = [f"held-out: {how}; up to {args.max_buildings} LoD2 buildings per area",
+             "input: LoD2 stripped to a LoD0 footprint per Building/BuildingPart plus "
+             "measuredHeight (the LoD2 height span)"]
+    areas = []
+    for f in files:
+        try:
+            a = prepare_area(f, out, args.max_buildings)
+        except InputError as e:
+            log(f"{f}: unreadable, skipped ({e})")
+            notes.append(f"skipped {f}: {e}")
+            continue
+        if a is not None:
+            areas.append(a)
+            log(f"{a.name}: {len(a.refs)} buildings")
+    if not areas:
+        log("no usable area")
+        return 2
+    tiles, note = (None, "ortho tiles not rendered (--no-render)") if args.no_render \
+        else render_tiles(areas, out)
+    notes.append(f"images: {note}")
+    log(note)
+    wanted = METHODS if args.methods == "all" else [SHORT[m.strip()]
+                                                     for m in args.methods.split(",")]
+    runs: dict[str, Run] = {}
+    for name in wanted:
+        runs[name] = run_method(name, areas, method_settings(name, args, tiles), args.samples,
+                                out)
+        r = runs[name]
+        log(f"{name}: " + (r.evaluation if isinstance(r.evaluation, str) else
+                           f"{r.generated} generated in {r.seconds:.0f} s"))
+    figures: list[str] = []
+    done = {n: r.evaluation for n, r in runs.items() if not isinstance(r.evaluation, str)}
+    if done and not args.no_figures:
+        from cityweaver import plots
+
+        first = next(iter(done))
+        figures = plots.evaluation_figures(done, out / "figures", maps_for=[first])
+    command = "python bench/experiment.py " + " ".join(shlex.quote(a) for a in
+                                                       (argv if argv is not None else sys.argv[1:]))
+    write_report(runs, areas, out, notes, figures, command, time.perf_counter() - t0)
+    log(f"wrote {out / 'experiment.md'} in {(time.perf_counter() - t0) / 60:.1f} min")
+    print(results_table(runs, areas))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

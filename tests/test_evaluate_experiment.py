@@ -1,0 +1,57 @@
+"""bench/experiment.py end to end on a small real area: table, reports, figures."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+from PIL import Image
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def load_experiment():
+    spec = importlib.util.spec_from_file_location("experiment", ROOT / "bench" / "experiment.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["experiment"] = mod  # dataclasses resolve annotations through sys.modules
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
+    from cityweaver.cityjson.schema import validate_file
+    from cityweaver.plots import SIZES
+
+    exp = load_experiment()
+    area = corpus / "cityjson" / "3dbag" / "tile_901_trimmed.jsonl"
+    code = exp.main(["-o", str(tmp_path), "--areas", str(area), "--max-buildings", "8",
+                     "--methods", "full,procedural,lod1", "--samples", "64", "--no-render"])
+    assert code == 0
+    text = (tmp_path / "experiment.md").read_text(encoding="utf-8")
+    assert "| model (full) | all | – | not available |" in text  # no tiles: never faked
+    assert "| procedural | tile_901_trimmed | 8 / 8 |" in text
+    assert "| lod1 | **overall** | 8 / 8 |" in text
+    assert "paper's method | 0.22 / 0.25 / 0.23" in text
+    data = json.loads((tmp_path / "experiment.json").read_text(encoding="utf-8"))
+    assert isinstance(data["methods"]["model (full)"], str)
+    lod1 = data["methods"]["lod1"]["summary"]["overall"]
+    proc = data["methods"]["procedural"]["summary"]["overall"]
+    assert lod1["pairs"] == proc["pairs"] == 8
+    assert lod1["rmse"]["mean"] > 0 and proc["rmse"]["mean"] > 0
+    # the stripped input and the ground truth are valid CityJSON, and the input has no LoD2
+    stripped = tmp_path / "input" / "tile_901_trimmed.city.json"
+    for p in (stripped, tmp_path / "truth" / "tile_901_trimmed.city.json"):
+        assert validate_file(p) == []
+    lods = {g["lod"] for o in json.loads(stripped.read_text())["CityObjects"].values()
+            for g in o.get("geometry", [])}
+    assert lods == {"0"}
+    figures = sorted((tmp_path / "figures").glob("*.png"))
+    assert {f.name for f in figures} == {"rmse-histogram.png", "renders-procedural.png",
+                                         "map-procedural-tile_901_trimmed.png"}
+    for f in figures:
+        kind = {"rmse": "histogram", "renders": "renders", "map": "map"}[f.name.split("-")[0]]
+        with Image.open(f) as im:
+            assert im.size == SIZES[kind]
+            assert len(im.convert("RGB").getcolors(maxcolors=1 << 20) or []) > 20
