@@ -46,12 +46,12 @@ from typing import Any
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from cityweaver import evaluate as ev  # noqa: E402
-from cityweaver.cityjson import write_stream  # noqa: E402
-from cityweaver.cityjson.model import Feature, ListStream  # noqa: E402
-from cityweaver.errors import InputError  # noqa: E402
+from cityweaver import evaluate as ev
+from cityweaver.cityjson import write_stream
+from cityweaver.cityjson.model import Feature, ListStream
+from cityweaver.errors import InputError
 
 CORPUS = ROOT.parent / "shared" / "corpus"
 LOD2_FOLDERS = ("plateau", "cityjson", "citygml-de", "citygml-nl")
@@ -369,17 +369,17 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
     text = "\n".join([
         "# cityweaver experiment: generated LoD2 against held-out ground truth",
         "",
-        f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; total "
-        f"{seconds / 60:.1f} min on CPU",
+        (f"- date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; total "
+        f"{seconds / 60:.1f} min on CPU"),
         f"- command: `{command}`",
         f"- model: {model['name']} sha256 {model['sha256']}" if model else
         "- model: none available",
         f"- areas: {', '.join(f'{a.name} ({len(a.refs)} buildings, {_rel(a.source)})' for a in areas)}",
         *[f"- {n}" for n in notes],
-        "- cells: mean / median per building; RMSE over area-uniform surface samples in both "
+        ("- cells: mean / median per building; RMSE over area-uniform surface samples in both "
         "directions (see `cityweaver evaluate`); BMQI of the generated building with the "
         "ground-truth footprint; 'fallback' = buildings where the model produced no closed "
-        "solid and the procedural baseline was used.",
+        "solid and the procedural baseline was used."),
         "",
         results_table(runs, areas),
         "",
@@ -443,8 +443,8 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
             return pick_areas(files, args.max_areas), f"validation areas of {manifest}"
     files = val_files_default(args.corpus)
     return (pick_areas(files, args.max_areas),
-            f"validation areas of the default dataset split (train share {TRAIN_SHARE}) "
-            f"over {_rel(args.corpus)}")
+            (f"validation areas of the default dataset split (train share {TRAIN_SHARE}) "
+            f"over {_rel(args.corpus)}"))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -455,8 +455,8 @@ def main(argv: list[str] | None = None) -> int:
     files, how = held_out(args)
     log(f"{len(files)} held-out areas ({how})")
     notes = [f"held-out: {how}; up to {args.max_buildings} LoD2 buildings per area",
-             "input: LoD2 stripped to a LoD0 footprint per Building/BuildingPart plus "
-             "measuredHeight (the LoD2 height span)"]
+             ("input: LoD2 stripped to a LoD0 footprint per Building/BuildingPart plus "
+             "measuredHeight (the LoD2 height span)")]
     areas = []
     for f in files:
         try:
