@@ -1,0 +1,78 @@
+"""``cityweaver generate``: LoD2.0 solids for every building, into CityJSON / CityJSONSeq."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_errors
+
+
+@click.command("generate")
+@click.argument("inputs", nargs=-1, required=True)
+@click.option("--images", type=click.Path(), default=None,
+              help="Folder of aerial tiles (world files / GeoTIFF / mesh-code names).")
+@click.option("--model", "model_path", type=click.Path(), default=None,
+              help="Checkpoint folder (default: the shipped cityweaver/models/default/).")
+@click.option("-o", "--output", default=None, help="Output file (default: stdout).")
+@click.option("--seq", is_flag=True, help="Write CityJSONSeq (one feature per line).")
+@click.option("--method", type=click.Choice(["model", "procedural", "lod1"]), default=None,
+              help="model (default when a model is available), procedural or lod1.")
+@click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True)
+@click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True)
+@click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True)
+@click.option("--top-p", type=click.FloatRange(0, 1, min_open=True), default=0.95, show_default=True)
+@click.option("--temperature", type=click.FloatRange(0, min_open=True), default=1.0,
+              show_default=True)
+@click.option("--roof", type=click.Choice(["auto", "hip", "gable", "flat"]), default="auto",
+              show_default=True, help="Procedural roof shape (auto: gable/hip/flat by footprint).")
+@click.option("--pitch", type=click.FloatRange(1, 80), default=30.0, show_default=True,
+              help="Procedural roof pitch in degrees.")
+@click.option("--replace-lods", is_flag=True, help="Drop the input's other LoDs.")
+@click.option("--quiet", "-q", is_flag=True, help="No per-building warnings.")
+@handle_errors
+def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
+             bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, quiet) -> None:
+    """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
+
+    \b
+    Examples:
+      cityweaver generate city.city.json --images tiles/ -o city_lod2.city.json
+      cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
+
+    Exit codes: 0 all generated, 1 some buildings failed (others still written), 2 bad input.
+    """
+    from cityweaver.cityjson import write_stream
+    from cityweaver.generate import (
+        GenerateOptions,
+        ModelUnavailable,
+        generate_stream,
+    )
+    from cityweaver.procedural import RoofParams
+    from cityweaver.sources import open_buildings
+
+    options = GenerateOptions(max_rounds=max_rounds, candidates=candidates,
+                              bmqi_threshold=bmqi_threshold, top_p=top_p,
+                              temperature=temperature, replace_lods=replace_lods,
+                              roof=RoofParams(pitch_deg=pitch, shape=roof))
+    chosen = method or "model"
+    try:
+        gen = generate_stream(open_buildings(list(inputs)), images=images, method=chosen,
+                              model=model_path, options=options)
+    except ModelUnavailable as e:
+        if method == "model" or model_path is not None:
+            click.echo(f"cityweaver: error: {e}", err=True)
+            sys.exit(EXIT_USAGE)
+        # no explicit choice: say clearly that the baseline is used instead of the model
+        click.echo(f"cityweaver: warning: {e}; using --method procedural", err=True)
+        gen = generate_stream(open_buildings(list(inputs)), method="procedural", options=options)
+    if quiet:
+        gen.warn = lambda msg: None
+    if images and gen.runner is None:
+        click.echo("cityweaver: note: --images is only used by --method model", err=True)
+    write_stream(gen, output, seq=seq)
+    scored = gen.generator.scorer.error
+    click.echo(gen.summary.text(images=bool(images) if gen.runner else None, scored=scored),
+               err=True)
+    sys.exit(EXIT_INVALID if gen.summary.failed else EXIT_OK)

@@ -1,0 +1,259 @@
+"""Non-learned LoD2.0 baselines from footprint + height: hip / gable / flat roofs and LoD1 boxes.
+
+These are what ``--method procedural`` and ``--method lod1`` produce, and what the model path
+falls back to when every sampling round fails, so they must never fail on a usable footprint.
+
+Hip roofs come from the straight skeleton. For a convex footprint the straight-skeleton roof
+is exactly the lower envelope of the planes that rise from each footprint edge at the pitch
+(z = eave + tan(pitch) * distance to the edge's line), so each roof face is the footprint
+clipped by half-planes: exact, robust, no event queue. A gable roof is the same envelope
+without the planes of the two short edges of a (near-)rectangle, whose walls then rise to the
+ridge. Non-convex footprints (where the envelope would dip below the eaves), very large or
+very complex ones, and ones with courtyards get flat roofs, as LoD2 city models mostly do for
+such buildings.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.polygon import orient
+
+from cityweaver.geometry_out import (
+    SURFACE_GROUND,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    Shell,
+    compact,
+    fix_t_junctions,
+)
+
+ROOF_SHAPES = ("auto", "hip", "gable", "flat")
+
+
+@dataclass(frozen=True)
+class RoofParams:
+    """Choices of the procedural baseline (all exposed on the command line).
+
+    ``max_area`` and ``max_corners``: above them a roof is flat (large or complex footprints
+    are mostly flat-roofed in PLATEAU and elsewhere). ``min_eave``: the eave is kept at least
+    this high (and at least ``min_eave_share`` of the height); the pitch is lowered if needed,
+    and a roof flatter than ``min_pitch_deg`` is built flat.
+    """
+
+    pitch_deg: float = 30.0
+    shape: str = "auto"
+    max_area: float = 400.0
+    max_corners: int = 8
+    min_eave: float = 2.0
+    min_eave_share: float = 0.5
+    min_pitch_deg: float = 5.0
+    gable_aspect: float = 1.3
+
+
+class FootprintError(ValueError):
+    """A footprint no solid can be built on (empty, self-intersecting, zero height...)."""
+
+
+def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Polygon:
+    """A valid, counter-clockwise polygon without collinear/duplicate corners (within ``tol``).
+
+    A MultiPolygon keeps its largest part (one solid per building); a self-intersecting
+    polygon is an error, not silently repaired, because its "area" is ambiguous.
+    """
+    if footprint is None or footprint.is_empty:
+        raise FootprintError("empty footprint")
+    if isinstance(footprint, MultiPolygon):
+        footprint = max(footprint.geoms, key=lambda g: g.area)
+    if not footprint.is_valid:
+        raise FootprintError("footprint is not a valid polygon (self-intersection?)")
+    poly = orient(footprint.simplify(tol, preserve_topology=True), sign=1.0)
+    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < 0.5:
+        raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
+    return poly
+
+
+def _ring(coords) -> np.ndarray:
+    """Ring coordinates as (k, 2) without the closing repeat."""
+    a = np.asarray(coords, dtype=np.float64)[:, :2]
+    return a[:-1] if len(a) > 1 and np.allclose(a[0], a[-1]) else a
+
+
+def _walls(shell: Shell, bottom: list[int], top: list[list[int]]) -> None:
+    """Wall polygons between a bottom ring and, per edge, the top vertices from a to b.
+
+    ``top[k]`` lists the vertex ids along the top of edge k, from its start to its end
+    (two for a plain quad, more where a gable or T-junction rises above the edge).
+    """
+    n = len(bottom)
+    for k in range(n):
+        a, b = bottom[k], bottom[(k + 1) % n]
+        shell.add([[a, b, *reversed(top[k])]], SURFACE_WALL)
+
+
+def extrude(footprint: Polygon, ground_z: float, top_z: float) -> Shell:
+    """LoD1 block: floor, flat roof and walls (holes included)."""
+    rings = [_ring(footprint.exterior.coords)] + [_ring(r.coords) for r in footprint.interiors]
+    verts: list[np.ndarray] = []
+    ids_lo: list[list[int]] = []
+    ids_hi: list[list[int]] = []
+    base = 0
+    for r in rings:
+        n = len(r)
+        verts += [np.c_[r, np.full(n, ground_z)], np.c_[r, np.full(n, top_z)]]
+        ids_lo.append(list(range(base, base + n)))
+        ids_hi.append(list(range(base + n, base + 2 * n)))
+        base += 2 * n
+    shell = Shell(np.vstack(verts))
+    shell.add([list(reversed(ids_lo[0]))] + [list(reversed(r)) for r in ids_lo[1:]], SURFACE_GROUND)
+    shell.add(ids_hi, SURFACE_ROOF)
+    for lo, hi in zip(ids_lo, ids_hi):
+        n = len(lo)
+        _walls(shell, lo, [[hi[k], hi[(k + 1) % n]] for k in range(n)])
+    return shell
+
+
+def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
+    """Convex polygon (k, 2) clipped to the half-plane a·p <= b (Sutherland–Hodgman)."""
+    if not len(poly):
+        return poly
+    s = poly @ a - b
+    out: list[np.ndarray] = []
+    nxt_p, nxt_s = np.roll(poly, -1, axis=0), np.roll(s, -1)
+    for p, sp, q, sq in zip(poly, s, nxt_p, nxt_s):
+        if sp <= 0:
+            out.append(p)
+        if (sp < 0 < sq) or (sq < 0 < sp):
+            out.append(p + (q - p) * (sp / (sp - sq)))
+    return np.asarray(out).reshape(-1, 2)
+
+
+def _edge_planes(ring: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inward unit normals n_k and offsets c_k with distance_k(p) = n_k·p - c_k."""
+    d = np.roll(ring, -1, axis=0) - ring
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    n = np.c_[-d[:, 1], d[:, 0]]
+    return n, np.einsum("ij,ij->i", n, ring)
+
+
+def _envelope_faces(ring: np.ndarray, active: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """Roof faces (edge k, region polygon) of the lower envelope of the active edges' planes."""
+    n, c = _edge_planes(ring)
+    faces = []
+    for k in np.flatnonzero(active):
+        region = ring.copy()
+        for j in np.flatnonzero(active):
+            if j != k:  # d_k <= d_j  <=>  (n_k - n_j)·p <= c_k - c_j
+                region = _clip(region, n[k] - n[j], c[k] - c[j])
+        if len(region) >= 3 and Polygon(region).area > 1e-6:
+            faces.append((int(k), region))
+    return faces
+
+
+def is_convex(ring: np.ndarray, tol: float = 1e-9) -> bool:
+    """Counter-clockwise ring turns left (or straight) at every corner."""
+    d = np.roll(ring, -1, axis=0) - ring
+    cross = d[:, 0] * np.roll(d, -1, axis=0)[:, 1] - d[:, 1] * np.roll(d, -1, axis=0)[:, 0]
+    return bool(np.all(cross >= -tol * np.linalg.norm(d, axis=1) ** 2))
+
+
+def choose_shape(footprint: Polygon, params: RoofParams) -> str:
+    """Which roof the footprint gets: 'hip', 'gable' or 'flat'."""
+    if params.shape == "flat":
+        return "flat"
+    ring = _ring(footprint.exterior.coords)
+    if (footprint.interiors or footprint.area > params.max_area or len(ring) > params.max_corners
+            or not is_convex(ring)):
+        return "flat"
+    if params.shape in ("hip", "gable"):
+        return "gable" if params.shape == "gable" and len(ring) == 4 else "hip"
+    if len(ring) == 4:
+        sides = np.linalg.norm(np.roll(ring, -1, axis=0) - ring, axis=1)
+        if max(sides) / max(min(sides), 1e-9) >= params.gable_aspect:
+            return "gable"
+    return "hip"
+
+
+def pitched_roof(footprint: Polygon, ground_z: float, height: float, shape: str,
+                 params: RoofParams) -> Shell | None:
+    """Hip or gable roof on a convex footprint, ridge at ``ground_z + height``; None if too flat."""
+    ring = _ring(footprint.exterior.coords)
+    active = np.ones(len(ring), dtype=bool)
+    if shape == "gable":
+        sides = np.linalg.norm(np.roll(ring, -1, axis=0) - ring, axis=1)
+        short = int(np.argmin(sides[:2]))  # edges short and short+2 are the gable ends
+        active[[short, short + 2]] = False
+    faces = _envelope_faces(ring, active)
+    n, c = _edge_planes(ring)
+    depth = max(float((reg @ n[k] - c[k]).max()) for k, reg in faces)
+    min_eave = max(params.min_eave, params.min_eave_share * height)
+    slope = min(math.tan(math.radians(params.pitch_deg)), (height - min_eave) / max(depth, 1e-9))
+    if slope < math.tan(math.radians(params.min_pitch_deg)):
+        return None
+    eave = ground_z + height - slope * depth
+    return _assemble_pitched(ring, faces, n, c, ground_z, eave, slope)
+
+
+def _assemble_pitched(ring: np.ndarray, faces: list[tuple[int, np.ndarray]], n: np.ndarray,
+                      c: np.ndarray, ground_z: float, eave: float, slope: float) -> Shell:
+    """Floor, walls up to the roof line, and the lifted roof faces; welded and T-fixed."""
+    k_ring = len(ring)
+    pts: list[np.ndarray] = [np.c_[ring, np.full(k_ring, ground_z)]]
+    roof_ids: list[list[int]] = []
+    base = k_ring
+    for k, reg in faces:
+        z = eave + slope * (reg @ n[k] - c[k])
+        pts.append(np.c_[reg, z])
+        roof_ids.append(list(range(base, base + len(reg))))
+        base += len(reg)
+    verts = np.vstack(pts)
+    top = [_top_of_edge(verts[k_ring:], ring[k], ring[(k + 1) % k_ring]) + k_ring
+           for k in range(k_ring)]
+    shell = Shell(verts)
+    shell.add([list(reversed(range(k_ring)))], SURFACE_GROUND)
+    _walls(shell, list(range(k_ring)), [t.tolist() for t in top])
+    for ids in roof_ids:
+        shell.add([ids], SURFACE_ROOF)
+    return fix_t_junctions(compact(shell))
+
+
+def _top_of_edge(roof_pts: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+    """Indices of roof points above edge a-b (on its vertical plane), ordered from a to b."""
+    d = b - a
+    length = float(np.linalg.norm(d))
+    t = (roof_pts[:, :2] - a) @ d / length**2
+    off = np.abs((roof_pts[:, 0] - a[0]) * d[1] - (roof_pts[:, 1] - a[1]) * d[0]) / length
+    on = np.flatnonzero((off < tol * max(length, 1.0)) & (t > -tol) & (t < 1 + tol))
+    on = on[np.argsort(t[on], kind="stable")]
+    # one point per position along the edge (regions share their corners): keep the first
+    keys = np.round(t[on] * length / 1e-4).astype(np.int64)
+    _, first = np.unique(keys, return_index=True)
+    return on[np.sort(first)]
+
+
+def procedural_shell(footprint: Polygon, ground_z: float, height: float,
+                     params: RoofParams = RoofParams()) -> tuple[Shell, str]:
+    """The procedural LoD2.0 shell and the roof shape it got ('hip', 'gable' or 'flat')."""
+    poly = clean_footprint(footprint)
+    _check_height(height)
+    shape = choose_shape(poly, params)
+    if shape != "flat":
+        shell = pitched_roof(poly, ground_z, height, shape, params)
+        if shell is not None:
+            return shell, shape
+    return compact(extrude(poly, ground_z, ground_z + height)), "flat"
+
+
+def lod1_shell(footprint: Polygon, ground_z: float, height: float) -> Shell:
+    """Plain extrusion of the footprint to ``height`` (the ``--method lod1`` baseline)."""
+    poly = clean_footprint(footprint)
+    _check_height(height)
+    return compact(extrude(poly, ground_z, ground_z + height))
+
+
+def _check_height(height: float) -> None:
+    if height is None or not math.isfinite(height) or height <= 0.1:
+        raise FootprintError(f"no usable height ({height!r} m)")

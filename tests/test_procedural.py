@@ -1,0 +1,170 @@
+"""Procedural baselines and the Solid builder: closed shells, exact footprints, right heights."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import Polygon, box
+from shapely.geometry.polygon import orient
+
+from cityweaver.cityjson import ListStream, write_stream
+from cityweaver.cityjson.model import Feature
+from cityweaver.cityjson.schema import validate_file
+from cityweaver.geometry_out import (
+    SURFACE_GROUND,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    compact,
+    is_closed,
+    shell_from_triangles,
+    solid_geometry,
+)
+from cityweaver.procedural import (
+    FootprintError,
+    RoofParams,
+    choose_shape,
+    lod1_shell,
+    procedural_shell,
+)
+
+
+def _poly_area_3d(v: np.ndarray, ring: list[int]) -> np.ndarray:
+    """Newell vector area (normal * area) of a ring."""
+    p = v[ring]
+    return 0.5 * np.cross(p, np.roll(p, -1, axis=0)).sum(axis=0)
+
+
+def _check_shell(shell, footprint: Polygon, ground: float, height: float) -> None:
+    v = shell.vertices
+    assert is_closed(shell), "every edge shared by exactly two faces, opposite directions"
+    assert v[:, 2].min() == pytest.approx(ground)
+    assert v[:, 2].max() == pytest.approx(ground + height, abs=1e-6)
+    areas = {t: np.zeros(3) for t in (SURFACE_GROUND, SURFACE_WALL, SURFACE_ROOF)}
+    for rings, t in zip(shell.polygons, shell.types):
+        areas[t] += sum(_poly_area_3d(v, r) for r in rings)  # holes run the other way
+    # floor faces down with the footprint's area, roof projects onto the same area facing up
+    assert -areas[SURFACE_GROUND][2] == pytest.approx(footprint.area, rel=1e-6)
+    assert areas[SURFACE_ROOF][2] == pytest.approx(footprint.area, rel=1e-6)
+    # a closed, outward shell: the vector areas cancel
+    total = sum(areas.values())
+    assert np.abs(total).max() < 1e-6 * max(footprint.area, 1.0)
+    # every vertex stands on or inside the footprint (no overhang)
+    from shapely.geometry import Point
+    grown = footprint.buffer(1e-6)
+    assert all(grown.contains(Point(x, y)) for x, y in v[:, :2])
+
+
+@st.composite
+def convex_footprints(draw) -> Polygon:
+    """Random convex polygons 4-40 m across (hulls of random points)."""
+    n = draw(st.integers(3, 9))
+    pts = draw(st.lists(st.tuples(st.floats(0, 30), st.floats(0, 30)), min_size=n, max_size=n))
+    hull = Polygon(pts).convex_hull
+    if not isinstance(hull, Polygon) or hull.area < 20 or hull.minimum_rotated_rectangle.length < 10:
+        hull = box(0, 0, 12, 8)
+    return orient(hull, 1.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(fp=convex_footprints(), height=st.floats(3, 30), pitch=st.floats(10, 50),
+       shape=st.sampled_from(["auto", "hip", "gable"]))
+def test_pitched_roofs_are_closed_and_fit_the_footprint(fp, height, pitch, shape):
+    params = RoofParams(pitch_deg=pitch, shape=shape, max_area=10_000)
+    shell, got = procedural_shell(fp, 12.5, height, params)
+    _check_shell(shell, fp.simplify(0.01), 12.5, height)
+    assert got in ("hip", "gable", "flat")
+
+
+@settings(max_examples=30, deadline=None)
+@given(fp=convex_footprints(), height=st.floats(0.5, 50))
+def test_lod1_is_a_closed_box(fp, height):
+    shell = lod1_shell(fp, -3.0, height)
+    _check_shell(shell, fp.simplify(0.01), -3.0, height)
+    assert len(shell.polygons) == len(fp.simplify(0.01).exterior.coords) - 1 + 2
+
+
+def test_gable_on_a_rectangle_has_two_roof_planes_and_gable_walls():
+    shell, shape = procedural_shell(box(0, 0, 12, 7), 0.0, 9.0, RoofParams(pitch_deg=35))
+    assert shape == "gable"
+    assert shell.types.count(SURFACE_ROOF) == 2
+    # the two short walls (x = 0 and x = 12) rise to the ridge: pentagons
+    pentagons = [r for r, t in zip(shell.polygons, shell.types) if t == SURFACE_WALL and len(r[0]) == 5]
+    assert len(pentagons) == 2
+    ridge = shell.vertices[shell.vertices[:, 2] > 8.999]
+    assert np.allclose(ridge[:, 1], 3.5)  # ridge along the long axis, mid-way
+    eave = 9.0 - math.tan(math.radians(35)) * 3.5
+    assert shell.vertices[:, 2][shell.vertices[:, 2] > 0].min() == pytest.approx(eave)
+
+
+def test_hip_on_a_square_is_a_pyramid():
+    shell, shape = procedural_shell(box(0, 0, 10, 10), 0.0, 8.0, RoofParams(shape="hip"))
+    assert shape == "hip"
+    assert shell.types.count(SURFACE_ROOF) == 4 and len(shell.vertices) == 9
+
+
+def test_low_building_keeps_its_eave_by_lowering_the_pitch_or_going_flat():
+    shell, shape = procedural_shell(box(0, 0, 30, 18), 0.0, 3.0, RoofParams(pitch_deg=40))
+    assert shape == "flat"  # 2 m eave leaves 1 m rise over 9 m: under the 5 degree floor
+    shell, shape = procedural_shell(box(0, 0, 10, 6), 0.0, 6.0, RoofParams(pitch_deg=60))
+    assert shape == "gable"
+    z = shell.vertices[:, 2]
+    assert z[z > 0].min() == pytest.approx(3.0)  # eave at min_eave_share * height
+
+
+def test_complex_and_large_footprints_get_flat_roofs():
+    ell = Polygon([(0, 0), (10, 0), (10, 4), (4, 4), (4, 10), (0, 10)])
+    courtyard = box(0, 0, 15, 15).difference(box(5, 5, 10, 10))
+    assert choose_shape(orient(ell), RoofParams()) == "flat"
+    assert choose_shape(orient(courtyard), RoofParams()) == "flat"
+    assert choose_shape(box(0, 0, 40, 30), RoofParams()) == "flat"
+    shell, shape = procedural_shell(courtyard, 0.0, 10.0)
+    assert shape == "flat"
+    _check_shell(shell, courtyard, 0.0, 10.0)
+    assert any(len(rings) == 2 for rings in shell.polygons)  # floor and roof keep the hole
+
+
+def test_bad_footprints_and_heights_are_clear_errors():
+    bowtie = Polygon([(0, 0), (10, 10), (10, 0), (0, 10)])
+    with pytest.raises(FootprintError, match="self-intersection"):
+        procedural_shell(bowtie, 0.0, 5.0)
+    with pytest.raises(FootprintError, match="height"):
+        procedural_shell(box(0, 0, 5, 5), 0.0, 0.0)
+    with pytest.raises(FootprintError, match="height"):
+        lod1_shell(box(0, 0, 5, 5), 0.0, float("nan"))
+    with pytest.raises(FootprintError, match="empty"):
+        lod1_shell(Polygon(), 0.0, 3.0)
+
+
+def test_triangles_merge_into_polygons_and_stay_closed():
+    """A triangulated box (as the model would emit it) comes back as 6 quads."""
+    shell = lod1_shell(box(0, 0, 8, 5), 0.0, 4.0)
+    tris, types = [], []
+    for rings, t in zip(shell.polygons, shell.types):
+        r = rings[0]
+        tris += [[r[0], r[k], r[k + 1]] for k in range(1, len(r) - 1)]
+        types += [t] * (len(r) - 2)
+    merged = shell_from_triangles(shell.vertices, np.array(tris), np.array(types))
+    assert len(merged.polygons) == 6 and all(len(r[0]) == 4 for r in merged.polygons)
+    assert is_closed(merged)
+    unmerged = shell_from_triangles(shell.vertices, np.array(tris), np.array(types), merge=False)
+    assert len(unmerged.polygons) == 12 and is_closed(unmerged)
+
+
+def test_solid_is_schema_valid_with_semantics(tmp_path):
+    shell, _ = procedural_shell(box(100, 200, 112, 207), 30.0, 9.0)
+    geom = solid_geometry(compact(shell))
+    assert geom["lod"] == "2.0"
+    names = {s["type"] for s in geom["semantics"]["surfaces"]}
+    assert names == {"GroundSurface", "WallSurface", "RoofSurface"}
+    assert len(geom["semantics"]["values"][0]) == len(geom["boundaries"][0])
+    f = Feature("b1", {"b1": {"type": "Building", "geometry": [geom]}}, shell.vertices)
+    out = tmp_path / "one.city.json"
+    write_stream(ListStream([f], epsg=6677), str(out))
+    assert validate_file(out) == []
+    doc = json.loads(out.read_text())
+    assert doc["CityObjects"]["b1"]["geometry"][0]["type"] == "Solid"
