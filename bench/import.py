@@ -74,11 +74,13 @@ def synthetic(source: Path, target_mb: float, dest: Path) -> Path:
 
 def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
     """plateaukit's CityGML reader on ``path`` (in its own interpreter/venv), if installed."""
-    code = ("import sys, time\n"
-            "from plateaukit.parsers import PLATEAUCityGMLParser\n"
-            "p = PLATEAUCityGMLParser()\n"
-            "n = sum(1 for _ in p.iterparse(sys.argv[1]))\n"
-            "print(n)\n")
+    code = ("import sys\n"
+            "from plateaukit.readers.citygml.parsers.city_gml_parser import "
+            "PLATEAUCityGMLParser\n"
+            "p = PLATEAUCityGMLParser(target_epsg=6677)  # projected, like ours\n"
+            "with open(sys.argv[1], 'rb') as fh:\n"
+            "    n = sum(1 for _ in p.iterparse(fh))\n"
+            "print(n, file=sys.stderr)\n")
     try:
         secs, rss, rc, err = timed([python, "-c", code, str(path)])
     except FileNotFoundError:
@@ -87,8 +89,9 @@ def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
         print(f"plateaukit run failed: {err.strip().splitlines()[-1:]}")
         return None
     mb = path.stat().st_size / 1e6
-    return {"seconds": secs, "rss_mb": rss, "buildings": float("nan"), "mb": mb,
-            "buildings_per_s": float("nan"), "mb_per_s": mb / secs}
+    buildings = int(err.strip().splitlines()[-1])
+    return {"seconds": secs, "rss_mb": rss, "buildings": buildings, "mb": mb,
+            "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
 
 
 def corpus_check(corpus: Path, tmp: Path) -> bool:

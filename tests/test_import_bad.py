@@ -133,3 +133,26 @@ def test_geometry_errors_are_imported_and_counted(corpus: Path, tmp_path: Path, 
     assert code == 0
     assert problem in err and "kept as they are" in err
     assert validate_file(out) == []
+
+
+BAD_NUMBER = """<?xml version="1.0"?>
+<core:CityModel xmlns:core="http://www.opengis.net/citygml/2.0"
+ xmlns:bldg="http://www.opengis.net/citygml/building/2.0" xmlns:gml="http://www.opengis.net/gml">
+<gml:boundedBy><gml:Envelope srsName="EPSG:6697"><gml:lowerCorner>35 139 0</gml:lowerCorner>
+<gml:upperCorner>35 139 0</gml:upperCorner></gml:Envelope></gml:boundedBy>
+<core:cityObjectMember><bldg:Building gml:id="b1"><bldg:lod1Solid><gml:Solid><gml:exterior>
+<gml:CompositeSurface><gml:surfaceMember><gml:Polygon><gml:exterior><gml:LinearRing>
+<gml:posList>35 139 0 35.1 139 0 35.1 {x} 0 35 139 0</gml:posList></gml:LinearRing></gml:exterior>
+</gml:Polygon></gml:surfaceMember></gml:CompositeSurface></gml:exterior></gml:Solid>
+</bldg:lod1Solid></bldg:Building></core:cityObjectMember>
+</core:CityModel>
+"""
+
+
+@pytest.mark.parametrize("x, needle", [("abc", ":8: bad number in <posList>"),
+                                       ("", "not a list of 3D points")])
+def test_bad_coordinates(tmp_path: Path, x: str, needle: str) -> None:
+    f = tmp_path / "bad.gml"
+    f.write_text(BAD_NUMBER.format(x=x), encoding="utf-8")
+    code, err, out = run(tmp_path, str(f))
+    assert_error(code, err, out, str(f), needle)

@@ -39,15 +39,21 @@ class CodelistResolver:
         self.base_dir = base_dir
         self.opener = opener
         self.cache: dict[str, dict[str, str] | None] = {}
+        self.by_space: dict[str, dict[str, str] | None] = {}  # codeSpace text → table
 
     def label(self, code_space: str, code: str) -> str | None:
+        table = self.by_space.get(code_space, False)
+        if table is False:
+            table = self.by_space[code_space] = self._table(code_space)
+        return None if table is None else table.get(code.strip())
+
+    def _table(self, code_space: str) -> dict[str, str] | None:
         if code_space.startswith(("http://", "https://")):
             return None  # never fetched
         key = posixpath.normpath(posixpath.join(self.base_dir, code_space.replace("\\", "/")))
         if key not in self.cache:
             self.cache[key] = self._load(key)
-        table = self.cache[key]
-        return None if table is None else table.get(code.strip())
+        return self.cache[key]
 
     def _load(self, key: str) -> dict[str, str] | None:
         try:

@@ -10,6 +10,8 @@ gets their coordinates and their semantics.
 
 from __future__ import annotations
 
+import contextlib
+import warnings
 from collections.abc import Iterator
 from typing import Any
 
@@ -55,11 +57,28 @@ Rings = list[list[int]]  # one surface: exterior ring then interiors (vertex ind
 
 
 def _floats(text: str | None, el: etree._Element, path: str | None) -> np.ndarray:
+    """Whitespace-separated numbers → float64, parsed in C (``np.fromstring`` text mode).
+
+    fromstring stops at the first bad token with a DeprecationWarning, which the reader turns
+    into an exception for the whole member (:func:`strict_numbers`); we report it as a
+    one-line error naming the element's line.
+    """
     try:
-        return np.array((text or "").split(), dtype=np.float64)
-    except ValueError:
+        return np.fromstring(text or "", dtype=np.float64, sep=" ")
+    except (ValueError, DeprecationWarning):
         raise InputError(f"bad number in <{etree.QName(el).localname}>", path,
                          el.sourceline) from None
+
+
+@contextlib.contextmanager
+def strict_numbers() -> Iterator[None]:
+    """Context in which a bad number in a coordinate list raises instead of warning.
+
+    Entered once per building, not per ring: catch_warnings costs more than parsing a ring.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)
+        yield
 
 
 def ring_coordinates(ring: etree._Element, path: str | None = None) -> np.ndarray:
@@ -97,10 +116,15 @@ class GeometryBuilder:
         self.count = 0
         self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
         self.index: dict[str, etree._Element] = {}
+        self.oriented = False  # any OrientableSurface / TexturedSurface: take the slow walk
         for el in member.iter(*SURFACE_TAGS):
             gid = el.get(GML_ID)
             if gid:
                 self.index[gid] = el
+            if el.tag == T_ORIENTABLE:
+                self.oriented = True
+        if not self.oriented and member.find(".//{*}TexturedSurface") is not None:
+            self.oriented = True
 
     # vertices --------------------------------------------------------------------------
     def vertices(self) -> np.ndarray:
@@ -110,7 +134,7 @@ class GeometryBuilder:
 
     def _ring(self, ring: etree._Element) -> list[int] | None:
         pts = ring_coordinates(ring, self.path)
-        if len(pts) > 1 and np.array_equal(pts[0], pts[-1]):
+        if len(pts) > 1 and (pts[0] == pts[-1]).all():
             pts = pts[:-1]
         if len(pts) < 3:
             self.stats["geometry_problems"] += 1
@@ -143,6 +167,28 @@ class GeometryBuilder:
         if not rings:
             return None
         return [r[::-1] for r in rings] if reverse else rings
+
+    def _polygons(self, el: etree._Element, depth: int = 0) -> Iterator[etree._Element]:
+        """Polygons under ``el`` in document order, following surfaceMember xlinks.
+
+        One C-level ``iter`` instead of a Python walk over every GML wrapper element; used
+        when the member has no OrientableSurface/TexturedSurface (whose orientation matters).
+        """
+        for node in el.iter(T_POLYGON, T_SURFACE_MEMBER, T_TRIANGLE):
+            if node.tag != T_SURFACE_MEMBER:
+                yield node
+                continue
+            href = node.get(XLINK_HREF)
+            if href is None or len(node):
+                continue
+            target = self.index.get(href.lstrip("#"))
+            if target is None:
+                self.stats["geometry_problems"] += 1
+                self.stats["unresolved_xlinks"] += 1
+            elif target.tag == T_POLYGON:
+                yield target
+            elif depth < 8:  # a referenced composite may itself hold xlinks
+                yield from self._polygons(target, depth + 1)
 
     def surfaces(self, el: etree._Element, reverse: bool = False,
                  depth: int = 0) -> Iterator[tuple[str | None, Rings]]:
@@ -179,9 +225,15 @@ class GeometryBuilder:
         """Surfaces (and their semantic types, if known) of a MultiSurface-like property."""
         surfaces: list[Rings] = []
         sem: list[str | None] = []
-        for gid, rings in self.surfaces(prop):
+        if self.oriented:
+            pairs: Iterator[tuple[str | None, Rings]] = self.surfaces(prop)
+        else:
+            pairs = ((p.get(GML_ID), r) for p in self._polygons(prop)
+                     if (r := self.polygon(p)) is not None)
+        semantic_of = self.semantic_of
+        for gid, rings in pairs:
             surfaces.append(rings)
-            sem.append(self.semantic_of.get(gid) if gid else None)
+            sem.append(semantic_of.get(gid) if gid else None)
         return surfaces, sem
 
     def solid(self, solid: etree._Element) -> tuple[list[list[Rings]], list[list[str | None]]]:
@@ -221,22 +273,34 @@ def semantics(values: list[Any]) -> dict[str, Any] | None:
 
 
 def canonical_ids(verts: np.ndarray, tol: float) -> np.ndarray:
-    """Per-vertex id shared by vertices that coincide within ``tol`` (one np.unique)."""
+    """Per-vertex id shared by vertices that coincide within ``tol``.
+
+    The snapped integer coordinates of one building span far less than 2**21 steps, so they
+    pack into one int64 key and a 1-D ``np.unique`` (much faster than ``unique(axis=0)``).
+    """
     if len(verts) == 0:
         return np.zeros(0, dtype=np.int64)
-    _, canon = np.unique(np.round(verts / tol).astype(np.int64), axis=0, return_inverse=True)
+    q = np.round(verts / tol).astype(np.int64)
+    q -= q.min(axis=0)
+    if q.max() < (1 << 21):
+        key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+        _, canon = np.unique(key, return_inverse=True)
+    else:
+        _, canon = np.unique(q, axis=0, return_inverse=True)
     return np.asarray(canon).reshape(-1)
 
 
 def _edges(rings: list[list[int]], canon: np.ndarray) -> tuple[np.ndarray, int]:
-    """Undirected edges (canonical vertex ids, sorted pairs) of rings; and zero-length ones."""
+    """Undirected edges of rings as int64 keys of sorted canonical vertex ids; zero-length ones.
+    """
     if not rings:
-        return np.zeros((0, 2), dtype=np.int64), 0
-    a = np.concatenate([np.asarray(r, dtype=np.int64) for r in rings])
-    b = np.concatenate([np.roll(np.asarray(r, dtype=np.int64), -1) for r in rings])
-    a, b = canon[a], canon[b]
+        return np.zeros(0, dtype=np.int64), 0
+    a = canon[np.fromiter((i for r in rings for i in r), dtype=np.int64)]
+    b = canon[np.fromiter((i for r in rings for i in r[1:] + r[:1]), dtype=np.int64)]
     same = a == b
-    return np.sort(np.column_stack([a[~same], b[~same]]), axis=1), int(same.sum())
+    a, b = a[~same], b[~same]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    return lo * (int(canon.max()) + 1) + hi, int(same.sum())
 
 
 def geometry_problems(geom: dict[str, Any], canon: np.ndarray) -> tuple[int, int]:
@@ -259,6 +323,6 @@ def geometry_problems(geom: dict[str, Any], canon: np.ndarray) -> tuple[int, int
         dups += d
         if len(edges) == 0:
             continue
-        _, counts = np.unique(edges, axis=0, return_counts=True)
+        _, counts = np.unique(edges, return_counts=True)
         open_shells += int(np.any(counts != 2))
     return open_shells, dups

@@ -22,10 +22,12 @@ from cityweaver.citygml.geometry import (
     GML,
     GML_ID,
     T_POLYGON,
+    T_SURFACE_MEMBER,
     GeometryBuilder,
     canonical_ids,
     geometry_problems,
     semantics,
+    strict_numbers,
 )
 from cityweaver.citygml.sources import GMLSource, expand_inputs
 from cityweaver.cityjson.model import Feature
@@ -45,7 +47,9 @@ BLDG_NS = {f"http://www.opengis.net/citygml/building/{v}" for v in CITYGML_VERSI
 GEN_NS = {f"http://www.opengis.net/citygml/generics/{v}" for v in CITYGML_VERSIONS}
 APP_NS = [f"http://www.opengis.net/citygml/appearance/{v}" for v in CITYGML_VERSIONS]
 MEMBER_TAGS = [f"{{{ns}}}cityObjectMember" for ns in CORE_NS] + [f"{{{GML}}}featureMember"]
-ITER_TAGS = MEMBER_TAGS + [f"{{{GML}}}Envelope"] + [f"{{{ns}}}appearanceMember" for ns in APP_NS]
+# appearance is not converted: its (often file-sized) members are dropped as they are read
+ITER_TAGS = MEMBER_TAGS + [f"{{{GML}}}Envelope"] + [
+    f"{{{ns}}}{tag}" for ns in APP_NS for tag in ("appearanceMember", "surfaceDataMember")]
 CJ_TYPES = {"Building": "Building", "BuildingPart": "BuildingPart",
             "BuildingInstallation": "BuildingInstallation"}
 SEMANTIC_TYPES = {"RoofSurface", "WallSurface", "GroundSurface", "ClosureSurface",
@@ -124,6 +128,7 @@ class CityGMLStream:
         self._projectors: dict[int, Reprojector] = {}
         self._versions: set[str] = set()
         self._center: tuple[float, float] | None = None  # of the first envelope, source CRS
+        self._counter = [0]  # for ids of objects without gml:id, unique over the stream
 
     # public ---------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Feature]:
@@ -148,7 +153,7 @@ class CityGMLStream:
         srs: SourceCRS | None = None
         if self.override is not None:
             srs = SourceCRS(f"EPSG:{self.override}", self.override, self.override)
-        counter = [0]
+        counter = self._counter
         with source.open() as fh:
             context = etree.iterparse(
                 fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
@@ -196,7 +201,8 @@ class CityGMLStream:
                                  "with --crs-override EPSG:N", source.name, child.sourceline)
             geom = GeometryBuilder(child, source.name, self.stats)
             conv = _Converter(geom, attrs, self.lod, self.stats, source.name, counter)
-            root_id = conv.convert(child, "Building", None)
+            with strict_numbers():
+                root_id = conv.convert(child, "Building", None)
             objects = conv.objects
             verts = geom.vertices()
             verts = self._project(verts, srs, objects[root_id], source)
@@ -488,7 +494,7 @@ class _Converter:
     def _outside_solid(self, surfaces: list, solids: list[etree._Element]) -> None:
         """Count boundary polygons that no solid of the same LoD refers to (not written)."""
         used = {h.lstrip("#") for s in solids for h in
-                (e.get("{http://www.w3.org/1999/xlink}href") for e in s.iter())
+                (e.get("{http://www.w3.org/1999/xlink}href") for e in s.iter(T_SURFACE_MEMBER))
                 if h}
         used |= {p.get(GML_ID) for s in solids for p in s.iter(T_POLYGON)}
         for _, prop in surfaces:

@@ -40,6 +40,8 @@ def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> li
                      f"curves, appearances, interiors)")
     if stats.get("other_objects"):
         lines.append(f"non-building city objects skipped {stats['other_objects']}")
+    if stats.get("warnings"):
+        lines.append(f"warnings {stats['warnings']}")
     for msg in stats.get("warning_messages", []):
         lines.append(f"warning: {msg}")
     rate = stats["buildings"] / seconds if seconds > 0 else 0.0
