@@ -436,11 +436,29 @@ class Reference:
         return self._valid
 
 
+GENERATED_LOD = "2.0"  # the lod string of solids written by `cityweaver generate`
+
+
+def prefer_generated(feature: Any) -> Any:
+    """The feature with each object's generated ``lod "2.0"`` solid preferred over its input LoDs.
+
+    ``cityweaver generate`` keeps the input's geometries (a LoD2 ground truth run through it
+    still carries its LoD2 "2"), and "2" and "2.0" are the same LoD numerically; without this a
+    generated file could be scored with the ground truth's own geometry.
+    """
+    objects = {}
+    for oid, obj in feature.city_objects.items():
+        geoms = obj.get("geometry") or []
+        gen = [g for g in geoms if str(g.get("lod")) == GENERATED_LOD]
+        objects[oid] = {**obj, "geometry": gen} if gen else obj
+    return type(feature)(feature.id, objects, feature.vertices)
+
+
 def generated_mesh(feature: Any) -> Any | None:
-    """The generated building's mesh: its highest LoD, at least 1 (so LoD1 baselines count)."""
+    """The generated building's mesh: lod "2.0" where present, else its highest LoD >= 1."""
     from cityweaver.geometry import mesh_from_feature
 
-    mesh = mesh_from_feature(feature, min_lod=1)
+    mesh = mesh_from_feature(prefer_generated(feature), min_lod=1)
     return mesh if mesh is not None and len(mesh.faces) else None
 
 
@@ -633,7 +651,8 @@ DEFINITION = {
                    "consistently oriented, else roof-minus-ground 2.5D integral)",
     "roof_area_diff": "generated minus ground-truth area of roof-typed faces, m^2",
     "bmqi": "cityweaver.quality.bmqi.score(mesh, ground-truth footprint).bmqi",
-    "generated_geometry": "highest LoD of the generated building (at least 1)",
+    "generated_geometry": "each object's lod \"2.0\" solid (what generate writes), else its "
+                          "highest LoD (at least 1)",
     "ground_truth_geometry": "highest LoD of the ground-truth building (at least 2)",
 }
 

@@ -180,3 +180,26 @@ def test_bad_inputs_are_one_line_errors(delfshaven: dict, tmp_path: Path) -> Non
     other = write(delfshaven["features"][:2], 6677, tmp_path / "other_crs.city.json")
     code, _, err = run(str(other), str(delfshaven["gt"]))
     assert code == 2 and "EPSG:6677" in err
+
+
+def test_import_generate_evaluate_pipeline(samples: Path, tmp_path: Path) -> None:
+    """The user's path: import PLATEAU, generate LoD1 from it, evaluate against the import.
+
+    generate keeps the input's LoD2 next to its lod "2.0" solid; evaluate must score the
+    generated solid, not the copied ground truth (which would give RMSE 0).
+    """
+    truth, gen, out = tmp_path / "truth.city.json", tmp_path / "lod1.city.json", tmp_path / "r.json"
+    runner = CliRunner()
+    res = runner.invoke(main, ["import", str(samples / "52350301_bldg_6697_op.gml"),
+                               "-o", str(truth)])
+    assert res.exit_code == 0, res.stderr
+    res = runner.invoke(main, ["generate", str(truth), "--method", "lod1", "-o", str(gen), "-q"])
+    assert res.exit_code == 0, res.stderr
+    code, _, stderr = run(str(gen), str(truth), "--json", str(out), "--samples", "128")
+    assert code == 0, stderr
+    r = report(out)
+    overall = r["summary"]["overall"]
+    assert overall["pairs"] == overall["ground_truth_lod2"] == 80
+    rmse = np.array([x["rmse"] for x in r["rows"].values()])
+    assert np.mean(rmse > 1e-3) > 0.5 and overall["rmse"]["mean"] > 0.05
+    assert r["data"]["method"] == "lod1"  # from the generated buildings' cw_method
