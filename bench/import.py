@@ -65,11 +65,40 @@ def synthetic(source: Path, target_mb: float, dest: Path) -> Path:
     copies = int(target_mb * 1e6 // len(body.encode("utf-8"))) + 1
     with open(dest, "w", encoding="utf-8") as fh:
         fh.write(head)
-        for i in range(copies):
-            fh.write(body.replace('gml:id="', f'gml:id="r{i}_')
-                     .replace('xlink:href="#', f'xlink:href="#r{i}_') + "\n")
+        fh.writelines(body.replace('gml:id="', f'gml:id="r{i}_')
+                      .replace('xlink:href="#', f'xlink:href="#r{i}_') + "\n"
+                      for i in range(copies))
         fh.write(tail)
     return dest
+
+
+READER_CODE = {
+    "cityweaver": ("import sys, time\n"
+                   "from cityweaver.citygml import read_citygml\n"
+                   "import pyproj\n"
+                   "t = time.perf_counter()\n"
+                   "n = sum(1 for _ in read_citygml([sys.argv[1]]))\n"
+                   "print(n, time.perf_counter() - t, file=sys.stderr)\n"),
+    "plateaukit": ("import sys, time\n"
+                   "from plateaukit.readers.citygml.parsers.city_gml_parser import "
+                   "PLATEAUCityGMLParser\n"
+                   "p = PLATEAUCityGMLParser(target_epsg=6677)\n"
+                   "t = time.perf_counter()\n"
+                   "with open(sys.argv[1], 'rb') as fh:\n"
+                   "    n = sum(1 for _ in p.iterparse(fh))\n"
+                   "print(n, time.perf_counter() - t, file=sys.stderr)\n"),
+}
+
+
+def reader_only(python: str, which: str, path: Path) -> float | None:
+    """Seconds spent iterating the reader alone (no interpreter start-up, no writing)."""
+    try:
+        _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
+    except FileNotFoundError:
+        return None
+    if rc != 0:
+        return None
+    return float(err.strip().splitlines()[-1].split()[1])
 
 
 def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
@@ -161,8 +190,6 @@ def main() -> int:
     ok = True
     with tempfile.TemporaryDirectory(prefix="cw-bench-") as td:
         tmp = Path(td)
-        if args.corpus_check:
-            ok = corpus_check(corpus, tmp)
         plateau = max((f for f in (corpus / "plateau").rglob("*.gml")
                        if "citygml3" not in f.parts), key=lambda f: f.stat().st_size)
         nrw = max((corpus / "citygml-de").rglob("*.gml"), key=lambda f: f.stat().st_size)
@@ -187,14 +214,22 @@ def main() -> int:
         else:
             report(f"plateaukit {plateau.name}", pk)
             ours = run_import(plateau, out)
-            print(f"throughput ratio cityweaver / plateaukit: "
+            print(f"throughput ratio cityweaver import / plateaukit (whole process): "
                   f"{ours['mb_per_s'] / pk['mb_per_s']:.1f}x")
+            a = reader_only(sys.executable, "cityweaver", plateau)
+            b = reader_only(python, "plateaukit", plateau)
+            if a and b:
+                print(f"reader only, in process: cityweaver {a:.2f} s, plateaukit {b:.2f} s "
+                      f"-> {b / a:.1f}x")
             if big is not None:
                 pkb = plateaukit_run(python, big)
                 if pkb is not None:
                     report(f"plateaukit {big.name}", pkb)
         if big is not None:
             big.unlink(missing_ok=True)
+        # last: the check grows this process, and a forked child's peak RSS counts the parent's
+        if args.corpus_check:
+            ok = corpus_check(corpus, tmp)
     return 0 if ok else 1
 
 

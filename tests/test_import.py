@@ -236,3 +236,18 @@ def test_cjio_reads_the_seq_output(samples: Path, tmp_path: Path) -> None:
     info = subprocess.run(["cjio", str(out), "info"], capture_output=True, text=True,
                           timeout=120, check=True)
     assert "EPSG = 10170" in info.stdout and "Building (13)" in info.stdout
+
+
+def test_several_inputs_share_the_first_inputs_crs(samples: Path, tmp_path: Path) -> None:
+    """Osaka (zone VI) then Yokosuka: one output CRS for all, chosen from the first input."""
+    from cityweaver.sources import open_buildings
+
+    stream = open_buildings([str(samples / "51357382_bldg_6697_op.gml"),
+                             str(samples / "52397519_bldg_6697_op.gml")], lod="2")
+    out = tmp_path / "both.city.json"
+    write_stream(stream, str(out))
+    assert validate_file(out) == []
+    doc = json.loads(out.read_text(encoding="utf-8"))
+    assert stream.epsg == 10167
+    assert sum(o["type"] == "Building" for o in doc["CityObjects"].values()) == 4 + 13
+    assert stream.stats["files"] == 2

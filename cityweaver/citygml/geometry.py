@@ -134,7 +134,7 @@ class GeometryBuilder:
 
     def _ring(self, ring: etree._Element) -> list[int] | None:
         pts = ring_coordinates(ring, self.path)
-        if len(pts) > 1 and (pts[0] == pts[-1]).all():
+        if len(pts) > 1 and pts[0].tolist() == pts[-1].tolist():  # tolist: cheaper than .all()
             pts = pts[:-1]
         if len(pts) < 3:
             self.stats["geometry_problems"] += 1
