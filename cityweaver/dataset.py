@@ -58,7 +58,7 @@ SOURCE_KEYWORDS = (("plateau", "PLATEAU"), ("nrw", "NRW"), ("citygml-de", "NRW")
                    ("denhaag", "DenHaag"), ("den_haag", "DenHaag"), ("citygml-nl", "NL"),
                    ("conformance", "conformance"))
 SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint")
-MIN_CLOSED_SHARE = 0.9  # minimal validity check: share of edges with exactly two faces
+VOLUME_RATIO = (0.25, 1.5)  # minimal validity check: volume / (footprint area × height)
 
 
 # ----- inputs, sources, areas -------------------------------------------------------------
@@ -136,14 +136,18 @@ class Prepared:
     n_faces: np.ndarray  # (4,) floor, wall, roof, other kept
     dropped: int
     footprint: Any
+    reoriented: bool = False
 
 
 def check_mesh(mesh: Any, max_faces: int) -> str | None:
     """Why a LoD2 mesh cannot be a training sample, or None.
 
-    ``invalid_geometry`` uses ``cityweaver.quality`` when present; until then a minimal
-    check: finite coordinates, at least one wall and one roof face, and at least
-    ``MIN_CLOSED_SHARE`` of edges shared by exactly two faces (a nearly closed shell).
+    ``invalid_geometry`` is a minimal check until ``cityweaver.quality`` validates meshes:
+    finite coordinates, wall and roof faces present, and an enclosed volume between
+    ``VOLUME_RATIO`` × (footprint area × height). Exact edge matching is not used: real
+    MultiSurfaces (Rotterdam, 3DBAG) have T-junctions that leave a third of their edges
+    unpaired although the shell is closed; the divergence-theorem volume is insensitive to
+    T-junctions but collapses for open or inconsistently oriented shells.
     """
     ft = np.asarray(mesh.face_type)
     if len(mesh.faces) > max_faces:
@@ -152,16 +156,31 @@ def check_mesh(mesh: Any, max_faces: int) -> str | None:
         return "no_footprint"
     if not np.isfinite(mesh.vertices).all() or not (ft == ROOF).any() or not (ft == WALL).any():
         return "invalid_geometry"
-    counts = np.asarray(mesh.edge_face_count)
-    if len(counts) == 0 or (counts == 2).mean() < MIN_CLOSED_SHARE:
+    ratio = abs(volume_ratio(mesh))  # an inward-oriented shell is flipped in prepare()
+    if not VOLUME_RATIO[0] <= ratio <= VOLUME_RATIO[1]:
         return "invalid_geometry"
     return None
+
+
+def volume_ratio(mesh: Any) -> float:
+    """Enclosed volume / (ground-face area × height): ~0.5–1 for real buildings."""
+    t = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    t = t - t.reshape(-1, 3).mean(axis=0)
+    vol = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6.0
+    ground = t[np.asarray(mesh.face_type) == GROUND]
+    d1, d2 = ground[:, 1, :2] - ground[:, 0, :2], ground[:, 2, :2] - ground[:, 0, :2]
+    area = 0.5 * np.abs(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]).sum()
+    height = float(np.ptp(t[..., 2]))
+    return float(vol / max(area * height, 1e-9))
 
 
 def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     """Tokenise a checked mesh; a skip reason when quantisation leaves no floor or no body."""
     from cityweaver.geometry import footprint
 
+    reoriented = volume_ratio(mesh) < 0
+    if reoriented:  # a closed shell oriented inward (e.g. japanese.city.json): face outward
+        mesh = dataclasses.replace(mesh, faces=np.asarray(mesh.faces)[:, [0, 2, 1]])
     enc = tok.encode_mesh(mesh)
     nf = (enc.prompt_len - 2) // 9
     if nf == 0 or len(enc.ids) - enc.prompt_len - 1 == 0:
@@ -170,7 +189,7 @@ def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     if fp.is_empty:
         return "no_footprint"
     return Prepared(enc.ids, enc.prompt_len, enc.box, enc.n_groups.astype(np.int32),
-                    enc.dropped, fp)
+                    enc.dropped, fp, reoriented)
 
 
 # ----- shards -------------------------------------------------------------------------------
@@ -290,6 +309,7 @@ class _Build:
             return self.skip(prep, feature.id, path)
         image, has_image = self.image(prep, epsg)
         self.stats["degenerate_dropped"] += prep.dropped
+        self.stats["reoriented"] += prep.reoriented
         self.stats["with_image" if has_image else "without_image"] += 1
         self.writers[split].add(tokens=prep.tokens, prompt_len=prep.prompt_len, box=prep.box,
                                 image=image, has_image=has_image, id=feature.id, source=src,
@@ -376,7 +396,8 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
                    "per_source": per_source, "buildings_read": b.stats["buildings_read"],
                    "with_image": b.stats["with_image"],
                    "without_image": b.stats["without_image"],
-                   "degenerate_triangles_dropped": b.stats["degenerate_dropped"]},
+                   "degenerate_triangles_dropped": b.stats["degenerate_dropped"],
+                   "reoriented_inward_shells": b.stats["reoriented"]},
         "skipped": {r: b.skipped.get(r, 0) for r in SKIP_REASONS},
         "skipped_examples": b.skip_examples,
         "invalid_geometry_check": _validity_rule(),
@@ -388,8 +409,8 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
 
 
 def _validity_rule() -> str:
-    return (f"minimal check (cityweaver.quality not used): finite, has wall and roof faces, "
-            f">= {MIN_CLOSED_SHARE:.0%} of edges shared by exactly two faces")
+    return ("minimal check (cityweaver.quality not used): finite, has wall and roof faces, "
+            f"enclosed volume in {VOLUME_RATIO[0]}..{VOLUME_RATIO[1]} x ground area x height")
 
 
 def _replace_dir(tmp: Path, out: Path) -> None:
@@ -482,7 +503,7 @@ class ShardData:
             tokens, pl, image, box = rotate_sample(self.tokenizer, tokens, box, image,
                                                    has_image, n_faces, angle, self.margin)
         return Sample(torch.from_numpy(np.ascontiguousarray(tokens)), pl,
-                      torch.from_numpy(np.ascontiguousarray(image)), has_image,
+                      torch.from_numpy(np.array(image)), has_image,
                       torch.from_numpy(np.asarray(box, dtype=np.float64)), sid)
 
 
@@ -576,4 +597,5 @@ def iter_samples(dataset_dir: str | Path, split: str) -> Iterator[tuple[np.ndarr
 
 __all__ = ["build_dataset", "BuildOptions", "load_split", "collate", "Sample", "ShardData",
            "read_manifest", "read_shard", "iter_samples", "rotate_sample", "expand_inputs",
+           "check_mesh", "volume_ratio",
            "source_label", "area_of", "assign_splits", "CITYWEAVER_DATASET_VERSION"]

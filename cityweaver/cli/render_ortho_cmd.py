@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from cityweaver.cli.common import handle_errors
+from cityweaver.cli.common import EXIT_INVALID, handle_errors
 
 
 @click.command("render-ortho")
@@ -38,4 +38,7 @@ def render_ortho(inputs: tuple[str, ...], out_dir: str, gsd: float, fmt: str, se
         mpx = s.pixels / 1e6
         click.echo(f"render-ortho: {len(s.tiles)} tiles ({mpx:.1f} Mpx at {gsd} m) from "
                    f"{s.buildings} buildings, {s.triangles} roof triangles; "
-                   f"{s.no_geometry} buildings without geometry; {s.seconds:.1f} s", err=True)
+                   f"{s.no_geometry} buildings without geometry; {len(s.failed)} unreadable "
+                   f"files; {s.seconds:.1f} s", err=True)
+    if s.failed:
+        raise SystemExit(EXIT_INVALID)

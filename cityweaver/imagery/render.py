@@ -57,6 +57,7 @@ class Scene:
     rgb: list[np.ndarray] = field(default_factory=list)  # (k, 3) float32
     buildings: int = 0
     no_geometry: int = 0
+    failed: list[str] = field(default_factory=list)
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if not self.tris:
@@ -72,6 +73,7 @@ class RenderSummary:
     triangles: int = 0
     pixels: int = 0
     seconds: float = 0.0
+    failed: list[str] = field(default_factory=list)  # unreadable inputs, skipped
 
 
 def sun_vector() -> np.ndarray:
@@ -110,23 +112,35 @@ def collect_scenes(inputs: Sequence[str | Path], progress: bool = False) -> list
     from cityweaver.sources import open_buildings
 
     scenes: dict[int | None, Scene] = {}
+    failed: list[str] = []
     for path in expand_inputs(inputs):
-        stream = open_buildings([path])
-        for feature in stream:
-            scene = scenes.setdefault(stream.epsg, Scene(stream.epsg))
-            mesh = mesh_from_feature(feature, min_lod=2) or mesh_from_feature(feature, min_lod=1)
-            if mesh is None or not len(mesh.faces):
-                scene.no_geometry += 1
-                continue
-            keep = np.asarray(mesh.face_type) != SURFACE_GROUND
-            tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[keep]]
-            visible, rgb = shade(tris, feature.id, _is_geographic(stream.epsg))
-            scene.tris.append(tris[visible])
-            scene.rgb.append(rgb[visible])
-            scene.buildings += 1
+        try:
+            _collect_file(path, scenes, mesh_from_feature, SURFACE_GROUND, open_buildings)
+        except InputError as e:  # one bad file in a folder does not stop the others
+            failed.append(str(e))
+            print(f"cityweaver: warning: skipped {e}", file=sys.stderr)
         if progress:
             print(f"render-ortho: read {path}", file=sys.stderr)
-    return list(scenes.values())
+    out = list(scenes.values()) or [Scene(None)]
+    out[0].failed = failed
+    return out
+
+
+def _collect_file(path: str, scenes: dict[int | None, Scene], mesh_from_feature: Any,
+                  ground: int, open_buildings: Any) -> None:
+    stream = open_buildings([path])
+    for feature in stream:
+        scene = scenes.setdefault(stream.epsg, Scene(stream.epsg))
+        mesh = mesh_from_feature(feature, min_lod=2) or mesh_from_feature(feature, min_lod=1)
+        if mesh is None or not len(mesh.faces):
+            scene.no_geometry += 1
+            continue
+        keep = np.asarray(mesh.face_type) != ground
+        tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[keep]]
+        visible, rgb = shade(tris, feature.id, _is_geographic(stream.epsg))
+        scene.tris.append(tris[visible])
+        scene.rgb.append(rgb[visible])
+        scene.buildings += 1
 
 
 def _is_geographic(epsg: int | None) -> bool:
@@ -367,6 +381,7 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
     for scene in collect_scenes(inputs, progress):
         summary.buildings += scene.buildings
         summary.no_geometry += scene.no_geometry
+        summary.failed += scene.failed
         render_scene(scene, out, gsd, fmt, seed, summary)
     summary.seconds = time.perf_counter() - t0
     return summary

@@ -1,0 +1,213 @@
+"""Datasets from data/samples/ (and a slice of the corpus): shards, manifest, decoding, crops,
+split by area, augmentation, and the command line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from cityweaver.dataset import (
+    CITYWEAVER_DATASET_VERSION, collate, iter_samples, load_split, read_manifest, read_shard,
+    rotate_sample)
+from cityweaver.imagery.crop import CropWindow, footprint_mask
+from cityweaver.imagery.render import GREENNESS_THRESHOLD
+from cityweaver.model.tokenizer import PART_FLOOR, MeshTokenizer, NormBox
+
+ARRAYS = {"tokens": np.int32, "offsets": np.int64, "prompt_len": np.int32, "box": np.float64,
+          "image": np.uint8, "has_image": np.bool_, "id": np.dtype("<U96"),
+          "source": np.dtype("<U32"), "area": np.dtype("<U64"), "n_faces": np.int32}
+
+
+def _meshes_by_id(paths):
+    from cityweaver.geometry import mesh_from_feature
+    from cityweaver.sources import open_buildings
+
+    out = {}
+    for p in paths:
+        for f in open_buildings([p]):
+            m = mesh_from_feature(f, min_lod=2)
+            if m is not None:
+                out[f.id] = m
+    return out
+
+
+def _roof_mask(img: np.ndarray) -> np.ndarray:
+    f = img.astype(np.float32)
+    return f[..., 1] - (f[..., 0] + f[..., 2]) / 2 < GREENNESS_THRESHOLD
+
+
+def test_manifest_and_shards(sample_dataset) -> None:
+    m = read_manifest(sample_dataset)
+    assert m["cityweaver_dataset_version"] == CITYWEAVER_DATASET_VERSION
+    assert m["tokenizer"]["bins"] == 128 and m["tokenizer"]["mode"] == "axis"
+    n = {"train": 0, "val": 0}
+    areas = {"train": set(), "val": set()}
+    for split in ("train", "val"):
+        for s in m["shards"][split]:
+            arrays = read_shard(sample_dataset / s["file"])
+            assert set(arrays) == set(ARRAYS)
+            for k, dt in ARRAYS.items():
+                assert arrays[k].dtype == dt, k
+            k = len(arrays["prompt_len"])
+            assert k == s["n"] and arrays["offsets"][-1] == len(arrays["tokens"])
+            assert arrays["image"].shape == (k, 64, 64, 3) and arrays["box"].shape == (k, 6)
+            n[split] += k
+            areas[split] |= set(arrays["area"].tolist())
+    c = m["counts"]
+    assert (c["train"], c["val"]) == (n["train"], n["val"])
+    assert sum(v["train"] + v["val"] for v in c["per_source"].values()) == sum(n.values())
+    assert not areas["train"] & areas["val"]  # split by area, never by building
+    assert n["val"] > 0 and n["train"] > n["val"]
+    # every building read is a sample or a counted skip
+    assert c["buildings_read"] == sum(n.values()) + sum(m["skipped"].values())
+    assert sum(f["samples"] for f in m["sources"]) == sum(n.values())
+    assert c["with_image"] == sum(n.values())  # every sample building lies on a tile
+    assert set(m["skipped"]) == {"no_lod2", "too_many_faces", "invalid_geometry",
+                                 "no_footprint"}
+
+
+def test_decoded_samples_give_the_buildings_back(sample_dataset, samples) -> None:
+    meshes = _meshes_by_id(sorted(samples.glob("*.gml")))
+    tok = MeshTokenizer(128)
+    checked = 0
+    for tokens, pl, _img, _has, box, sid, n_faces in iter_samples(sample_dataset, "train"):
+        mesh = meshes[sid]
+        nb = NormBox.from_array(box)
+        dec = tok.decode(tokens, nb)
+        assert (dec.part == PART_FLOOR).sum() == n_faces[0]
+        assert len(dec.triangles) == n_faces.sum()
+        want = mesh.vertices[mesh.faces].reshape(-1, 3)
+        u = nb.normalise(want)
+        if (np.abs(u) > 1).any():  # a vertex beyond the box margin is clipped: skip
+            continue
+        d = np.abs(dec.triangles.reshape(-1, 3)[:, None] - want[None])
+        assert (d <= tok.half_bin(nb) + 1e-6).all(axis=2).any(axis=1).all(), sid
+        # and the footprint comes back where the building is, in metres
+        ground = mesh.vertices[mesh.faces[mesh.face_type == 0]].reshape(-1, 3)
+        assert box[:3] == pytest.approx(ground.min(axis=0), abs=1e-6)
+        checked += 1
+    assert checked >= 50
+
+
+def test_crops_are_aligned(sample_dataset, samples) -> None:
+    """The roof pixels of each crop coincide with the building's footprint: no offset, the
+    footprint is covered, and the largest building matches closely."""
+    from cityweaver.geometry import footprint
+
+    meshes = _meshes_by_id(sorted(samples.glob("*.gml")))
+    rows = []
+    yy, xx = np.mgrid[0:64, 0:64]
+    for _tok, _pl, img, has, box, sid, _nf in iter_samples(sample_dataset, "train"):
+        assert has
+        fp = footprint(meshes[sid])
+        want = footprint_mask(fp, CropWindow.around(tuple(box[[0, 1, 3, 4]]), 0.1), 64)
+        got = _roof_mask(img)
+        inter, union = (got & want).sum(), (got | want).sum()
+        # offset of the roof pixels' centroid from the footprint's, in crop pixels
+        near = got & (np.hypot(xx - xx[want].mean(), yy - yy[want].mean()) < 20)
+        rows.append((inter / union, inter / want.sum(), xx[near].mean() - xx[want].mean(),
+                     yy[near].mean() - yy[want].mean(), fp.area))
+    r = np.array(rows)
+    assert np.median(r[:, 1]) >= 0.85  # the footprint is roof in the image (gsd 0.5 m)
+    assert abs(r[:, 2].mean()) < 0.5 and abs(r[:, 3].mean()) < 0.5  # no systematic shift
+    # small buildings get neighbours into their margin; the largest must match closely
+    assert r[np.argmax(r[:, 4]), 0] >= 0.85
+    assert np.median(r[:, 0]) >= 0.75
+
+
+def test_load_split_collate_and_augment(sample_dataset) -> None:
+    import torch
+
+    train = load_split(sample_dataset, "train")
+    assert isinstance(train, torch.utils.data.Dataset)
+    s = train[0]
+    assert s.tokens.dtype == torch.int64 and s.image.shape == (64, 64, 3)
+    assert s.box.shape == (6,) and isinstance(s.id, str) and s.has_image
+    batch = collate([train[i] for i in range(4)])
+    assert batch["tokens"].shape[0] == 4 and batch["image"].shape == (4, 3, 64, 64)
+    assert batch["loss_mask"][0, : s.prompt_len].sum() == 0
+    assert batch["loss_mask"][0].sum() == len(s.tokens) - s.prompt_len
+    aug = load_split(sample_dataset, "train", augment=True)
+    tok = MeshTokenizer(128)
+    for i in range(8):
+        a = aug[i]
+        assert a.tokens[0] == 1 and a.tokens[-1] == 2 and a.tokens[a.prompt_len - 1] == 3
+        ids = a.tokens.numpy()
+        coords = np.concatenate([ids[1: a.prompt_len - 1], ids[a.prompt_len: -1]])
+        for axis in range(3):
+            lo, hi = tok.axis_range(axis)
+            c = coords[np.arange(len(coords)) % 3 == axis]
+            assert ((c >= lo) & (c < hi)).all()
+
+
+def test_rotation_is_applied_alike_to_mesh_and_image(sample_dataset) -> None:
+    """A quarter turn: the floor comes back rotated, the image is np.rot90 of the original."""
+    data = load_split(sample_dataset, "train")
+    tok = data.tokenizer
+    tokens, pl, img, has, box, sid, n_faces = data.raw(3)
+    t2, pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, np.pi / 2)
+    nb, nb2 = NormBox.from_array(box), NormBox.from_array(box2)
+    cx, cy = nb.center_xy
+    floor = tok.decode(tokens, nb).triangles[:n_faces[0]].reshape(-1, 2 + 1)
+    floor2 = tok.decode(t2, nb2)
+    f2 = floor2.triangles[floor2.part == PART_FLOOR].reshape(-1, 3)
+    rot = np.stack([cx - (floor[:, 1] - cy), cy + (floor[:, 0] - cx), floor[:, 2]], axis=1)
+    tol = tok.half_bin(nb).max() + tok.half_bin(nb2).max() + 1e-6
+    d = np.abs(f2[:, None] - rot[None]).max(axis=2)
+    assert (d.min(axis=1) <= tol).all()
+    # square footprint bbox → same centre; image turned by a quarter (counter-clockwise)
+    if abs((nb.xmax - nb.xmin) - (nb.ymax - nb.ymin)) < 0.5:
+        diff = np.abs(img2.astype(int) - np.rot90(img).astype(int))[4:-4, 4:-4]
+        assert np.median(diff) <= 8
+    # in general: the rotated roof pixels still coincide with the rotated footprint
+    got = _roof_mask(img2)
+    orig = _roof_mask(img)
+    assert abs(got.sum() - orig.sum()) <= 0.1 * orig.sum() + 20
+
+
+def test_cli_dataset_and_errors(tmp_path, samples) -> None:
+    from cityweaver.cli import main
+
+    runner = CliRunner()
+    one = str(samples / "51357382_bldg_6697_op.gml")
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "--bins", "64",
+                             "--vocab", "unified", "-q"])
+    assert r.exit_code == 0, r.output
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert m["tokenizer"]["mode"] == "unified" and m["counts"]["train"] == 4
+    assert m["counts"]["without_image"] == 4  # no --images: the model's "no image" input
+    # rebuilding replaces the old dataset in place
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "-q"])
+    assert r.exit_code == 0 and json.loads(
+        (tmp_path / "ds" / "manifest.json").read_text())["tokenizer"]["mode"] == "axis"
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "keep.txt").write_text("x")
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "other")])
+    assert r.exit_code == 2 and "not a cityweaver dataset" in r.output
+    assert (tmp_path / "other" / "keep.txt").exists()
+    r = runner.invoke(main, ["dataset", str(tmp_path / "missing.gml"), "-o", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "missing.gml" in r.output
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "y"), "--split", "0"])
+    assert r.exit_code == 2
+    assert not any(p.name.endswith(".part") for p in tmp_path.iterdir())
+
+
+def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
+    """CityJSON from three sources, one without a CRS, with tiles rendered from them."""
+    from cityweaver.dataset import BuildOptions, build_dataset
+    from cityweaver.imagery.render import render_ortho
+
+    files = [corpus / "cityjson/rotterdam/rotterdam_subset.json",
+             corpus / "cityjson/3dbag/tile_901_trimmed.jsonl",
+             corpus / "cityjson/plateau/13103_minato-ku/japanese.city.json"]
+    render_ortho(files, tmp_path / "t", gsd=0.5)
+    m = build_dataset(files, tmp_path / "d", BuildOptions(images=str(tmp_path / "t"),
+                                                           progress=False))
+    per = m["counts"]["per_source"]
+    assert set(per) == {"Rotterdam", "3DBAG", "PLATEAU"}
+    assert per["PLATEAU"]["train"] + per["PLATEAU"]["val"] == 2
+    assert m["counts"]["with_image"] == m["counts"]["train"] + m["counts"]["val"]
+    assert sum(f["samples"] for f in m["sources"]) == m["counts"]["train"] + m["counts"]["val"]
