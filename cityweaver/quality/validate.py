@@ -1,0 +1,294 @@
+"""LoD2.0 validation of buildings: val3dity checks, LoD2.0 findings and BMQI, per feature.
+
+For every Building / BuildingPart geometry of LoD ≥ ``min_lod`` (surfaces and solids):
+
+- the val3dity checks of :mod:`cityweaver.quality.checks` (codes 1xx-4xx, 902),
+- LoD2.0 findings, each with the object, geometry index, surface index and measured value:
+  1001 LOD2_FACADE_TILTED (a facade — WallSurface, or a facade by the semantics-free
+  classification — more than ``tilt_tol`` degrees from vertical), 1002 LOD2_OUTSIDE_FOOTPRINT
+  (a surface whose horizontal projection reaches more than ``protrusion_tol`` metres beyond the
+  footprint: the building's ground surfaces, else the outline of its projection),
+- warning 1003 LOD2_NO_ROOF: a building whose LoD2 geometry has no roof surface (a box),
+- BMQI of the building (its highest-LoD geometry of every part combined, see bmqi.py).
+
+A building is valid when it has no error (warnings do not count).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cityweaver.geometry import (SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, footprint,
+                                 lod_value, mesh_from_feature, mesh_from_geometry)
+from cityweaver.geometry.mesh import BUILDING_TYPES
+from cityweaver.geometry.surfaces import MESH_TYPES, MULTISOLID_TYPES, SOLID_TYPES
+from cityweaver.quality import bmqi
+from cityweaver.quality.checks import (DESCRIPTIONS, IMPLEMENTED, NOT_IMPLEMENTED,
+                                       PLANARITY_D2P_TOL, PLANARITY_N_TOL, GeometryCheck,
+                                       check_geometry)
+from cityweaver.geometry.mesh import SNAP_TOLERANCE
+
+LOD2_DESCRIPTIONS = {1001: "LOD2_FACADE_TILTED", 1002: "LOD2_OUTSIDE_FOOTPRINT",
+                     1003: "LOD2_NO_ROOF"}
+WARNING_CODES = {1003}
+DESCRIPTIONS_ALL = {**DESCRIPTIONS, **LOD2_DESCRIPTIONS}
+
+
+@dataclass
+class FeatureReport:
+    """Validation result of one building (val3dity's feature shape plus BMQI)."""
+
+    id: str
+    type: str = "Building"
+    errors: list[dict[str, Any]] = field(default_factory=list)
+    warnings: list[dict[str, Any]] = field(default_factory=list)
+    primitives: list[dict[str, Any]] = field(default_factory=list)
+    bmqi: bmqi.BMQIResult | None = None
+    # (object id, geometry index) -> {"tilt_deg": (P,), "outside_m": (P,)} per polygon
+    measures: dict[tuple[str, int], dict[str, np.ndarray]] = field(default_factory=dict)
+
+    @property
+    def validity(self) -> bool:
+        return not self.errors
+
+    @property
+    def codes(self) -> list[int]:
+        return sorted({e["code"] for e in self.errors})
+
+    def object_codes(self, oid: str) -> list[int]:
+        return sorted({e["code"] for e in self.errors if e.get("object") == oid})
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {"id": self.id, "type": self.type, "validity": self.validity,
+               "errors": self.errors, "warnings": self.warnings, "primitives": self.primitives}
+        if self.bmqi is not None:
+            out["bmqi"] = {k: round(v, 6) for k, v in self.bmqi.as_dict().items()}
+        return out
+
+
+def validated_geometries(feature: Any, min_lod: float = 2) -> list[tuple[str, int, dict]]:
+    """(object id, geometry index, geometry) of every Building/BuildingPart geometry ≥ min_lod."""
+    out = []
+    for oid, obj in feature.city_objects.items():
+        if obj.get("type") not in BUILDING_TYPES:
+            continue
+        for gi, g in enumerate(obj.get("geometry") or []):
+            if g.get("type") in MESH_TYPES and lod_value(g.get("lod")) >= min_lod:
+                out.append((oid, gi, g))
+    return out
+
+
+def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
+                mesh: Any) -> np.ndarray:
+    """Surface type per polygon: semantics, else the mesh classification of that geometry."""
+    ptype = chk.surfaces.poly_type.copy()
+    if (ptype >= 0).all():
+        return ptype
+    if mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries):
+        k = list(zip(mesh.objects, mesh.geometries)).index((oid, gi))
+        guess = mesh.poly_type[mesh.poly_object == k]
+    else:
+        guess = mesh_from_geometry(geom, feature.vertices).poly_type
+    if len(guess) == len(ptype):
+        ptype[ptype < 0] = guess[ptype < 0]
+    return ptype
+
+
+def _poly_max(values: np.ndarray, chk: GeometryCheck) -> np.ndarray:
+    """Per polygon, the maximum of a per-vertex quantity over its ring points."""
+    ss = chk.surfaces
+    out = np.zeros(ss.n_polys)
+    if len(ss.ring_verts):
+        ring_of = np.repeat(np.arange(len(ss.ring_len)), ss.ring_len)
+        np.maximum.at(out, ss.ring_poly[ring_of], values[ss.ring_verts])
+    return out
+
+
+def _finding(chk: GeometryCheck, code: int, p: int, gtype: str, info: str, value: float
+             ) -> None:
+    from cityweaver.quality.checks import _where
+
+    where, path = _where(chk.surfaces, p, gtype)
+    chk.errors.append({"code": code, "description": LOD2_DESCRIPTIONS[code], "id": where,
+                       "info": info, "surface": path, "value": round(float(value), 4)})
+
+
+def _lod2_findings(chk: GeometryCheck, gtype: str, ptype: np.ndarray, outside_v: np.ndarray,
+                   tilt_tol: float, protrusion_tol: float) -> dict[str, np.ndarray]:
+    n = chk.normals if chk.normals is not None else np.zeros((chk.surfaces.n_polys, 3))
+    tilt = np.degrees(np.arcsin(np.clip(np.abs(n[:, 2]), 0.0, 1.0)))
+    outside = _poly_max(outside_v, chk)
+    facade = ptype == SURFACE_WALL
+    for p in np.flatnonzero(facade & (tilt > tilt_tol)).tolist():
+        _finding(chk, 1001, p, gtype, f"facade tilted {tilt[p]:.3f}° from vertical > "
+                 f"{tilt_tol}°", tilt[p])
+    beyond = (ptype != SURFACE_GROUND) & (outside > protrusion_tol)
+    for p in np.flatnonzero(beyond).tolist():
+        _finding(chk, 1002, p, gtype, f"reaches {outside[p]:.3f} m beyond the footprint > "
+                 f"{protrusion_tol} m", outside[p])
+    return {"tilt_deg": np.where(facade, tilt, np.nan), "outside_m": outside}
+
+
+def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
+                     min_lod: float = 2) -> FeatureReport | None:
+    """Validate one building; None when it has no Building/BuildingPart geometry ≥ min_lod."""
+    geoms = validated_geometries(feature, min_lod)
+    if not geoms:
+        return None
+    rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
+    mesh = mesh_from_feature(feature, min_lod)
+    fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
+    rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
+    outside_v = bmqi.outside_distance(feature.vertices[:, :2], fp) if fp is not None \
+        else np.zeros(len(feature.vertices))
+    for oid, gi, g in geoms:
+        chk = check_geometry(g, feature.vertices)
+        gtype = g.get("type", "")
+        if chk.normals is not None:
+            ptype = _poly_types(feature, oid, gi, g, chk, mesh)
+            rep.measures[(oid, gi)] = _lod2_findings(chk, gtype, ptype, outside_v, tilt_tol,
+                                                     protrusion_tol)
+        for e in chk.errors:
+            e["object"], e["geometry"] = oid, gi
+        rep.errors += chk.errors
+        rep.primitives.append({"object": oid, "geometry": gi, "type": gtype,
+                               "lod": str(g.get("lod")), "validity": not chk.errors})
+    if mesh is not None and not (mesh.face_type == SURFACE_ROOF).any():
+        rep.warnings.append({"code": 1003, "description": LOD2_DESCRIPTIONS[1003], "id": "",
+                             "info": "LoD2 geometry without any roof surface (a box?)"})
+    return rep
+
+
+def validate_stream(stream: Iterable[Any], tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
+                    min_lod: float = 2) -> Iterator[tuple[Any, FeatureReport | None]]:
+    """(feature, report or None) for every feature of a stream, in order."""
+    for feature in stream:
+        yield feature, validate_feature(feature, tilt_tol, protrusion_tol, min_lod)
+
+
+def parameters(tilt_tol: float, protrusion_tol: float, min_lod: float) -> dict[str, Any]:
+    return {"snap_tol": SNAP_TOLERANCE, "planarity_d2p_tol": PLANARITY_D2P_TOL,
+            "planarity_n_tol": PLANARITY_N_TOL, "overlap_tol": -1, "tilt_tol_deg": tilt_tol,
+            "protrusion_tol_m": protrusion_tol, "min_lod": min_lod}
+
+
+def build_report(reports: list[FeatureReport], params: dict[str, Any], skipped: int = 0,
+                 input_name: str = "") -> dict[str, Any]:
+    """The whole report in val3dity's shape (``validity``, ``parameters``, ``all_errors``,
+    ``features``), plus the BMQI definition and the codes that are not checked."""
+    all_codes = sorted({c for r in reports for c in r.codes})
+    n_valid = sum(r.validity for r in reports)
+    scores = [r.bmqi.bmqi for r in reports if r.bmqi is not None]
+    return {
+        "type": "val3dity_report", "producer": "cityweaver validate", "input_file": input_name,
+        "validity": n_valid == len(reports),
+        "parameters": params,
+        "all_errors": all_codes,
+        "features_overview": [{"type": "Building", "total": len(reports), "valid": n_valid,
+                               "skipped_no_lod2": skipped}],
+        "errors_overview": [{"code": c, "description": DESCRIPTIONS_ALL[c], "count": n}
+                            for c, n in sorted(Counter(e["code"] for r in reports
+                                                       for e in r.errors).items())],
+        "checked_codes": IMPLEMENTED + sorted(LOD2_DESCRIPTIONS),
+        "not_checked": [{"code": c, "description": DESCRIPTIONS[c],
+                         "note": "not implemented: a geometry without reported errors may still "
+                                 "have this one"} for c in NOT_IMPLEMENTED],
+        "bmqi_overview": ({"median": float(np.median(scores)), "min": float(np.min(scores)),
+                           "mean": float(np.mean(scores))} if scores else {}),
+        "bmqi_definition": bmqi.definition(),
+        "features": [r.as_dict() for r in reports],
+    }
+
+
+# annotation ------------------------------------------------------------------------------------
+def _values_shape(geom: dict[str, Any], flat: list[int | None]) -> Any:
+    """Re-nest per-polygon semantic values like the geometry's boundaries."""
+    it = iter(flat)
+    b = geom.get("boundaries") or []
+    gtype = geom.get("type")
+    if gtype in SOLID_TYPES:
+        return [[next(it) for _ in shell] for shell in b]
+    if gtype in MULTISOLID_TYPES:
+        return [[[next(it) for _ in shell] for shell in solid] for solid in b]
+    return [next(it) for _ in b]
+
+
+def _round(x: float) -> float | None:
+    return None if not np.isfinite(x) else round(float(x), 3)
+
+
+def _annotate_geometry(geom: dict[str, Any], chk_sem: np.ndarray, meas: dict[str, np.ndarray]
+                       ) -> dict[str, Any]:
+    """A copy of the geometry whose semantic surfaces carry cw_tilt_deg / cw_outside_footprint_m.
+
+    Surfaces are split so that every polygon has its own semantic object (CityJSON shares them
+    between polygons), unless some surface has parent/children links, which splitting would
+    break; then each shared surface gets the maximum over its polygons.
+    """
+    sem = geom.get("semantics")
+    if not sem or not sem.get("surfaces"):
+        return geom
+    surfaces = sem["surfaces"]
+    g = dict(geom)
+    tilt, outside = meas["tilt_deg"], meas["outside_m"]
+    linked = any(("parent" in s or "children" in s) for s in surfaces)
+    if linked:
+        new = [dict(s) for s in surfaces]
+        for si in range(len(new)):
+            sel = chk_sem == si
+            if sel.any():
+                t = np.nanmax(tilt[sel]) if np.isfinite(tilt[sel]).any() else np.nan
+                if np.isfinite(t):
+                    new[si]["cw_tilt_deg"] = _round(t)
+                new[si]["cw_outside_footprint_m"] = _round(outside[sel].max())
+        g["semantics"] = {**sem, "surfaces": new}
+        return g
+    new, flat = [], []
+    for p, si in enumerate(chk_sem.tolist()):
+        if si < 0 or si >= len(surfaces):
+            flat.append(None)
+            continue
+        s = dict(surfaces[si])
+        if np.isfinite(tilt[p]):
+            s["cw_tilt_deg"] = _round(tilt[p])
+        s["cw_outside_footprint_m"] = _round(outside[p])
+        flat.append(len(new))
+        new.append(s)
+    g["semantics"] = {"surfaces": new, "values": _values_shape(geom, flat)}
+    return g
+
+
+def annotate_feature(feature: Any, rep: FeatureReport | None) -> Any:
+    """A copy of the feature with cw_* attributes on its buildings and semantic surfaces."""
+    if rep is None:
+        return feature
+    from cityweaver.geometry.surfaces import flatten_geometry
+
+    objects = {oid: dict(obj) for oid, obj in feature.city_objects.items()}
+    root = objects[feature.id]
+    attrs = dict(root.get("attributes") or {})
+    if rep.bmqi is not None:
+        attrs.update(cw_bmqi=round(rep.bmqi.bmqi, 4), cw_r_aa=round(rep.bmqi.r_aa, 4),
+                     cw_r_fv=round(rep.bmqi.r_fv, 4), cw_r_oe=round(rep.bmqi.r_oe, 4))
+    attrs["cw_errors"] = rep.codes
+    root["attributes"] = attrs
+    for (oid, gi), meas in rep.measures.items():
+        obj = objects[oid]
+        if oid != feature.id:
+            a = dict(obj.get("attributes") or {})
+            a["cw_errors"] = rep.object_codes(oid)
+            obj["attributes"] = a
+        geoms = list(obj["geometry"])
+        ss = flatten_geometry(geoms[gi])
+        geoms[gi] = _annotate_geometry(geoms[gi], ss.poly_sem, meas)
+        obj["geometry"] = geoms
+    return type(feature)(feature.id, objects, feature.vertices)
+
+
+__all__ = ["FeatureReport", "validate_feature", "validate_stream", "build_report",
+           "annotate_feature", "parameters", "validated_geometries"]
