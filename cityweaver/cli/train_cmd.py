@@ -1,0 +1,64 @@
+"""``cityweaver train``: parse options, run :func:`cityweaver.model.train.train`, report."""
+
+from __future__ import annotations
+
+import json
+
+import click
+
+from cityweaver.cli.common import handle_errors
+
+
+@click.command("train")
+@click.argument("dataset_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("-o", "--output", "run_dir", required=True, type=click.Path(file_okay=False),
+              help="Run folder: checkpoints, config.json, model.safetensors, metrics.jsonl.")
+@click.option("--config", "config", default="tiny", show_default=True,
+              help="Model config: tiny, small, base, or a JSON file.")
+@click.option("--steps", type=click.IntRange(min=1), help="Optimizer steps (default: one epoch).")
+@click.option("--epochs", type=click.FloatRange(min=0, min_open=True), help="Epochs instead of steps.")
+@click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR exactly.")
+@click.option("--device", default="auto", show_default=True,
+              type=click.Choice(["auto", "cpu", "cuda"]))
+@click.option("--seed", default=0, show_default=True, type=int)
+@click.option("--image-encoder", default="cnn", show_default=True,
+              help="cnn, clip:/local/dir (frozen) or clip-tune:/local/dir.")
+@click.option("--batch-size", default=16, show_default=True, type=click.IntRange(min=1))
+@click.option("--grad-accum", default=1, show_default=True, type=click.IntRange(min=1))
+@click.option("--lr", default=1e-4, show_default=True, type=float, help="Peak learning rate.")
+@click.option("--min-lr", default=1e-5, show_default=True, type=float)
+@click.option("--warmup", default=100, show_default=True, type=click.IntRange(min=1))
+@click.option("--eval-every", default=100, show_default=True, type=click.IntRange(min=1))
+@click.option("--save-every", default=100, show_default=True, type=click.IntRange(min=1),
+              help="Checkpoint interval: a kill loses at most this many steps.")
+@click.option("--log-every", default=10, show_default=True, type=click.IntRange(min=1))
+@click.option("--max-eval", default=512, show_default=True, type=click.IntRange(min=1),
+              help="Validation samples used per evaluation.")
+@click.option("--no-images", is_flag=True, help="Ablation: every sample gets the no-image token.")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1),
+              help="CPU threads (torch.set_num_threads).")
+@handle_errors
+def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs: float | None,
+          resume: bool, device: str, seed: int, image_encoder: str, batch_size: int,
+          grad_accum: int, lr: float, min_lr: float, warmup: int, eval_every: int,
+          save_every: int, log_every: int, max_eval: int, no_images: bool,
+          threads: int) -> None:
+    """Train the mesh generator on DATASET_DIR (from `cityweaver dataset`).
+
+    \b
+    Examples:
+      cityweaver train data/ds -o runs/tiny --config tiny --steps 2000 --lr 1e-3
+      cityweaver train data/ds -o runs/tiny --resume          # continue after a kill
+      torchrun --nproc_per_node 4 -m cityweaver train data/ds -o runs/base --config base
+    """
+    from cityweaver.model.train import TrainSettings
+    from cityweaver.model.train import train as run_training
+
+    settings = TrainSettings(config=config, steps=steps, epochs=epochs, batch_size=batch_size,
+                             grad_accum=grad_accum, lr=lr, min_lr=min_lr, warmup=warmup,
+                             eval_every=eval_every, save_every=save_every, log_every=log_every,
+                             max_eval=max_eval,
+                             seed=seed, device=device, image_encoder=image_encoder,
+                             use_images=not no_images, threads=threads)
+    final = run_training(dataset_dir, run_dir, settings, resume=resume)
+    click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)

@@ -1,0 +1,226 @@
+"""Constrained, batched top-p sampling of mesh token sequences with a KV cache.
+
+``sample(model, prompts, images, n_candidates)`` continues each footprint prompt
+(``BOS, floor triangles, SEP``) ``n_candidates`` times, all buildings and candidates in one batch
+(in chunks of ``batch_size`` rows). Prompts of different lengths are left-padded; padding is
+masked out of attention and positions start at each row's own first token, so a row decodes
+exactly as it would alone. Constraints applied to the logits at every step:
+
+- position k after SEP may only emit a coordinate of axis ``k % 3`` (x, y, z; in unified mode any
+  coordinate token), never PAD/BOS/SEP;
+- EOS only at a face boundary (k % 9 == 0) and after at least one face;
+- no face with a repeated vertex: the z of vertex 2 (3) is banned when its x, y equal those of an
+  earlier vertex of the face and that z would complete the duplicate;
+- a length cap: after ``max_faces`` faces (or when the model's ``max_len`` is reached) EOS is
+  forced, so every returned sequence ends with EOS.
+
+Finished rows are dropped from the batch (and from the KV cache) as they end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+
+from cityweaver.model.transformer import (
+    BOS,
+    EOS,
+    N_SLOTS,
+    N_SPECIAL,
+    PAD,
+    SEP,
+    KVCache,
+    MeshGenerator,
+)
+
+DEFAULT_IMAGE = 64
+
+
+def _normalise_prompt(p: np.ndarray) -> np.ndarray:
+    """Accept ``BOS … SEP``, or floor tokens alone (BOS/SEP added); reject anything else."""
+    p = np.asarray(p, dtype=np.int64).reshape(-1)
+    if len(p) == 0 or p[0] != BOS:
+        p = np.concatenate([[BOS], p])
+    if p[-1] != SEP:
+        p = np.concatenate([p, [SEP]])
+    body = p[1:-1]
+    if (body < N_SPECIAL).any() or len(body) % 9:
+        raise ValueError("a prompt is BOS, whole floor triangles (9 coordinate tokens each), SEP")
+    return p
+
+
+class _Rules:
+    """The per-step vocabulary masks of the constraints (same slot for every row)."""
+
+    def __init__(self, model: MeshGenerator, device: torch.device) -> None:
+        cfg = model.cfg
+        v = cfg.vocab_size
+        self.axis_masks = torch.zeros(3, v, dtype=torch.bool, device=device)
+        for a in range(3):
+            start = N_SPECIAL + (a * cfg.bins if cfg.tokenizer_mode == "axis" else 0)
+            self.axis_masks[a, start:start + cfg.bins] = True
+        self.eos_only = torch.zeros(v, dtype=torch.bool, device=device)
+        self.eos_only[EOS] = True
+        self.coord_or_eos = self.axis_masks[0] | self.eos_only
+
+    def allowed(self, k: int, cap: int, gen: torch.Tensor) -> torch.Tensor:
+        """(B, V) allowed tokens for generated position k given the tokens so far (B, k)."""
+        slot = k % 9
+        if k >= cap:
+            return self.eos_only.expand(gen.shape[0], -1)
+        base = self.coord_or_eos if (slot == 0 and k > 0) else self.axis_masks[slot % 3]
+        allowed = base.expand(gen.shape[0], -1)
+        if slot in (5, 8):
+            allowed = allowed.clone()
+            face = gen[:, k - slot:]  # (B, slot) tokens of the current face
+            xy = face[:, slot - 2:slot]
+            for prev in range(slot // 3):
+                same = (face[:, 3 * prev:3 * prev + 2] == xy).all(1)
+                rows = torch.nonzero(same).flatten()
+                allowed[rows, face[rows, 3 * prev + 2]] = False
+        return allowed
+
+
+def _top_p(logits: torch.Tensor, top_p: float, temperature: float,
+           gen: torch.Generator) -> torch.Tensor:
+    """Sample one token per row from the nucleus (greedy when temperature <= 0)."""
+    if temperature <= 0:
+        return logits.argmax(-1)
+    probs = torch.softmax(logits / temperature, dim=-1)
+    if top_p < 1.0:
+        sp, si = probs.sort(-1, descending=True)
+        drop = (sp.cumsum(-1) - sp) > top_p  # keeps at least the most likely token
+        sp = sp.masked_fill(drop, 0.0)
+        pick = torch.multinomial(sp, 1, generator=gen)
+        return si.gather(-1, pick).squeeze(-1)
+    return torch.multinomial(probs, 1, generator=gen).squeeze(-1)
+
+
+def _images_tensor(images: Sequence[np.ndarray | None] | None, n: int,
+                   device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack per-prompt images (None → the no-image token) into (n, S, S, 3) uint8 + mask."""
+    imgs = list(images) if images is not None else [None] * n
+    if len(imgs) != n:
+        raise ValueError(f"{len(imgs)} images for {n} prompts")
+    shape = next((np.asarray(i).shape for i in imgs if i is not None),
+                 (DEFAULT_IMAGE, DEFAULT_IMAGE, 3))
+    out = np.zeros((n,) + tuple(shape), dtype=np.uint8)
+    has = np.zeros(n, dtype=bool)
+    for j, im in enumerate(imgs):
+        if im is not None:
+            a = np.asarray(im)
+            if a.shape != shape:
+                raise ValueError(f"image {j} has shape {a.shape}, expected {shape}")
+            out[j], has[j] = a, True
+    return torch.from_numpy(out).to(device), torch.from_numpy(has).to(device)
+
+
+@torch.no_grad()
+def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
+           images: Sequence[np.ndarray | None] | None = None, n_candidates: int = 1,
+           top_p: float = 0.95, temperature: float = 1.0, max_faces: int = 200,
+           seed: int | None = 0, batch_size: int = 64, use_cache: bool = True,
+           ) -> list[np.ndarray]:
+    """Sample ``n_candidates`` continuations of every prompt.
+
+    Returns ``len(prompts) * n_candidates`` full sequences (prompt, generated tokens, EOS) as
+    int64 arrays, building-major: candidate c of prompt i is at ``i * n_candidates + c``.
+    ``images[i]`` is an (S, S, 3) uint8 crop or None. ``seed`` makes the draw reproducible.
+    ``use_cache=False`` recomputes the whole prefix every step (for benchmarks and tests).
+    """
+    model.eval()
+    device = next(model.parameters()).device
+    ps = [_normalise_prompt(p) for p in prompts]
+    img, has = _images_tensor(images, len(ps), device)
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(seed) if seed is not None else int(torch.seed() % 2**63))
+    rules = _Rules(model, device)
+    rows = [(i, c) for i in range(len(ps)) for c in range(n_candidates)]
+    out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(rows)
+    for start in range(0, len(rows), batch_size):
+        chunk = rows[start:start + batch_size]
+        bidx = sorted({i for i, _ in chunk})
+        memory = model.encode(img[bidx], has[bidx])
+        where = {b: j for j, b in enumerate(bidx)}
+        mem_rows = memory[torch.tensor([where[i] for i, _ in chunk], device=device)]
+        seqs = _decode_chunk(model, [ps[i] for i, _ in chunk], mem_rows, rules, top_p,
+                             temperature, max_faces, gen, use_cache)
+        for j, s in enumerate(seqs):
+            out[start + j] = s
+    return out
+
+
+def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch.Tensor,
+                  rules: _Rules, top_p: float, temperature: float, max_faces: int,
+                  gen: torch.Generator, use_cache: bool) -> list[np.ndarray]:
+    """Decode one batch of rows to EOS; returns each row's full sequence."""
+    device = memory.device
+    dec = model.decoder
+    b = len(prompts)
+    plen = np.array([len(p) for p in prompts])
+    p_max = int(plen.max())
+    if p_max >= dec.cfg.max_len:
+        raise ValueError(f"prompt of {p_max} tokens does not fit max_len {dec.cfg.max_len}")
+    cap = 9 * min(max_faces, (dec.cfg.max_len - p_max - 1) // 9)
+    toks = np.full((b, p_max), PAD, dtype=np.int64)
+    for j, p in enumerate(prompts):
+        toks[j, p_max - len(p):] = p
+    pad = torch.from_numpy(p_max - plen).to(device)  # left padding per row
+    total = p_max + cap + 1
+    valid = torch.arange(total, device=device)[None, :] >= pad[:, None]  # (B, L) real keys
+    padded = bool((pad > 0).any())
+    seq = torch.from_numpy(toks).to(device)
+    gen_toks = torch.zeros((b, 0), dtype=torch.long, device=device)
+    active = torch.arange(b, device=device)
+    results: list[np.ndarray | None] = [None] * b
+    cache = dec.new_cache(total) if use_cache else None
+    logits = _forward(dec, seq, memory, pad, valid, padded, cache, 0)
+    for k in range(cap + 1):
+        allowed = rules.allowed(k, cap, gen_toks)
+        nxt = _top_p(logits.float().masked_fill(~allowed, float("-inf")), top_p, temperature,
+                     gen)
+        gen_toks = torch.cat([gen_toks, nxt[:, None]], 1)
+        done = nxt == EOS
+        if bool(done.any()):
+            for r in torch.nonzero(done).flatten().tolist():
+                row = int(active[r])
+                results[row] = np.concatenate([prompts[row],
+                                               gen_toks[r].cpu().numpy().astype(np.int64)])
+            keep = torch.nonzero(~done).flatten()
+            if len(keep) == 0:
+                break
+            active, gen_toks, memory = active[keep], gen_toks[keep], memory[keep]
+            pad, valid, seq = pad[keep], valid[keep], seq[keep]
+            nxt = nxt[keep]
+            if cache is not None:
+                cache.reorder(keep)
+        seq = torch.cat([seq, nxt[:, None]], 1)
+        if cache is not None:
+            # generated token k sits in the body (part 1) at triangle slot k % 9
+            slot = torch.full_like(nxt[:, None], N_SLOTS + k % 9)
+            logits = _forward(dec, nxt[:, None], memory, pad, valid, padded, cache,
+                              p_max + k, slot)
+        else:
+            logits = _forward(dec, seq, memory, pad, valid, padded, None, 0)
+    return [r if r is not None else np.zeros(0, np.int64) for r in results]
+
+
+def _forward(dec, x: torch.Tensor, memory: torch.Tensor, pad: torch.Tensor, valid: torch.Tensor,
+             padded: bool, cache: KVCache | None, start: int,
+             slots: torch.Tensor | None = None) -> torch.Tensor:
+    """Last-position logits of x (B, T) placed at absolute positions start..start+T-1."""
+    t = x.shape[1]
+    pos = (torch.arange(start, start + t, device=x.device)[None, :] - pad[:, None]).clamp_min(0)
+    mask = None
+    if padded:
+        keys = valid[:, : start + t]  # (B, L)
+        if t == 1:
+            mask = keys[:, None, None, :]
+        else:
+            causal = torch.ones(t, start + t, dtype=torch.bool, device=x.device).tril(start)
+            eye = torch.eye(t, start + t, dtype=torch.bool, device=x.device)
+            mask = ((causal[None] & keys[:, None, :]) | eye[None])[:, None]
+    h = dec.hidden(x, memory, pos, mask, cache, slots)
+    return dec.head(h[:, -1])

@@ -1,0 +1,535 @@
+"""The training loop behind ``cityweaver train`` (nanoGPT-shaped: one loop, no framework).
+
+Loss = CE(next mesh token; prompt excluded, EOS included) + λ·InfoNCE(pooled decoder state,
+pooled image tokens) — our reading of the paper's cross-modal term (eq. 5): it pulls the
+decoder's summary of the mesh towards the embedding of its own aerial crop and away from the
+other crops in the batch, so the image must inform what is generated. λ moves linearly from
+``lambda_max`` (0.5) to ``lambda_min`` (0.1) over the run: alignment first, then the mesh.
+
+Exact resume: the data order is a pure function of (seed, step) — per-epoch permutations from
+``numpy.random.default_rng([seed, epoch])`` — so a checkpoint needs only the step, the weights,
+the AdamW moments and the torch RNG state (dropout). Checkpoints go to ``RUN_DIR/ckpt/step-N/``
+and ``RUN_DIR/latest.json`` is replaced atomically afterwards, so a kill at any moment leaves a
+complete checkpoint at most ``save_every`` steps old.
+
+DDP: launched by ``torchrun --nproc_per_node G -m cityweaver train ...`` (WORLD_SIZE set), each
+rank takes every G-th micro-batch, gradients are all-reduced by DistributedDataParallel, rank 0
+logs and saves.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from cityweaver.errors import InputError
+from cityweaver.model.checkpoint import (
+    config_by_name,
+    load_optimizer,
+    read_config,
+    save_model,
+    save_optimizer,
+    write_json,
+)
+from cityweaver.model.encoders import parse_encoder_option
+from cityweaver.model.transformer import PAD, MeshGenerator, ModelConfig
+
+N_SPECIAL = 4
+
+
+@dataclass
+class TrainSettings:
+    """Everything that decides a run; stored in config.json and checked on --resume."""
+
+    config: str = "tiny"
+    steps: int | None = None
+    epochs: float | None = None
+    batch_size: int = 16
+    grad_accum: int = 1
+    lr: float = 1e-4
+    min_lr: float = 1e-5
+    warmup: int = 100
+    weight_decay: float = 0.1
+    grad_clip: float = 1.0
+    lambda_max: float = 0.5
+    lambda_min: float = 0.1
+    nce_temperature: float = 0.07
+    eval_every: int = 100
+    save_every: int = 100
+    log_every: int = 10
+    max_eval: int = 512
+    seed: int = 0
+    device: str = "auto"
+    image_encoder: str = "cnn"
+    use_images: bool = True
+    threads: int = 2
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+# ----- data ------------------------------------------------------------------------------
+
+
+class Batch:
+    """Right-padded token batch plus images, on a device."""
+
+    def __init__(self, samples: list[Any], device: torch.device, use_images: bool) -> None:
+        lens = [len(s.tokens) for s in samples]
+        t = max(lens)
+        toks = np.zeros((len(samples), t), dtype=np.int64)
+        for i, s in enumerate(samples):
+            toks[i, : lens[i]] = s.tokens
+        self.tokens = torch.from_numpy(toks).to(device)
+        self.images = torch.from_numpy(np.stack([np.asarray(s.image) for s in samples])).to(device)
+        has = np.array([bool(s.has_image) for s in samples]) & use_images
+        self.has_image = torch.from_numpy(has).to(device)
+        prompt = torch.tensor([int(s.prompt_len) for s in samples], device=device)
+        pos = torch.arange(1, t, device=device)
+        # target j+1 counts when it is past the prompt and not padding
+        self.mask = (pos[None, :] >= prompt[:, None]) & (self.tokens[:, 1:] != PAD)
+        self.n_tokens = int(self.mask.sum())
+
+
+def load_split(dataset_dir: Path, split: str) -> Any:
+    """The dataset module's split (training augmentation off: see TrainSettings.augment)."""
+    from cityweaver.dataset import load_split as ds_load
+
+    return ds_load(dataset_dir, split, augment=False)
+
+
+def read_manifest(dataset_dir: Path) -> tuple[dict[str, Any], str]:
+    """manifest.json and its sha256 (recorded in the checkpoint config)."""
+    path = dataset_dir / "manifest.json"
+    try:
+        raw = path.read_bytes()
+        return json.loads(raw), hashlib.sha256(raw).hexdigest()
+    except FileNotFoundError as e:
+        raise InputError("not a dataset directory (no manifest.json)", path=str(dataset_dir)) from e
+    except json.JSONDecodeError as e:
+        raise InputError(f"manifest.json is not valid JSON: {e.msg}", path=str(path),
+                         line=e.lineno) from e
+
+
+def usable_indices(ds: Any, max_len: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of samples that fit ``max_len`` (longer ones are skipped) and their lengths."""
+    lens = np.array([len(ds[i].tokens) for i in range(len(ds))], dtype=np.int64)
+    keep = np.flatnonzero((lens <= max_len) & (lens >= 3))
+    return keep, lens[keep]
+
+
+def epoch_batches(keep: np.ndarray, lens: np.ndarray, batch: int, seed: int,
+                  epoch: int) -> list[np.ndarray]:
+    """Batches of one epoch: shuffled, then sorted by length within chunks of 32 batches
+    (less padding), then the batches shuffled again; pure function of (seed, epoch)."""
+    rng = np.random.default_rng([seed, epoch])
+    perm = rng.permutation(len(keep))
+    chunk = batch * 32
+    ordered = []
+    for c in range(0, len(perm), chunk):
+        part = perm[c:c + chunk]
+        ordered.append(part[np.argsort(lens[part], kind="stable")])
+    perm = np.concatenate(ordered)
+    n = len(perm) // batch
+    if n == 0:
+        raise InputError(f"training split has {len(keep)} usable samples, fewer than one batch "
+                         f"of {batch}")
+    batches = [keep[perm[i * batch:(i + 1) * batch]] for i in range(n)]
+    order = rng.permutation(n)
+    return [batches[i] for i in order]
+
+
+class BatchStream:
+    """Micro-batch number k → sample indices, deterministic across runs and resumes."""
+
+    def __init__(self, keep: np.ndarray, lens: np.ndarray, batch: int, seed: int) -> None:
+        self.keep, self.lens, self.batch, self.seed = keep, lens, batch, seed
+        self._cache: dict[int, list[np.ndarray]] = {}
+        self.per_epoch = len(keep) // batch
+
+    def __call__(self, k: int) -> np.ndarray:
+        epoch, pos = divmod(k, self.per_epoch)
+        if epoch not in self._cache:
+            self._cache = {epoch: epoch_batches(self.keep, self.lens, self.batch, self.seed,
+                                                epoch)}
+        return self._cache[epoch][pos]
+
+
+# ----- loss --------------------------------------------------------------------------------
+
+
+def lm_loss(logits: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean CE over mesh tokens and the number of correctly predicted ones."""
+    lg = logits[:, :-1][batch.mask].float()
+    tgt = batch.tokens[:, 1:][batch.mask]
+    ce = F.cross_entropy(lg, tgt)
+    return ce, (lg.argmax(-1) == tgt).sum()
+
+
+def contrastive_loss(model: MeshGenerator, hidden: torch.Tensor, memory: torch.Tensor,
+                     batch: Batch, temperature: float) -> torch.Tensor:
+    """Symmetric InfoNCE between pooled decoder states and pooled image tokens (rows with an
+    image only; zero when fewer than two such rows)."""
+    rows = batch.has_image
+    if int(rows.sum()) < 2:
+        return hidden.new_zeros(())
+    m = batch.mask[rows].unsqueeze(-1).to(hidden.dtype)
+    h = (hidden[rows][:, :-1] * m).sum(1) / m.sum(1).clamp_min(1.0)
+    t = F.normalize(model.text_proj(h).float(), dim=-1)
+    i = F.normalize(model.image_proj(memory[rows].mean(1)).float(), dim=-1)
+    logits = t @ i.T / temperature
+    target = torch.arange(len(t), device=t.device)
+    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
+
+
+def lr_at(step: int, total: int, s: TrainSettings) -> float:
+    """Linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``total``."""
+    if step < s.warmup:
+        return s.lr * (step + 1) / s.warmup
+    progress = min(1.0, (step - s.warmup) / max(1, total - s.warmup))
+    return s.min_lr + 0.5 * (s.lr - s.min_lr) * (1.0 + math.cos(math.pi * progress))
+
+
+def lambda_at(step: int, total: int, s: TrainSettings) -> float:
+    """λ of the cross-modal term: linear from lambda_max to lambda_min (both in [0.1, 0.5])."""
+    frac = min(1.0, step / max(1, total - 1))
+    lam = s.lambda_max + (s.lambda_min - s.lambda_max) * frac
+    return min(max(lam, min(s.lambda_min, s.lambda_max)), max(s.lambda_min, s.lambda_max))
+
+
+# ----- evaluation ------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def evaluate(model: MeshGenerator, ds: Any, idx: np.ndarray, s: TrainSettings,
+             device: torch.device) -> dict[str, float]:
+    """Token-weighted validation CE and next-token accuracy over (at most max_eval) samples."""
+    was = model.training
+    model.eval()
+    idx = idx[: s.max_eval]
+    tot_loss = tot_ok = tot_n = 0.0
+    for c in range(0, len(idx), s.batch_size):
+        b = Batch([ds[int(i)] for i in idx[c:c + s.batch_size]], device, s.use_images)
+        with _autocast(device):
+            logits, _, _ = model(b.tokens, b.images, b.has_image)
+        ce, ok = lm_loss(logits, b)
+        tot_loss += float(ce) * b.n_tokens
+        tot_ok += float(ok)
+        tot_n += b.n_tokens
+    model.train(was)
+    return {"val_loss": tot_loss / max(tot_n, 1), "val_acc": tot_ok / max(tot_n, 1),
+            "val_tokens": int(tot_n)}
+
+
+def axis_frequency_baseline(train: Any, train_idx: np.ndarray, val: Any,
+                            val_idx: np.ndarray) -> float:
+    """Accuracy of the unconditional baseline that predicts, at each mesh position, the most
+    frequent training token of that position's slot (x/y/z of vertex 1–3, or EOS at a face
+    boundary) — what a model that ignores footprint and image could reach by counting."""
+    def slots(ds: Any, idx: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+        for i in idx:
+            s = ds[int(i)]
+            tgt = np.asarray(s.tokens[s.prompt_len:], dtype=np.int64)
+            yield tgt, np.arange(len(tgt)) % 9
+
+    counts = np.zeros((9, int(max(int(np.max(train[int(i)].tokens)) for i in train_idx)) + 2))
+    for tgt, slot in slots(train, train_idx):
+        np.add.at(counts, (slot, np.minimum(tgt, counts.shape[1] - 1)), 1)
+    best = counts.argmax(1)
+    ok = n = 0
+    for tgt, slot in slots(val, val_idx):
+        ok += int((best[slot] == tgt).sum())
+        n += len(tgt)
+    return ok / max(n, 1)
+
+
+# ----- the run -------------------------------------------------------------------------------
+
+
+def _autocast(device: torch.device):
+    if device.type == "cuda":
+        return torch.autocast("cuda", dtype=torch.bfloat16)
+    return torch.autocast("cpu", enabled=False)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise InputError("--device cuda but no CUDA device is available")
+    if name not in ("cpu", "cuda"):
+        raise InputError(f"--device must be auto, cpu or cuda, not {name!r}")
+    return torch.device(name)
+
+
+class Dist:
+    """torchrun's environment, or a single process."""
+
+    def __init__(self) -> None:
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        self.local = int(os.environ.get("LOCAL_RANK", "0"))
+        self.main = self.rank == 0
+
+    def init(self, device: torch.device) -> torch.device:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+            if device.type == "cuda":
+                torch.cuda.set_device(self.local)
+                return torch.device("cuda", self.local)
+        return device
+
+    def close(self) -> None:
+        if self.world > 1:
+            import torch.distributed as dist
+
+            dist.destroy_process_group()
+
+
+def write_json_lines(path: Path, lines: list[str]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(ln + "\n" for ln in lines))
+    os.replace(tmp, path)
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _fmt_eta(sec: float) -> str:
+    sec = int(sec)
+    return f"{sec // 3600}h{sec // 60 % 60:02d}m" if sec >= 3600 else f"{sec // 60}m{sec % 60:02d}s"
+
+
+class Trainer:
+    """One training run: setup, the step loop, evaluation, checkpoints."""
+
+    def __init__(self, dataset_dir: str | Path, run_dir: str | Path, s: TrainSettings,
+                 resume: bool = False) -> None:
+        self.s, self.dist = s, Dist()
+        self.dataset_dir, self.run_dir = Path(dataset_dir), Path(run_dir)
+        torch.set_num_threads(max(1, s.threads))
+        self.device = self.dist.init(pick_device(s.device))
+        self.manifest, self.manifest_hash = read_manifest(self.dataset_dir)
+        self.resume_from = self._find_resume() if resume else None
+        if self.resume_from is not None:
+            self._check_resume_settings()
+        self.train_ds = load_split(self.dataset_dir, "train")
+        self.val_ds = load_split(self.dataset_dir, "val")
+        self.cfg = self._model_config()
+        self.train_idx, lens = usable_indices(self.train_ds, self.cfg.max_len)
+        self.val_idx, _ = usable_indices(self.val_ds, self.cfg.max_len)
+        if len(self.train_idx) == 0:
+            raise InputError("no training sample fits the model's max_len", path=str(dataset_dir))
+        self.batches = BatchStream(self.train_idx, lens, s.batch_size, s.seed)
+        self.total = self._total_steps()
+        torch.manual_seed(s.seed)
+        self.model = MeshGenerator(self.cfg).to(self.device)
+        self.opt = self._optimizer()
+        self.step = 0
+        if self.resume_from is not None:
+            self._load_checkpoint(self.resume_from)
+        self.net = self.model
+        if self.dist.world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self.net = DDP(self.model, device_ids=ids)
+
+    # -- setup helpers
+    def _model_config(self) -> ModelConfig:
+        cfg = config_by_name(self.s.config)
+        tok = self.manifest.get("tokenizer", {})
+        cfg.bins = int(tok.get("bins", cfg.bins))
+        cfg.tokenizer_mode = str(tok.get("mode", cfg.tokenizer_mode))
+        if self.s.image_encoder != "cnn":
+            cfg.image_encoder = parse_encoder_option(self.s.image_encoder)
+        for k, v in self.s.overrides.items():
+            setattr(cfg, k, v)
+        return cfg
+
+    def _total_steps(self) -> int:
+        per_epoch = self.batches.per_epoch / (self.s.grad_accum * self.dist.world)
+        if self.s.steps is not None:
+            return int(self.s.steps)
+        if self.s.epochs is not None:
+            return max(1, math.ceil(self.s.epochs * per_epoch))
+        return max(1, math.ceil(per_epoch))  # one epoch by default
+
+    def _optimizer(self) -> torch.optim.Optimizer:
+        """AdamW, weight decay on matrices only; ``self.names`` follows the optimizer's
+        parameter order (how the checkpoint names each moment tensor)."""
+        params = [(n, p) for n, p in self.model.named_parameters() if p.requires_grad]
+        decay = [(n, p) for n, p in params if p.dim() >= 2]
+        other = [(n, p) for n, p in params if p.dim() < 2]
+        self.names = [n for n, _ in decay + other]
+        decay, other = [p for _, p in decay], [p for _, p in other]
+        return torch.optim.AdamW([{"params": decay, "weight_decay": self.s.weight_decay},
+                                  {"params": other, "weight_decay": 0.0}],
+                                 lr=self.s.lr, betas=(0.9, 0.95), fused=False, foreach=False)
+
+    # -- checkpoints
+    def _find_resume(self) -> Path | None:
+        latest = self.run_dir / "latest.json"
+        if not latest.is_file():
+            _log(f"cityweaver train: no checkpoint in {self.run_dir}, starting from scratch")
+            return None
+        return self.run_dir / json.loads(latest.read_text())["dir"]
+
+    def _check_resume_settings(self) -> None:
+        saved = read_config(self.resume_from)["training"]
+        keys = ("config", "steps", "epochs", "batch_size", "grad_accum", "seed", "lr", "min_lr",
+                "warmup", "use_images", "image_encoder")
+        diff = [k for k in keys if saved.get(k) != asdict(self.s).get(k)]
+        if diff:
+            raise InputError(f"--resume with settings that differ from the run's: {diff}",
+                             path=str(self.run_dir))
+
+    def _config_extra(self) -> dict[str, Any]:
+        return {"tokenizer": self.manifest.get("tokenizer", {"bins": self.cfg.bins,
+                                                             "mode": self.cfg.tokenizer_mode}),
+                "training": asdict(self.s), "step": self.step, "total_steps": self.total,
+                "dataset": {"path": str(self.dataset_dir), "manifest_sha256": self.manifest_hash}}
+
+    def save_checkpoint(self) -> None:
+        if not self.dist.main:
+            return
+        name = f"ckpt/step-{self.step:07d}"
+        d = self.run_dir / name
+        d.mkdir(parents=True, exist_ok=True)
+        extra = self._config_extra()
+        save_model(self.model, d, extra)
+        rng = {"torch": torch.get_rng_state()}
+        if self.device.type == "cuda":
+            rng["cuda"] = torch.cuda.get_rng_state(self.device)
+        opt_meta = save_optimizer(self.opt, self.names, d / "optimizer.safetensors", rng)
+        write_json(d / "trainer.json", {"step": self.step, "total": self.total,
+                                        "optimizer": opt_meta})
+        write_json(self.run_dir / "latest.json", {"step": self.step, "dir": name})
+        save_model(self.model, self.run_dir, extra)  # the usable model at the top of RUN_DIR
+        for old in (self.run_dir / "ckpt").glob("step-*"):
+            if old.name != d.name:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def _load_checkpoint(self, d: Path) -> None:
+        from safetensors.torch import load_file
+
+        tensors = load_file(str(d / "model.safetensors"))
+        self.model.load_state_dict(tensors, strict=False)
+        meta = json.loads((d / "trainer.json").read_text())
+        rng = load_optimizer(self.opt, self.names, d / "optimizer.safetensors",
+                             meta["optimizer"])
+        torch.set_rng_state(rng["torch"])
+        if "cuda" in rng and self.device.type == "cuda":
+            torch.cuda.set_rng_state(rng["cuda"], self.device)
+        self.step = int(meta["step"])
+        self._trim_metrics()
+        _log(f"cityweaver train: resumed from {d} at step {self.step}")
+
+    def _trim_metrics(self) -> None:
+        """Drop metrics logged after the checkpoint (the killed run's lost steps)."""
+        path = self.run_dir / "metrics.jsonl"
+        if not path.is_file() or not self.dist.main:
+            return
+        keep = [ln for ln in path.read_text().splitlines()
+                if ln.strip() and json.loads(ln).get("step", 0) <= self.step]
+        write_json_lines(path, keep)
+
+    # -- the loop
+    def log_metrics(self, rec: dict[str, Any]) -> None:
+        if self.dist.main:
+            with open(self.run_dir / "metrics.jsonl", "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+
+    def train_step(self) -> dict[str, float]:
+        s = self.s
+        lr, lam = lr_at(self.step, self.total, s), lambda_at(self.step, self.total, s)
+        for g in self.opt.param_groups:
+            g["lr"] = lr
+        self.opt.zero_grad(set_to_none=True)
+        tot = {"loss": 0.0, "ce": 0.0, "nce": 0.0, "ok": 0.0, "tokens": 0.0, "mesh_tokens": 0.0}
+        for a in range(s.grad_accum):
+            k = (self.step * s.grad_accum + a) * self.dist.world + self.dist.rank
+            b = Batch([self.train_ds[int(i)] for i in self.batches(k)], self.device,
+                      s.use_images)
+            with _autocast(self.device):
+                logits, hidden, memory = self.net(b.tokens, b.images, b.has_image)
+                ce, ok = lm_loss(logits, b)
+                nce = contrastive_loss(self.model, hidden, memory, b, s.nce_temperature)
+                loss = ce + lam * nce
+            (loss / s.grad_accum).backward()
+            for key, val in (("loss", loss), ("ce", ce), ("nce", nce)):
+                tot[key] += float(val.detach()) / s.grad_accum
+            tot["ok"] += float(ok)
+            tot["mesh_tokens"] += b.n_tokens
+            tot["tokens"] += int((b.tokens != PAD).sum())
+        gnorm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), s.grad_clip)
+        self.opt.step()
+        self.step += 1
+        tot.update(lr=lr, **{"lambda": lam}, grad_norm=float(gnorm))
+        return tot
+
+    def run(self) -> dict[str, Any]:
+        s = self.s
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        if self.dist.main:
+            _log(f"cityweaver train: {self.cfg.name} ({self.model.num_parameters() / 1e6:.2f} M "
+                 f"params) on {self.device}, {len(self.train_idx)} train / {len(self.val_idx)} "
+                 f"val samples, {self.total} steps, batch {s.batch_size}×{s.grad_accum}"
+                 f"×{self.dist.world}")
+        self.model.train()
+        t0, seen, last = time.time(), 0.0, {}
+        start_step = self.step
+        if self.step == 0:
+            ev = evaluate(self.model, self.val_ds, self.val_idx, s, self.device)
+            ev["step"] = 0
+            self.log_metrics(ev)
+            if self.dist.main:
+                _log(f"step 0 val_loss {ev['val_loss']:.4f} val_acc {ev['val_acc']:.4f}")
+        while self.step < self.total:
+            rec = self.train_step()
+            seen += rec["tokens"]
+            if self.step % s.log_every == 0 or self.step == self.total:
+                el = time.time() - t0
+                tps = seen / max(el, 1e-9)
+                eta = el / max(self.step - start_step, 1) * (self.total - self.step)
+                last = {"step": self.step, "loss": rec["loss"], "ce": rec["ce"],
+                        "contrastive": rec["nce"], "lambda": rec["lambda"], "lr": rec["lr"],
+                        "train_acc": rec["ok"] / max(rec["mesh_tokens"], 1.0),
+                        "grad_norm": rec["grad_norm"], "tokens_per_s": tps, "elapsed_s": el}
+                self.log_metrics(last)
+                if self.dist.main:
+                    _log(f"step {self.step}/{self.total} loss {rec['loss']:.4f} "
+                         f"(ce {rec['ce']:.4f} nce {rec['nce']:.3f}) lr {rec['lr']:.2e} "
+                         f"{tps:.0f} tok/s ETA {_fmt_eta(eta)}")
+            if self.step % s.eval_every == 0 or self.step == self.total:
+                ev = evaluate(self.model, self.val_ds, self.val_idx, s, self.device)
+                ev["step"] = self.step
+                self.log_metrics(ev)
+                if self.dist.main:
+                    _log(f"step {self.step} val_loss {ev['val_loss']:.4f} "
+                         f"val_acc {ev['val_acc']:.4f}")
+                last.update(ev)
+            if self.step % s.save_every == 0 or self.step == self.total:
+                self.save_checkpoint()
+        self.dist.close()
+        return last
+
+
+def train(dataset_dir: str | Path, run_dir: str | Path, settings: TrainSettings,
+          resume: bool = False) -> dict[str, Any]:
+    """Train (or resume) a model; returns the last logged metrics."""
+    return Trainer(dataset_dir, run_dir, settings, resume).run()

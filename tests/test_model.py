@@ -1,0 +1,155 @@
+"""Transformer, KV cache, image encoders and checkpoints."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from cityweaver.errors import InputError
+from cityweaver.model.checkpoint import config_by_name, load_model, save_model
+from cityweaver.model.encoders import parse_encoder_option
+from cityweaver.model.transformer import MeshGenerator, ModelConfig, token_slots
+
+torch.set_num_threads(1)
+
+
+def small_cfg(**kw) -> ModelConfig:
+    base = {"name": "t", "d_model": 32, "n_layers": 2, "n_heads": 4, "d_ff": 64, "max_len": 128,
+            "dropout": 0.0, "contrastive_dim": 16,
+            "image_encoder": {"type": "cnn", "channels": [8, 16], "grid": 4}}
+    base.update(kw)
+    return ModelConfig(**base)
+
+
+@pytest.mark.parametrize("name,lo,hi", [("tiny", 1e6, 5e6), ("small", 15e6, 25e6),
+                                        ("base", 100e6, 140e6)])
+def test_config_sizes(name, lo, hi):
+    n = MeshGenerator(config_by_name(name)).num_parameters()
+    assert lo <= n <= hi, n
+
+
+@pytest.mark.parametrize("positions", ["learned", "rope"])
+def test_kv_cache_matches_full_forward(positions):
+    """Logits from incremental decoding with the cache equal the full causal forward pass."""
+    torch.manual_seed(0)
+    m = MeshGenerator(small_cfg(positions=positions)).eval()
+    toks = torch.randint(4, m.cfg.vocab_size, (2, 20))
+    img = torch.randint(0, 255, (2, 16, 16, 3), dtype=torch.uint8)
+    has = torch.tensor([True, False])
+    with torch.no_grad():
+        full, _, mem = m(toks, img, has)
+        cache = m.decoder.new_cache(32)
+        sl = token_slots(toks)
+        step = [m.decoder(toks[:, :7], mem, cache=cache, slots=sl[:, :7])]
+        for i in range(7, 20):
+            step.append(m.decoder(toks[:, i:i + 1], mem, cache=cache, slots=sl[:, i:i + 1]))
+        inc = torch.cat(step, 1)
+    assert cache.length == 20
+    assert torch.allclose(full, inc, atol=1e-4)
+    # the cross-attention keys/values were computed once and kept
+    assert cache.layers[0].cross_k.shape[2] == mem.shape[1]
+
+
+def test_token_slots():
+    """Slots follow the x/y/z rhythm of triangles across the SEP, specials get slot 9."""
+    floor = list(range(4, 13))
+    toks = torch.tensor([[1, *floor, 3, *floor, *floor, 2, 0]])
+    sl = token_slots(toks)[0].tolist()
+    assert sl[0] == 9 and sl[1:10] == list(range(9)) and sl[10] == 19
+    assert sl[11:29] == [10 + i % 9 for i in range(18)] and sl[29:] == [19, 19]
+
+
+def test_causality():
+    """Changing a later token never changes earlier logits."""
+    torch.manual_seed(0)
+    m = MeshGenerator(small_cfg()).eval()
+    a = torch.randint(4, 100, (1, 16))
+    b = a.clone()
+    b[0, 10:] = 7
+    img, has = torch.zeros(1, 16, 16, 3, dtype=torch.uint8), torch.tensor([False])
+    with torch.no_grad():
+        la, lb = m(a, img, has)[0], m(b, img, has)[0]
+    assert torch.allclose(la[0, :10], lb[0, :10], atol=1e-5)
+    assert not torch.allclose(la[0, 10:], lb[0, 10:])
+
+
+def test_no_image_token_and_image_matters():
+    """Rows without an image get the learned token everywhere; real images differ per image."""
+    torch.manual_seed(0)
+    m = MeshGenerator(small_cfg()).eval()
+    img = torch.randint(0, 255, (3, 16, 16, 3), dtype=torch.uint8)
+    out = m.encode(img, torch.tensor([True, True, False]))
+    assert out.shape == (3, 16, 32)
+    assert torch.allclose(out[2], m.encoder.no_image.expand(16, 32))
+    assert not torch.allclose(out[0], out[1])
+
+
+def test_checkpoint_roundtrip(tmp_path):
+    torch.manual_seed(0)
+    m = MeshGenerator(small_cfg(positions="rope")).eval()
+    save_model(m, tmp_path / "m", {"tokenizer": {"bins": 128, "mode": "axis"}})
+    meta = json.loads((tmp_path / "m" / "config.json").read_text())
+    assert meta["model"]["positions"] == "rope" and meta["tokenizer"]["bins"] == 128
+    m2 = load_model(tmp_path / "m")
+    assert m2.meta["tokenizer"]["mode"] == "axis" and m2.config.vocab_mode == "axis"
+    for (k, a), (_, b) in zip(m.state_dict().items(), m2.state_dict().items(), strict=True):
+        assert torch.equal(a, b), k
+    # the head stays tied to the embedding after loading
+    assert m2.decoder.head.weight.data_ptr() == m2.decoder.tok.weight.data_ptr()
+
+
+def test_checkpoint_rejects_foreign_files(tmp_path):
+    (tmp_path / "config.json").write_text('{"hello": 1}')
+    with pytest.raises(InputError, match="not a cityweaver model"):
+        load_model(tmp_path)
+    (tmp_path / "config.json").write_text("{nope")
+    with pytest.raises(InputError, match="not valid JSON"):
+        load_model(tmp_path)
+    save_model(MeshGenerator(small_cfg()), tmp_path / "ok")
+    (tmp_path / "ok" / "model.safetensors").write_bytes(b"\x80\x04pickle?")
+    with pytest.raises(InputError, match="cannot read model weights"):
+        load_model(tmp_path / "ok")
+
+
+def test_encoder_option_parsing():
+    assert parse_encoder_option("cnn") == {"type": "cnn"}
+    assert parse_encoder_option("clip:/x") == {"type": "clip", "path": "/x", "freeze": True}
+    assert parse_encoder_option("clip-tune:/x")["freeze"] is False
+    with pytest.raises(InputError):
+        parse_encoder_option("resnet")
+
+
+def test_clip_encoder_from_local_dir(tmp_path):
+    """A tiny random CLIP vision tower saved to disk loads through the same code path as a real
+    one; the checkpoint then rebuilds it without the original directory."""
+    transformers = pytest.importorskip("transformers")
+    cfg = transformers.CLIPVisionConfig(hidden_size=32, intermediate_size=64,
+                                        num_hidden_layers=2, num_attention_heads=4,
+                                        image_size=32, patch_size=8)
+    transformers.CLIPVisionModel(cfg).save_pretrained(tmp_path / "clip")
+    mcfg = small_cfg(image_encoder=parse_encoder_option(f"clip:{tmp_path / 'clip'}"))
+    torch.manual_seed(0)
+    m = MeshGenerator(mcfg).eval()
+    assert not any(p.requires_grad for p in m.encoder.clip.parameters())  # frozen
+    img = torch.randint(0, 255, (2, 48, 48, 3), dtype=torch.uint8)  # resized to 32 inside
+    has = torch.tensor([True, False])
+    mem = m.encode(img, has)
+    assert mem.shape == (2, 17, 32)  # 16 patches + class token
+    save_model(m, tmp_path / "run")
+    (tmp_path / "clip" / "config.json").unlink()  # the original folder is no longer needed
+    m2 = load_model(tmp_path / "run")
+    with torch.no_grad():
+        assert torch.allclose(m2.encode(img, has), mem, atol=1e-5)
+    with pytest.raises(InputError, match="local directory"):
+        MeshGenerator(small_cfg(image_encoder={"type": "clip", "path": str(tmp_path / "nope")}))
+
+
+def test_vocab_matches_tokenizer():
+    from cityweaver.model.tokenizer import MeshTokenizer
+
+    for mode in ("axis", "unified"):
+        assert ModelConfig(tokenizer_mode=mode).vocab_size == MeshTokenizer(mode=mode).vocab_size
+    assert np.all(MeshTokenizer().axis_range(2)[1] == ModelConfig().vocab_size)

@@ -1,0 +1,124 @@
+"""The constrained, batched KV-cache sampler on real footprint prompts from data/samples/."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cityweaver.dataset import load_split
+from cityweaver.model.sample import sample
+from cityweaver.model.tokenizer import MeshTokenizer
+from cityweaver.model.transformer import BOS, EOS, SEP, MeshGenerator, ModelConfig
+
+torch.set_num_threads(1)
+TOK = MeshTokenizer()
+
+
+@pytest.fixture(scope="module")
+def model() -> MeshGenerator:
+    torch.manual_seed(0)
+    cfg = ModelConfig(name="t", d_model=64, n_layers=2, n_heads=4, d_ff=128, max_len=512,
+                      dropout=0.0, positions="rope", contrastive_dim=16,
+                      image_encoder={"type": "cnn", "channels": [8, 16], "grid": 4})
+    return MeshGenerator(cfg).eval()
+
+
+@pytest.fixture(scope="module")
+def prompts(sample_dataset) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Footprint prompts of different lengths and their image crops."""
+    ds = load_split(sample_dataset, "train")
+    picked, seen = [], set()
+    for i in range(len(ds)):
+        s = ds[i]
+        if s.prompt_len not in seen and s.prompt_len < 150:
+            seen.add(s.prompt_len)
+            picked.append(s)
+        if len(picked) == 4:
+            break
+    assert len(seen) >= 3
+    return ([s.tokens[: s.prompt_len].numpy() for s in picked],
+            [s.image.numpy() if s.has_image else None for s in picked])
+
+
+def check_sequence(seq: np.ndarray, prompt: np.ndarray, max_faces: int) -> None:
+    """Every constraint the sampler promises, on one returned sequence."""
+    assert np.array_equal(seq[: len(prompt)], prompt)
+    body = seq[len(prompt):]
+    assert body[-1] == EOS and (body[:-1] != EOS).all()
+    faces = body[:-1].reshape(-1, 9)
+    assert 1 <= len(faces) <= max_faces
+    for axis in range(3):
+        lo, hi = TOK.axis_range(axis)
+        assert ((faces[:, axis::3] >= lo) & (faces[:, axis::3] < hi)).all()
+    v = faces.reshape(-1, 3, 3)
+    assert not (v[:, 0] == v[:, 1]).all(1).any()
+    assert not (v[:, 0] == v[:, 2]).all(1).any()
+    assert not (v[:, 1] == v[:, 2]).all(1).any()
+    box = np.array([0, 0, 0, 10, 10, 5.0])
+    assert len(TOK.decode(seq, box).triangles) == (len(prompt) - 2) // 9 + len(faces)
+
+
+def test_constraints_hold(model, prompts):
+    ps, ims = prompts
+    out = sample(model, ps, ims, n_candidates=3, max_faces=12, seed=1)
+    assert len(out) == 3 * len(ps)
+    for k, seq in enumerate(out):
+        check_sequence(seq, ps[k // 3], 12)
+    assert len({tuple(s) for s in out}) == len(out)  # candidates differ
+
+
+def test_repeated_vertices_banned_even_when_likely(model, prompts):
+    """At temperature 0 an untrained model repeats tokens; the sampler still never closes a
+    face on a repeated vertex."""
+    ps, ims = prompts
+    for seq, p in zip(sample(model, ps, ims, temperature=0.0, max_faces=20), ps, strict=True):
+        check_sequence(seq, p, 20)
+
+
+def test_kv_cache_equals_recompute(model, prompts):
+    ps, ims = prompts
+    a = sample(model, ps, ims, n_candidates=2, max_faces=6, seed=5)
+    b = sample(model, ps, ims, n_candidates=2, max_faces=6, seed=5, use_cache=False)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_batched_equals_alone(model, prompts):
+    """Left padding does not change a row: greedy batched decoding equals one-by-one."""
+    ps, ims = prompts
+    batched = sample(model, ps, ims, temperature=0.0, max_faces=8)
+    for p, im, seq in zip(ps, ims, batched, strict=True):
+        alone = sample(model, [p], [im], temperature=0.0, max_faces=8)[0]
+        assert np.array_equal(alone, seq)
+    chunked = sample(model, ps, ims, temperature=0.0, max_faces=8, batch_size=3)
+    assert all(np.array_equal(x, y) for x, y in zip(batched, chunked, strict=True))
+
+
+def test_seed_and_top_p(model, prompts):
+    ps, ims = prompts
+    a = sample(model, ps[:2], ims[:2], max_faces=5, seed=7)
+    b = sample(model, ps[:2], ims[:2], max_faces=5, seed=7)
+    c = sample(model, ps[:2], ims[:2], max_faces=5, seed=8)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert not all(np.array_equal(x, y) for x, y in zip(a, c, strict=True))
+    greedy = sample(model, ps[:2], ims[:2], max_faces=5, temperature=0.0)
+    nucleus = sample(model, ps[:2], ims[:2], max_faces=5, top_p=1e-9, seed=3)
+    assert all(np.array_equal(x, y) for x, y in zip(greedy, nucleus, strict=True))
+
+
+def test_prompt_forms_and_errors(model, prompts):
+    ps, _ = prompts
+    bare = ps[0][1:-1]  # floor tokens only: BOS and SEP are added
+    out = sample(model, [bare], None, temperature=0.0, max_faces=3)[0]
+    assert out[0] == BOS and out[len(ps[0]) - 1] == SEP
+    with pytest.raises(ValueError, match="whole floor triangles"):
+        sample(model, [ps[0][:-3]], None)
+    with pytest.raises(ValueError, match="images"):
+        sample(model, ps, [None])
+
+
+def test_length_cap_respects_max_len(model, prompts):
+    """A cap beyond max_len is cut to what fits, and the sequence still ends with EOS."""
+    ps, ims = prompts
+    seq = sample(model, ps[:1], ims[:1], max_faces=10_000, temperature=0.0)[0]
+    assert len(seq) <= model.cfg.max_len and seq[-1] == EOS

@@ -1,0 +1,113 @@
+"""`cityweaver train` on a small real dataset: the loss falls, runs are deterministic, and a run
+killed with SIGKILL resumes to exactly the weights of an uninterrupted run (CPU)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from safetensors.numpy import load_file
+
+from cityweaver.cli import main
+
+STEPS = 12
+ARGS = ["--config", "tiny", "--steps", str(STEPS), "--batch-size", "4", "--lr", "2e-3",
+        "--warmup", "2", "--eval-every", "6", "--save-every", "3", "--log-every", "1",
+        "--max-eval", "12", "--threads", "1", "--seed", "3", "--device", "cpu"]
+
+
+@pytest.fixture(scope="module")
+def dataset(sample_dataset) -> Path:
+    """The dataset built from data/samples/ (tests/conftest.py)."""
+    return sample_dataset
+
+
+@pytest.fixture(scope="module")
+def full_run(dataset, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("full")
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *ARGS])
+    assert res.exit_code == 0, res.output
+    return run
+
+
+def metrics(run: Path) -> list[dict]:
+    return [json.loads(ln) for ln in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_val_loss_falls_and_outputs(full_run):
+    m = metrics(full_run)
+    val = [r for r in m if "val_loss" in r]
+    assert val[0]["step"] == 0 and val[-1]["step"] == STEPS
+    assert val[-1]["val_loss"] < val[0]["val_loss"] - 0.3
+    assert val[-1]["val_acc"] > val[0]["val_acc"]
+    train = [r for r in m if "loss" in r]
+    assert len(train) == STEPS and all(r["tokens_per_s"] > 0 for r in train)
+    assert all(0.1 <= r["lambda"] <= 0.5 for r in train)
+    cfg = json.loads((full_run / "config.json").read_text())
+    assert cfg["model"]["name"] == "tiny" and cfg["tokenizer"]["bins"] == 128
+    assert len(cfg["dataset"]["manifest_sha256"]) == 64 and cfg["step"] == STEPS
+    # no pickle anywhere in the run folder
+    files = {p.suffix for p in full_run.rglob("*") if p.is_file()}
+    assert files <= {".json", ".jsonl", ".safetensors"}, files
+
+
+def _wait_for_checkpoint(proc: subprocess.Popen, run: Path, step: int, timeout: float) -> None:
+    t0 = time.time()
+    while time.time() - t0 < timeout:
+        latest = run / "latest.json"
+        if latest.is_file() and json.loads(latest.read_text())["step"] >= step:
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"training ended before the kill: {proc.stderr.read()}")
+        time.sleep(0.05)
+    raise AssertionError("no checkpoint in time")
+
+
+def test_kill_and_resume_equals_uninterrupted(dataset, full_run, tmp_path):
+    """SIGKILL right after the step-3 checkpoint, --resume: identical final weights and the
+    same loss curve (the same seed gives the same run, in another process too)."""
+    run = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(sys.path)}
+    proc = subprocess.Popen([sys.executable, "-m", "cityweaver", "train", str(dataset), "-o",
+                             str(run), *ARGS], stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        _wait_for_checkpoint(proc, run, 3, timeout=120)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    done_before = json.loads((run / "latest.json").read_text())["step"]
+    assert done_before < STEPS
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *ARGS, "--resume"])
+    assert res.exit_code == 0, res.output
+    assert "resumed" in res.output
+    a = load_file(str(full_run / "model.safetensors"))
+    b = load_file(str(run / "model.safetensors"))
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    la = [r["loss"] for r in metrics(full_run) if "loss" in r]
+    lb = [r["loss"] for r in metrics(run) if "loss" in r]
+    assert la == lb
+
+
+def test_resume_refuses_changed_settings(dataset, full_run, tmp_path):
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(full_run), *ARGS,
+                                    "--resume", "--seed", "4"])
+    assert res.exit_code == 2 and "differ" in res.output
+
+
+def test_bad_dataset_is_one_line_error(tmp_path):
+    res = CliRunner().invoke(main, ["train", str(tmp_path), "-o", str(tmp_path / "r")])
+    assert res.exit_code == 2
+    assert "no manifest.json" in res.output
