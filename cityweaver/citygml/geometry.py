@@ -50,8 +50,10 @@ T_COORDINATES = f"{{{GML}}}coordinates"
 T_TEXTURED = "TexturedSurface"  # CityGML 1.0/2.0 tex:TexturedSurface (local name)
 
 # Elements an xlink may point at when it stands for a surface.
+T_TEXTURED_TAGS = tuple(f"{{http://www.opengis.net/citygml/texturedsurface/{v}}}TexturedSurface"
+                        for v in ("1.0", "2.0"))
 SURFACE_TAGS = (T_POLYGON, T_COMPOSITE_SURFACE, T_ORIENTABLE, T_MULTI_SURFACE, T_SURFACE,
-                T_TRIANGULATED)
+                T_TRIANGULATED, *T_TEXTURED_TAGS)
 
 Rings = list[list[int]]  # one surface: exterior ring then interiors (vertex indices)
 
@@ -114,17 +116,20 @@ class GeometryBuilder:
         self.stats = stats
         self.chunks: list[np.ndarray] = []
         self.count = 0
+        self.ring_starts: list[int] = []  # first vertex of every ring, in creation order
         self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
-        self.index: dict[str, etree._Element] = {}
-        self.oriented = False  # any OrientableSurface / TexturedSurface: take the slow walk
-        for el in member.iter(*SURFACE_TAGS):
-            gid = el.get(GML_ID)
-            if gid:
-                self.index[gid] = el
-            if el.tag == T_ORIENTABLE:
-                self.oriented = True
-        if not self.oriented and member.find(".//{*}TexturedSurface") is not None:
-            self.oriented = True
+        self.member = member
+        self._index: dict[str, etree._Element] | None = None
+        # any OrientableSurface / TexturedSurface: take the slow, orientation-aware walk
+        self.oriented = next(member.iter(T_ORIENTABLE, *T_TEXTURED_TAGS), None) is not None
+
+    @property
+    def index(self) -> dict[str, etree._Element]:
+        """gml:id → surface element of the member, built on the first xlink only."""
+        if self._index is None:
+            self._index = {gid: el for el in self.member.iter(*SURFACE_TAGS)
+                           if (gid := el.get(GML_ID))}
+        return self._index
 
     # vertices --------------------------------------------------------------------------
     def vertices(self) -> np.ndarray:
@@ -133,7 +138,10 @@ class GeometryBuilder:
         return np.concatenate(self.chunks)
 
     def _ring(self, ring: etree._Element) -> list[int] | None:
-        pts = ring_coordinates(ring, self.path)
+        return self._add(ring_coordinates(ring, self.path), ring)
+
+    def _add(self, pts: np.ndarray, el: etree._Element) -> list[int] | None:
+        """Store a ring's points (closing point dropped); its vertex indices, None if < 3."""
         if len(pts) > 1 and pts[0].tolist() == pts[-1].tolist():  # tolist: cheaper than .all()
             pts = pts[:-1]
         if len(pts) < 3:
@@ -141,13 +149,43 @@ class GeometryBuilder:
             self.stats["degenerate_rings"] += 1
             return None
         self.chunks.append(pts)
+        self.ring_starts.append(self.count)
         idx = list(range(self.count, self.count + len(pts)))
         self.count += len(pts)
         return idx
 
     # surfaces ---------------------------------------------------------------------------
+    def _poslist_ring(self, pl: etree._Element) -> list[int] | None:
+        """Ring indices straight from a posList (the common, fast case)."""
+        vals = _floats(pl.text, pl, self.path)
+        dim = int(pl.get("srsDimension") or 3)
+        if dim != 3 or len(vals) % 3:
+            return self._ring(pl.getparent())  # unusual: the general path decides / raises
+        return self._add(vals.reshape(-1, 3), pl)
+
     def polygon(self, poly: etree._Element, reverse: bool = False) -> Rings | None:
-        """Rings of a gml:Polygon (exterior first); None when the exterior is unusable."""
+        """Rings of a gml:Polygon (exterior first); None when the exterior is unusable.
+
+        GML puts the exterior before the interiors, so when every ring is a posList the
+        rings are simply the polygon's posLists in document order.
+        """
+        lists = list(poly.iter(T_POSLIST))
+        kids = [c.tag for c in poly]
+        if lists and kids and kids[0] == T_EXTERIOR and len(lists) == sum(
+                t in (T_EXTERIOR, T_INTERIOR) for t in kids):
+            rings = []
+            for i, pl in enumerate(lists):
+                idx = self._poslist_ring(pl)
+                if idx is None:
+                    if i == 0:
+                        return None
+                    continue
+                rings.append(idx)
+            return [r[::-1] for r in rings] if reverse else rings
+        return self._polygon_general(poly, reverse)
+
+    def _polygon_general(self, poly: etree._Element, reverse: bool = False) -> Rings | None:
+        """Any ring encoding (pos, coordinates, GML 2 outer/innerBoundaryIs)."""
         rings: Rings = []
         for child in poly:
             tag = child.tag
@@ -290,39 +328,28 @@ def canonical_ids(verts: np.ndarray, tol: float) -> np.ndarray:
     return np.asarray(canon).reshape(-1)
 
 
-def _edges(rings: list[list[int]], canon: np.ndarray) -> tuple[np.ndarray, int]:
-    """Undirected edges of rings as int64 keys of sorted canonical vertex ids; zero-length ones.
+def range_problems(canon: np.ndarray, ring_starts: np.ndarray, v0: int, v1: int,
+                   solid: bool) -> tuple[int, int]:
+    """(open shell 0/1, duplicate consecutive points) of the geometry made of vertices v0:v1.
+
+    Every geometry's rings were stored consecutively while it was parsed, so its ring
+    structure is just the ring start offsets inside [v0, v1): the "next vertex" of each
+    vertex, and so all edges, come out of one vectorised expression. A closed 2-manifold shell
+    uses every undirected edge exactly twice; anything else counts as an open shell.
     """
-    if not rings:
-        return np.zeros(0, dtype=np.int64), 0
-    a = canon[np.fromiter((i for r in rings for i in r), dtype=np.int64)]
-    b = canon[np.fromiter((i for r in rings for i in r[1:] + r[:1]), dtype=np.int64)]
+    if v1 <= v0:
+        return 0, 0
+    lo, hi = np.searchsorted(ring_starts, [v0, v1])
+    starts = ring_starts[lo:hi]
+    nxt = np.arange(v0 + 1, v1 + 1)
+    ends = np.append(starts[1:], v1) - 1
+    nxt[ends - v0] = starts
+    a, b = canon[v0:v1], canon[nxt]
     same = a == b
-    a, b = a[~same], b[~same]
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    return lo * (int(canon.max()) + 1) + hi, int(same.sum())
-
-
-def geometry_problems(geom: dict[str, Any], canon: np.ndarray) -> tuple[int, int]:
-    """(open shells, duplicate consecutive points) of one CityJSON geometry.
-
-    A closed 2-manifold shell uses every undirected edge exactly twice; anything else is an
-    open (or non-manifold) shell. Only Solids have shells; duplicates are counted everywhere.
-    """
-    b = geom["boundaries"]
-    if geom["type"] == "Solid":
-        shells = b
-    elif geom["type"] in ("MultiSolid", "CompositeSolid"):
-        shells = [sh for solid in b for sh in solid]
-    else:
-        _, dups = _edges([r for surface in b for r in surface], canon)
+    dups = int(same.sum())
+    if not solid:
         return 0, dups
-    open_shells = dups = 0
-    for shell in shells:
-        edges, d = _edges([r for surface in shell for r in surface], canon)
-        dups += d
-        if len(edges) == 0:
-            continue
-        _, counts = np.unique(edges, return_counts=True)
-        open_shells += int(np.any(counts != 2))
-    return open_shells, dups
+    a, b = a[~same], b[~same]
+    keys = np.minimum(a, b) * (int(canon.max()) + 1) + np.maximum(a, b)
+    _, counts = np.unique(keys, return_counts=True)
+    return int(np.any(counts != 2)), dups

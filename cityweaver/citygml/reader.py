@@ -25,7 +25,7 @@ from cityweaver.citygml.geometry import (
     T_SURFACE_MEMBER,
     GeometryBuilder,
     canonical_ids,
-    geometry_problems,
+    range_problems,
     semantics,
     strict_numbers,
 )
@@ -59,6 +59,7 @@ GEOM_PROP = re.compile(r"^lod(\d)(Solid|MultiSurface|FootPrint|RoofEdge|Geometry
                        r"TerrainIntersection|ImplicitRepresentation)$")
 SKIPPED = {"interiorBuildingInstallation", "interiorRoom", "appearance",
            "generalizesTo", "boundedBy_envelope"}
+_POLYGON_IDS = etree.XPath(".//gml:Polygon/@gml:id", namespaces={"gml": GML})
 _LOD_ORDER = {"highest", "all", "0", "1", "2", "3", "4"}
 
 
@@ -206,7 +207,7 @@ class CityGMLStream:
             objects = conv.objects
             verts = geom.vertices()
             verts = self._project(verts, srs, objects[root_id], source)
-            self._check(objects, verts)
+            self._check(conv, verts)
             yield Feature(root_id, objects, verts)
 
     def _project(self, verts: np.ndarray, srs: SourceCRS, root: dict[str, Any],
@@ -232,18 +233,18 @@ class CityGMLStream:
             src["heightCRS"] = f"EPSG:{srs.vertical}"
         return {"cw_import": src}
 
-    def _check(self, objects: dict[str, dict[str, Any]], verts: np.ndarray) -> None:
+    def _check(self, conv: _Converter, verts: np.ndarray) -> None:
         """Count open shells / duplicate points as they are; nothing is repaired."""
+        if not conv.ranges:
+            return
         tol = 1e-9 if self.epsg is not None and crs_is_geographic(self.epsg) else 1e-3
-        canon = None
-        for obj in objects.values():
-            for g in obj.get("geometry", []):
-                if canon is None:
-                    canon = canonical_ids(verts, tol)
-                shells, dups = geometry_problems(g, canon)
-                self.stats["open_shells"] += shells
-                self.stats["duplicate_points"] += dups
-                self.stats["geometry_problems"] += shells + dups
+        canon = canonical_ids(verts, tol)
+        starts = np.asarray(conv.geom.ring_starts, dtype=np.int64)
+        for kind, v0, v1 in conv.ranges:
+            shells, dups = range_problems(canon, starts, v0, v1, kind != "MultiSurface")
+            self.stats["open_shells"] += shells
+            self.stats["duplicate_points"] += dups
+            self.stats["geometry_problems"] += shells + dups
 
 
 def _release(el: etree._Element) -> None:
@@ -295,6 +296,7 @@ class _Converter:
         self.path = path
         self.counter = counter
         self.objects: dict[str, dict[str, Any]] = {}
+        self.ranges: list[tuple[str, int, int]] = []  # (type, first, end vertex) per geometry
 
     def _id(self, el: etree._Element) -> str:
         gid = el.get(GML_ID)
@@ -403,10 +405,7 @@ class _Converter:
                 m = GEOM_PROP.match(_local(prop.tag))
                 if m and m.group(2) == "MultiSurface":
                     by_lod.setdefault(int(m.group(1)), []).append((stype, prop))
-                    for poly in prop.iter(T_POLYGON):
-                        gid = poly.get(GML_ID)
-                        if gid:
-                            self.geom.semantic_of[gid] = stype
+                    self.geom.semantic_of.update(dict.fromkeys(_POLYGON_IDS(prop), stype))
                 elif _local(prop.tag) == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
@@ -430,28 +429,46 @@ class _Converter:
             props = geoms.get(lod, [])
             solids = [p for k, p in props if k == "Solid"]
             for prop in solids:
-                g = self._solid(prop, lod)
+                g = self._track(self._solid, prop, lod)
                 if g is not None:
                     out.append(g)
             for kind, prop in props:
                 if kind != "Solid":
-                    surfaces, sem = self.geom.multi_surface(prop)
-                    if surfaces:
-                        out.append(self._multi(surfaces, sem, lod))
+                    g = self._track(self._multi_prop, prop, lod)
+                    if g is not None:
+                        out.append(g)
             if lod in by_lod and not solids:
-                surfaces, sem = [], []
-                for stype, prop in by_lod[lod]:
-                    s, _ = self.geom.multi_surface(prop)
-                    surfaces += s
-                    sem += [stype] * len(s)
-                if surfaces:
-                    out.append(self._multi(surfaces, sem, lod))
+                g = self._track(self._multi_bounded, by_lod[lod], lod)
+                if g is not None:
+                    out.append(g)
             elif lod in by_lod:
                 self._outside_solid(by_lod[lod], solids)
         for g in out:
             self.stats[f"lod{g['lod']}"] += 1
             self.stats["geometries"] += 1
         return out
+
+    def _track(self, make: Any, *args: Any) -> dict[str, Any] | None:
+        """Build one geometry and remember the vertex range its rings were stored in."""
+        v0 = self.geom.count
+        g = make(*args)
+        if g is not None:
+            self.ranges.append((g["type"], v0, self.geom.count))
+        return g
+
+    def _multi_prop(self, prop: etree._Element, lod: int) -> dict[str, Any] | None:
+        surfaces, sem = self.geom.multi_surface(prop)
+        return self._multi(surfaces, sem, lod) if surfaces else None
+
+    def _multi_bounded(self, bounded: list, lod: int) -> dict[str, Any] | None:
+        """One MultiSurface of a LoD's boundedBy surfaces, each typed by its surface."""
+        surfaces: list = []
+        sem: list = []
+        for stype, prop in bounded:
+            s, _ = self.geom.multi_surface(prop)
+            surfaces += s
+            sem += [stype] * len(s)
+        return self._multi(surfaces, sem, lod) if surfaces else None
 
     def _multi(self, surfaces: list, sem: list, lod: int) -> dict[str, Any]:
         g: dict[str, Any] = {"type": "MultiSurface", "lod": str(lod), "boundaries": surfaces}
