@@ -328,9 +328,19 @@ def _validate_module() -> Any | None:
     return validate if hasattr(validate, "validate_feature") else None
 
 
-def _is_valid(validate: Any, feature: Any) -> bool:
-    """Whether the LoD2.0 validator reports no error for the feature."""
-    report = validate.validate_feature(feature)
+def _validation_lod(feature: Any) -> float:
+    """2 when the building has LoD2 geometry (validate that), else 1 (a LoD1 baseline)."""
+    from cityweaver.geometry import lod_value
+
+    lods = [lod_value(g.get("lod")) for _, g in feature.geometries()]
+    return 2 if any(v >= 2 for v in lods) else 1
+
+
+def _is_valid(validate: Any, feature: Any, min_lod: float = 2) -> bool | None:
+    """Whether the LoD2.0 validator reports no error (None: nothing it could validate)."""
+    report = validate.validate_feature(feature, min_lod=min_lod)
+    if report is None:
+        return None
     errors = getattr(report, "errors", None)
     if errors is None and isinstance(report, dict):
         errors = report.get("errors")
@@ -407,6 +417,7 @@ class Reference:
     _footprint: Any = None
     _bmqi: float | None = None
     _valid: bool | None = None
+    _valid_done: bool = False
     _done: bool = False
 
     def mesh(self) -> Any:
@@ -430,9 +441,9 @@ class Reference:
             self._bmqi = float(bmqi.score(self.mesh(), self.footprint()).bmqi)
         return self._bmqi
 
-    def valid(self, validate: Any) -> bool:
-        if self._valid is None:
-            self._valid = _is_valid(validate, self.feature)
+    def valid(self, validate: Any) -> bool | None:
+        if not self._valid_done:
+            self._valid, self._valid_done = _is_valid(validate, self.feature), True
         return self._valid
 
 
@@ -480,7 +491,8 @@ def evaluate_pair(feature: Any, ref: Reference, samples: int = SAMPLES,
         row["bmqi_ground_truth"] = ref.bmqi(bmqi)
     validate = _validate_module()
     if validate is not None:
-        row["valid_generated"] = _is_valid(validate, feature)
+        preferred = prefer_generated(feature)
+        row["valid_generated"] = _is_valid(validate, preferred, _validation_lod(preferred))
         row["valid_ground_truth"] = ref.valid(validate)
     return row
 
@@ -664,6 +676,7 @@ TABLE_COLUMNS = (("rmse", "RMSE (m)", "{:.3f}"), ("chamfer", "Chamfer (m)", "{:.
                  ("bmqi_generated", "BMQI", "{:.3f}"),
                  ("bmqi_ground_truth", "BMQI ground truth", "{:.3f}"),
                  ("valid_generated", "valid", "{:.0%}"),
+                 ("valid_ground_truth", "valid GT", "{:.0%}"),
                  ("closed_generated", "closed", "{:.0%}"))
 
 

@@ -95,6 +95,7 @@ def test_ground_truth_against_itself(delfshaven: dict) -> None:
         expected = bmqi.score(mesh, footprint(mesh)).bmqi
         assert r["rows"][f.id]["bmqi_generated"] == pytest.approx(expected)
         assert r["rows"][f.id]["bmqi_ground_truth"] == pytest.approx(expected)
+    assert all(row["valid_generated"] == row["valid_ground_truth"] for row in rows)
     overall = r["summary"]["overall"]
     assert overall["rmse"]["mean"] < 1e-6
     assert overall["bmqi_generated"] == overall["bmqi_ground_truth"]
