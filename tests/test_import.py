@@ -251,3 +251,14 @@ def test_several_inputs_share_the_first_inputs_crs(samples: Path, tmp_path: Path
     assert stream.epsg == 10167
     assert sum(o["type"] == "Building" for o in doc["CityObjects"].values()) == 4 + 13
     assert stream.stats["files"] == 2
+
+
+def test_interior_rings_are_kept(corpus: Path) -> None:
+    """An Osaka roof polygon with two gml:interior rings becomes one surface of three rings."""
+    path = corpus / "plateau/27100_osaka-shi/51357371_bldg_6697_op.gml"
+    stream = read_citygml([str(path)])
+    rings = sorted(len(s) for f in stream for _, g in f.geometries()
+                   for shell in g["boundaries"] for s in shell if len(s) > 1)
+    assert rings == [2, 3]
+    assert stream.stats["lods"] == {"1": 3, "2": 9}
+    assert stream.current_source == str(path)

@@ -126,6 +126,7 @@ class CityGMLStream:
         self.epsg: int | None = None
         self.metadata: dict[str, Any] = {}
         self.stats = new_stats()
+        self.current_source: str | None = None  # file the last yielded feature came from
         self._projectors: dict[int, Reprojector] = {}
         self._versions: set[str] = set()
         self._center: tuple[float, float] | None = None  # of the first envelope, source CRS
@@ -134,7 +135,10 @@ class CityGMLStream:
     # public ---------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Feature]:
         for source in self.sources:
+            self.current_source = source.name
             yield from self._iter_source(source)
+            self.stats["lods"] = {str(i): self.stats[f"lod{i}"] for i in range(5)
+                                  if self.stats[f"lod{i}"]}
         if self.stats["buildings"] == 0:
             self.warn(f"no buildings found in {', '.join(self.inputs)}")
 
