@@ -17,8 +17,9 @@ A method that cannot run here (no checkpoint, missing module) is a "not availabl
 the reason; nothing is substituted for it. Buildings where the model fell back to the
 procedural baseline are counted in the table's "fallback" column.
 
-Held-out areas: the validation areas of the dataset manifest given with ``--dataset`` (or found
-next to the model as ``dataset-manifest.json``); otherwise the split ``cityweaver dataset``
+Held-out areas: the validation areas of the dataset manifest given with ``--dataset``, else of
+the dataset the model was trained on (its ``config.json`` records the path and manifest
+sha256) when that dataset is here and unchanged; otherwise the split ``cityweaver dataset``
 makes by default (``cityweaver.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
 code or source file) over the corpus's LoD2 folders. From those, every PLATEAU area and the
 first area of each other source are used (conformance fixtures excluded), ``--max-buildings``
@@ -80,13 +81,42 @@ def log(msg: str) -> None:
 
 
 def val_files_from_manifest(manifest: Path) -> list[str]:
-    """Files whose area the dataset manifest put in the validation split."""
-    from cityweaver.dataset import area_of
-
+    """Files the dataset manifest put in the validation split (with at least one sample)."""
     data = json.loads(manifest.read_text(encoding="utf-8"))
-    areas = data.get("split", {}).get("areas", {})
-    files = [s if isinstance(s, str) else s.get("path", "") for s in data.get("sources", [])]
-    return [f for f in files if f and areas.get(area_of(f)) == "val" and Path(f).exists()]
+    out = []
+    for entry in data.get("sources", []):
+        if not isinstance(entry, dict) or entry.get("split") != "val":
+            continue
+        if not entry.get("samples", 1):
+            continue
+        f = Path(entry.get("file", ""))
+        for cand in (f, ROOT / f, manifest.parent / f):
+            if cand.is_file():
+                out.append(str(cand))
+                break
+    return out
+
+
+def training_manifest(model: Path) -> tuple[Path | None, str]:
+    """The dataset manifest a checkpoint was trained on (its config.json records the path and
+    sha256), if that dataset is still here and unchanged."""
+    import hashlib
+
+    cfg_path = model / "config.json"
+    if not cfg_path.is_file():
+        return None, f"no {_rel(cfg_path)}"
+    ds = json.loads(cfg_path.read_text(encoding="utf-8")).get("dataset") or {}
+    if not ds.get("path"):
+        return None, "the checkpoint does not record its dataset"
+    path = Path(ds["path"])
+    path = path if path.is_absolute() else ROOT / path
+    manifest = path / "manifest.json"
+    if not manifest.is_file():
+        return None, f"the training dataset {ds['path']} is not here"
+    digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
+    if ds.get("manifest_sha256") and digest != ds["manifest_sha256"]:
+        return None, f"{_rel(manifest)} changed since training (sha256 differs)"
+    return manifest, f"the training dataset {_rel(path)}"
 
 
 def val_files_default(corpus: Path) -> list[str]:
@@ -429,22 +459,26 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
+    """Ground-truth files to evaluate on, and how they were chosen (for the report)."""
     if args.areas:
         return list(args.areas), "areas given on the command line"
-    manifest = args.dataset / "manifest.json" if args.dataset else None
-    if manifest is None:
+    why = ""
+    if args.dataset:
+        manifest, what = args.dataset / "manifest.json", _rel(args.dataset)
+    else:
         from cityweaver.generate import DEFAULT_MODEL
 
-        cand = Path(args.model or DEFAULT_MODEL) / "dataset-manifest.json"
-        manifest = cand if cand.is_file() else None
+        manifest, what = training_manifest(Path(args.model or DEFAULT_MODEL))
+        why = "" if manifest else f" ({what})"
     if manifest is not None and manifest.is_file():
         files = val_files_from_manifest(manifest)
         if files:
-            return pick_areas(files, args.max_areas), f"validation areas of {manifest}"
+            return pick_areas(files, args.max_areas), f"validation areas of {what}"
+        why = f" ({_rel(manifest)} lists no validation file here)"
     files = val_files_default(args.corpus)
     return (pick_areas(files, args.max_areas),
             (f"validation areas of the default dataset split (train share {TRAIN_SHARE}) "
-            f"over {_rel(args.corpus)}"))
+             f"over {_rel(args.corpus)}{why}"))
 
 
 def main(argv: list[str] | None = None) -> int:

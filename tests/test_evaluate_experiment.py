@@ -55,3 +55,17 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
         with Image.open(f) as im:
             assert im.size == SIZES[kind]
             assert len(im.convert("RGB").getcolors(maxcolors=1 << 20) or []) > 20
+
+
+def test_held_out_areas_come_from_the_dataset_split(samples: Path, tmp_path: Path) -> None:
+    from cityweaver.dataset import BuildOptions, build_dataset
+
+    exp = load_experiment()
+    files = [samples / "51357382_bldg_6697_op.gml", samples / "52397519_bldg_6697_op.gml"]
+    manifest = build_dataset(files, tmp_path / "ds", BuildOptions(split=0.5, progress=False))
+    val = {e["file"] for e in manifest["sources"] if e["split"] == "val" and e["samples"]}
+    assert len(val) == 1
+    args = exp.parse_args(["--dataset", str(tmp_path / "ds")])
+    chosen, how = exp.held_out(args)
+    assert [str(Path(c).resolve()) for c in chosen] == [str(Path(v).resolve()) for v in val]
+    assert "validation areas of" in how
