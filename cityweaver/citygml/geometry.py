@@ -157,7 +157,10 @@ class GeometryBuilder:
     # surfaces ---------------------------------------------------------------------------
     def _poslist_ring(self, pl: etree._Element) -> list[int] | None:
         """Ring indices straight from a posList (the common, fast case)."""
-        vals = _floats(pl.text, pl, self.path)
+        try:
+            vals = np.fromstring(pl.text or "", dtype=np.float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            vals = _floats(pl.text, pl, self.path)  # raises the one-line error
         dim = int(pl.get("srsDimension") or 3)
         if dim != 3 or len(vals) % 3:
             return self._ring(pl.getparent())  # unusual: the general path decides / raises
@@ -170,9 +173,7 @@ class GeometryBuilder:
         rings are simply the polygon's posLists in document order.
         """
         lists = list(poly.iter(T_POSLIST))
-        kids = [c.tag for c in poly]
-        if lists and kids and kids[0] == T_EXTERIOR and len(lists) == sum(
-                t in (T_EXTERIOR, T_INTERIOR) for t in kids):
+        if lists and len(lists) == len(poly) and poly[0].tag == T_EXTERIOR:
             rings = []
             for i, pl in enumerate(lists):
                 idx = self._poslist_ring(pl)
