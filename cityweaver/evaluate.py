@@ -39,7 +39,7 @@ from cityweaver.errors import InputError
 
 SAMPLES = 2048
 SEED = 0
-# Point x triangle box tests done at once when pruning candidates; bounds memory (~10 MB).
+# Point x triangle pairs examined at once (box test, then exact distance); bounds memory.
 PAIR_CHUNK = 100_000
 SURFACE_GROUND, SURFACE_ROOF = 0, 2  # cityweaver.geometry's face_type codes
 
@@ -135,26 +135,17 @@ def nondegenerate(tris: np.ndarray, rel_eps: float = 1e-12) -> np.ndarray:
     return tris[triangle_areas(tris) > rel_eps * extent * extent]
 
 
-def _candidate_pairs(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, upper: np.ndarray,
-                     chunk: int) -> tuple[np.ndarray, np.ndarray]:
+def _candidate_pairs(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, upper: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(point, triangle) index pairs whose bounding-box distance is within the point's bound.
 
     The exact nearest triangle always passes: its distance is at most ``upper`` (the distance
     to a point known to lie on the surface) and a box is never farther than what it contains.
     Returned sorted by point index.
     """
-    m = len(lo)
-    step = max(1, chunk // m)
-    pis, tis = [], []
-    tol = 1e-9 * (1.0 + upper)
-    for s in range(0, len(points), step):
-        p = points[s:s + step, None, :]
-        gap = np.maximum(np.maximum(lo[None] - p, p - hi[None]), 0.0)
-        ok = np.einsum("ijk,ijk->ij", gap, gap) <= (upper[s:s + step] + tol[s:s + step])[:, None] ** 2
-        pi, ti = np.nonzero(ok)
-        pis.append(pi + s)
-        tis.append(ti)
-    return np.concatenate(pis), np.concatenate(tis)
+    gap = np.maximum(np.maximum(lo[None] - points[:, None], points[:, None] - hi[None]), 0.0)
+    bound = upper * (1.0 + 1e-9) + 1e-9
+    return np.nonzero(np.einsum("ijk,ijk->ij", gap, gap) <= (bound * bound)[:, None])
 
 
 def point_surface_distance(points: np.ndarray, tris: np.ndarray,
@@ -165,7 +156,9 @@ def point_surface_distance(points: np.ndarray, tris: np.ndarray,
     A k-d tree over points known to lie on the surface (its vertices, triangle centroids and
     any ``surface_points``, e.g. samples drawn on it) bounds each distance from above; only
     triangles whose bounding box is within that bound get the exact point-triangle test. LoD2
-    buildings have tens to thousands of triangles, so this stays a few vectorised passes.
+    buildings have tens to thousands of triangles, so this stays a few vectorised passes;
+    points go ``chunk // triangles`` at a time, so memory stays bounded even when a surface is
+    far from the other and every triangle is a candidate.
     """
     from scipy.spatial import cKDTree
 
@@ -177,16 +170,19 @@ def point_surface_distance(points: np.ndarray, tris: np.ndarray,
     if surface_points is not None:
         anchors.append(np.asarray(surface_points, dtype=np.float64))
     upper, _ = cKDTree(np.concatenate(anchors)).query(points)
-    pi, ti = _candidate_pairs(points, tris.min(axis=1), tris.max(axis=1), upper, chunk)
-    q = closest_points_on_triangles(points[pi], tris[ti, 0], tris[ti, 1], tris[ti, 2])
-    diff = points[pi] - q
-    d2 = np.einsum("ij,ij->i", diff, diff)
-    starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
-    out = np.sqrt(np.minimum.reduceat(d2, starts))
-    if len(starts) != len(points):  # cannot happen (see _candidate_pairs); keep the bound
-        full = upper.copy()
-        full[pi[starts]] = out
-        return full
+    lo, hi = tris.min(axis=1), tris.max(axis=1)
+    out = upper.copy()
+    step = max(1, chunk // len(tris))
+    for s in range(0, len(points), step):
+        pts = points[s:s + step]
+        pi, ti = _candidate_pairs(pts, lo, hi, upper[s:s + step])
+        if len(pi) == 0:  # cannot happen (see _candidate_pairs); keep the upper bound
+            continue
+        q = closest_points_on_triangles(pts[pi], tris[ti, 0], tris[ti, 1], tris[ti, 2])
+        diff = pts[pi] - q
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        starts = np.flatnonzero(np.r_[True, pi[1:] != pi[:-1]])
+        out[s + pi[starts]] = np.sqrt(np.minimum.reduceat(d2, starts))
     return out
 
 
