@@ -161,3 +161,12 @@ def test_volume_and_closedness_of_a_box() -> None:
 ])
 def test_area_names(name: str, area: str) -> None:
     assert area_name(name) == area
+
+
+def test_far_apart_surfaces_are_measured_exactly() -> None:
+    """Every triangle is a candidate when surfaces are far apart; the result is still exact."""
+    square = np.array([[[0, 0, 0], [10, 0, 0], [10, 10, 0]], [[0, 0, 0], [10, 10, 0], [0, 10, 0]]],
+                      dtype=np.float64)
+    box = trimesh.creation.box([10.0, 10.0, 10.0]).subdivide().triangles + [5, 5, 1005]
+    d = point_surface_distance(sample_surface(square, 500, 0), box, chunk=50)
+    assert np.allclose(d, 1000.0)  # every point lies under the box's bottom face
