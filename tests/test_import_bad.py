@@ -156,3 +156,14 @@ def test_bad_coordinates(tmp_path: Path, x: str, needle: str) -> None:
     f.write_text(BAD_NUMBER.format(x=x), encoding="utf-8")
     code, err, out = run(tmp_path, str(f))
     assert_error(code, err, out, str(f), needle)
+
+
+def test_folder_walk_skips_non_citygml2_files_with_a_warning(corpus: Path, tmp_path: Path) -> None:
+    """A folder holding a CityGML 3.0 copy next to the 2.0 file: the 3.0 one is skipped."""
+    folder = corpus / "plateau/13104_shinjuku-ku"
+    out = tmp_path / "out.city.json"
+    res = CliRunner().invoke(main, ["import", str(folder), "-o", str(out)])
+    assert res.exit_code == 0, res.stderr
+    assert "warning: skipped" in res.stderr and "CityGML 3.0" in res.stderr
+    assert "buildings 2" in res.stderr  # the two CityGML 2.0 files of the folder
+    assert validate_file(out) == []

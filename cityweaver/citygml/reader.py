@@ -149,7 +149,15 @@ class CityGMLStream:
 
     # per file ---------------------------------------------------------------------------------
     def _iter_source(self, source: GMLSource) -> Iterator[Feature]:
-        version = sniff(source)
+        try:
+            version = sniff(source)
+        except InputError as e:
+            if not source.found or "malformed" in str(e) or "refused" in str(e):
+                raise
+            # a file met while walking a folder that is not CityGML 1.0/2.0 (e.g. a 3.0
+            # copy beside the 2.0 data): skipped, and said so, rather than ending the import
+            self.warn(f"skipped {e}")
+            return
         self._versions.add(version)
         self.stats["files"] += 1
         self.stats["bytes"] += source.size

@@ -25,6 +25,7 @@ class GMLSource:
     open: Callable[[], IO[bytes]]
     size: int
     codelists: Callable[[], CodelistResolver]
+    found: bool = False  # found by walking a folder (not named by the user)
 
 
 
@@ -34,9 +35,9 @@ def _prefer_bldg(names: list[str]) -> list[str]:
     return bldg or names
 
 
-def _file_source(path: Path) -> GMLSource:
+def _file_source(path: Path, found: bool = False) -> GMLSource:
     return GMLSource(str(path), lambda: open(path, "rb"), path.stat().st_size,
-                     lambda: folder_resolver(str(path)))
+                     lambda: folder_resolver(str(path)), found)
 
 
 def _zip_sources(path: Path) -> list[GMLSource]:
@@ -66,7 +67,7 @@ def expand_inputs(inputs: list[str]) -> list[GMLSource]:
             zips = sorted(f for f in p.rglob("*.zip") if f.is_file())
             if not files and not zips:
                 raise InputError("folder has no CityGML (.gml) or zip file", raw)
-            out += [_file_source(Path(f)) for f in _prefer_bldg(files)]
+            out += [_file_source(Path(f), found=True) for f in _prefer_bldg(files)]
             for z in zips:
                 out += _zip_sources(z)
         elif p.suffix.lower() == ".zip":
