@@ -167,3 +167,13 @@ def test_folder_walk_skips_non_citygml2_files_with_a_warning(corpus: Path, tmp_p
     assert "warning: skipped" in res.stderr and "CityGML 3.0" in res.stderr
     assert "buildings 2" in res.stderr  # the two CityGML 2.0 files of the folder
     assert validate_file(out) == []
+
+
+def test_untransformable_coordinates(tmp_path: Path) -> None:
+    """Points pyproj cannot carry into the target CRS (inf) are an error, not a broken file."""
+    f = tmp_path / "far.gml"
+    text = BAD_NUMBER.format(x="139").replace("EPSG:6697", "EPSG:25832")
+    f.write_text(text.replace("35 139 0", "1e9 5e9 0").replace("35.1 139 0", "1.1e9 5e9 0")
+                 .replace("35.1 139 0", "1.1e9 5.1e9 0"), encoding="utf-8")
+    code, err, out = run(tmp_path, str(f), "--crs", "EPSG:6677")
+    assert_error(code, err, out, str(f), "cannot be transformed from EPSG:25832 to EPSG:6677")

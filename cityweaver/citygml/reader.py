@@ -235,7 +235,12 @@ class CityGMLStream:
             proj = self._projectors[srs.epsg] = Reprojector(srs, self.epsg)
         if not np.all(np.isfinite(verts)):
             raise InputError("coordinates are not finite numbers", source.name)
-        return proj(verts)
+        out = proj(verts)
+        if not np.all(np.isfinite(out)):
+            raise InputError(f"coordinates cannot be transformed from EPSG:{srs.epsg} to "
+                             f"EPSG:{self.epsg} (wrong srsName or axis order?); see "
+                             f"--crs-override", source.name)
+        return out
 
     def _header_metadata(self, srs: SourceCRS) -> dict[str, Any]:
         src: dict[str, Any] = {"inputs": self.inputs, "srsName": srs.srs_name,
