@@ -137,6 +137,7 @@ class Prepared:
     dropped: int
     footprint: Any
     reoriented: bool = False
+    clipped: bool = False  # a vertex beyond the box margin (roof overhang): clamped
 
 
 def check_mesh(mesh: Any, max_faces: int) -> str | None:
@@ -182,6 +183,8 @@ def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     if reoriented:  # a closed shell oriented inward (e.g. japanese.city.json): face outward
         mesh = dataclasses.replace(mesh, faces=np.asarray(mesh.faces)[:, [0, 2, 1]])
     enc = tok.encode_mesh(mesh)
+    tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
+    clipped = bool((np.abs(enc.box.normalise(tris)) > 1.0).any())
     nf = (enc.prompt_len - 2) // 9
     if nf == 0 or len(enc.ids) - enc.prompt_len - 1 == 0:
         return "invalid_geometry"
@@ -189,7 +192,7 @@ def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     if fp.is_empty:
         return "no_footprint"
     return Prepared(enc.ids, enc.prompt_len, enc.box, enc.n_groups.astype(np.int32),
-                    enc.dropped, fp, reoriented)
+                    enc.dropped, fp, reoriented, clipped)
 
 
 # ----- shards -------------------------------------------------------------------------------
@@ -310,6 +313,7 @@ class _Build:
         image, has_image = self.image(prep, epsg)
         self.stats["degenerate_dropped"] += prep.dropped
         self.stats["reoriented"] += prep.reoriented
+        self.stats["clipped"] += prep.clipped
         self.stats["with_image" if has_image else "without_image"] += 1
         self.writers[split].add(tokens=prep.tokens, prompt_len=prep.prompt_len, box=prep.box,
                                 image=image, has_image=has_image, id=feature.id, source=src,
@@ -397,7 +401,8 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
                    "with_image": b.stats["with_image"],
                    "without_image": b.stats["without_image"],
                    "degenerate_triangles_dropped": b.stats["degenerate_dropped"],
-                   "reoriented_inward_shells": b.stats["reoriented"]},
+                   "reoriented_inward_shells": b.stats["reoriented"],
+                   "overhang_clipped": b.stats["clipped"]},
         "skipped": {r: b.skipped.get(r, 0) for r in SKIP_REASONS},
         "skipped_examples": b.skip_examples,
         "invalid_geometry_check": _validity_rule(),

@@ -75,7 +75,7 @@ def test_crop_stitches_two_tiles_and_reprojects(tmp_path) -> None:
     _write_tile(tmp_path, "east", (0, 0, 220), (100, 100),
                 np.array([[1.0, 0, 0 + 0.5], [0, -1.0, 100 - 0.5]]), 6677)
     index = TileIndex(tmp_path)
-    img, cov = crop(index, CropWindow(0.0, 50.0, 40.0), None, size=32)
+    img, cov = crop(index, CropWindow(0.0, 50.0, 40.0), index.tiles[0].crs, size=32)
     assert cov == 1.0
     assert (img[:, :15, 0] > 200).all() and (img[:, :15, 2] == 0).all()
     assert (img[:, 17:, 2] > 200).all() and (img[:, 17:, 0] == 0).all()
@@ -121,3 +121,16 @@ def test_zbuffer_area(coords, chunk) -> None:
     z = np.arange(5, dtype=float)[:, None].repeat(3, 1)
     top5 = zbuffer(many, z, 64, 64, chunk=chunk)
     assert set(np.unique(top5)) <= {-1, 4}
+
+
+def test_unknown_crs_points_only_meet_unknown_crs_tiles(tmp_path) -> None:
+    aff = np.array([[1.0, 0, 0.5], [0, -1.0, 99.5]])
+    _write_tile(tmp_path, "known", (200, 0, 0), (100, 100), aff, 28992)
+    _write_tile(tmp_path, "local", (0, 200, 0), (100, 100), aff)
+    index = TileIndex(tmp_path)
+    img, cov = crop(index, CropWindow(50.0, 50.0, 20.0), None, size=8)
+    assert cov == 1 and (img[..., 1] > 150).all()  # the local tile, not the EPSG:28992 one
+    import pyproj
+
+    img, cov = crop(index, CropWindow(50.0, 50.0, 20.0), pyproj.CRS.from_epsg(28992), size=8)
+    assert cov == 1 and (img[..., 0] > 150).all()  # the known-CRS tile first

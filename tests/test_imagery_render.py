@@ -93,8 +93,21 @@ def test_render_ortho_png_rotterdam_without_crs(corpus, tmp_path, fmt) -> None:
 
     s = render_ortho([corpus / "cityjson/rotterdam/rotterdam_subset.json"], tmp_path, gsd=1.0,
                      fmt=fmt)
-    assert s.tiles and all(p.suffix == ".png" and p.stem.startswith("tile_E") for p in s.tiles)
+    assert s.tiles and all(p.suffix == ".png" and p.stem.startswith("tile_local_E") for p in s.tiles)
     assert all(p.with_suffix(".pgw").is_file() and not p.with_suffix(".prj").exists()
                for p in s.tiles)
     index = TileIndex(tmp_path)
     assert len(index) == len(s.tiles) and all(t.crs is None for t in index)
+
+
+def test_tiles_of_two_crss_do_not_collide(corpus, tmp_path) -> None:
+    """Delfshaven (EPSG:28992) and the Rotterdam subset (no CRS) cover the same square
+    kilometres: each keeps its own tiles."""
+    from cityweaver.imagery.render import render_ortho
+
+    s = render_ortho([corpus / "cityjson/rotterdam/rotterdam_subset.json",
+                      corpus / "cityjson/rotterdam/3-20-DELFSHAVEN.city.json"], tmp_path, gsd=2.0)
+    names = [p.stem for p in s.tiles]
+    assert len(set(names)) == len(names)
+    assert any(n.startswith("tile_local_") for n in names)
+    assert any(n.startswith("tile_EPSG28992_") for n in names)

@@ -24,7 +24,7 @@ def render_ortho(inputs: tuple[str, ...], out_dir: str, gsd: float, fmt: str, se
 
     Roofs are shaded by their normal under a fixed south-east sun over a neutral ground. In
     Japan the tiles are JIS X 0410 third-order mesh cells named by their code (e.g.
-    52350302.jpg, EPSG:6668); elsewhere 1 km squares of the data's CRS (tile_E<km>_N<km>).
+    52350302.jpg, EPSG:6668); elsewhere 1 km squares of the data's CRS (tile_EPSG<n>_E<km>_N<km>).
 
     \b
     Examples:

@@ -11,7 +11,9 @@ added everywhere. Ground colours are chosen *greener* than every roof colour
 Tiles: where the data lie in Japan the tiles are JIS X 0410 third-order mesh cells (~1 km),
 named by their 8-digit code, in JGD2011 geographic coordinates (EPSG:6668) with the pixel size
 chosen so a pixel is about ``gsd`` metres. Elsewhere the tiles are 1 km squares of the data's
-own CRS named ``tile_E<km>_N<km>``. Every tile gets a world file (``.pgw`` / ``.jgw``) and, when
+own CRS named ``tile_EPSG<n>_E<km>_N<km>`` (``tile_local_...`` without a CRS), so data in
+different CRSs never overwrite each other's tiles. Every tile gets a world file (``.pgw`` /
+``.jgw``) and, when
 the CRS is known, a ``.prj`` (WKT), so :class:`cityweaver.imagery.tiles.TileIndex` and GIS tools
 place it. Only tiles that contain a building are written. JPEG (quality 92) is the default:
 PNG of a noisy 17-megapixel tile takes ~12 s to encode and ~30 MB, JPEG 0.4 s and ~2 MB.
@@ -218,8 +220,10 @@ def plan_tiles(tris: np.ndarray, epsg: int | None, gsd: float
         iy = np.floor(xy[..., 1] / GRID_TILE_M).astype(np.int64)
         n = round(GRID_TILE_M / gsd)
 
+        tag = f"EPSG{epsg}" if epsg is not None else "local"
+
         def make(j: int, i: int) -> TileGrid:
-            return TileGrid(f"tile_E{i:d}_N{j:d}", n, n, i * GRID_TILE_M,
+            return TileGrid(f"tile_{tag}_E{i:d}_N{j:d}", n, n, i * GRID_TILE_M,
                             (j + 1) * GRID_TILE_M, GRID_TILE_M / n, GRID_TILE_M / n, epsg)
     x_lo, x_hi, y_lo, y_hi = ix.min(1), ix.max(1), iy.min(1), iy.max(1)
     # a triangle meets at most 2 × 2 cells (it is far smaller than a 1 km tile)
@@ -354,17 +358,21 @@ def write_tile(tile: TileGrid, img: np.ndarray, out_dir: Path, fmt: str = "jpg")
     return path
 
 
-def render_scene(scene: Scene, out_dir: Path, gsd: float, fmt: str, seed: int,
-                 summary: RenderSummary) -> None:
-    tris, rgb = scene.arrays()
-    summary.triangles += len(tris)
-    if not len(tris):
-        return
-    for tile, sel, xy in plan_tiles(tris, scene.epsg, gsd):
-        uv = tile.uv(xy[..., 0], xy[..., 1])
-        img = render_tile(tile, uv, tris[sel, :, 2], rgb[sel], seed)
-        summary.tiles.append(write_tile(tile, img, out_dir, fmt))
-        summary.pixels += tile.width * tile.height
+def plan_scenes(scenes: Sequence[Scene], gsd: float, summary: RenderSummary
+                ) -> dict[str, tuple[TileGrid, list[tuple[np.ndarray, ...]]]]:
+    """Triangles of every scene per output tile. Mesh-code tiles are shared by all scenes in
+    Japan (each reprojected to lat/lon), so a PLATEAU file in one plane-rectangular CRS and a
+    CityJSON file in another meet on one tile instead of overwriting each other."""
+    parts: dict[str, tuple[TileGrid, list[tuple[np.ndarray, ...]]]] = {}
+    for scene in scenes:
+        tris, rgb = scene.arrays()
+        summary.triangles += len(tris)
+        if not len(tris):
+            continue
+        for tile, sel, xy in plan_tiles(tris, scene.epsg, gsd):
+            entry = parts.setdefault(tile.name, (tile, []))
+            entry[1].append((tile.uv(xy[..., 0], xy[..., 1]), tris[sel, :, 2], rgb[sel]))
+    return parts
 
 
 def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float = 0.25,
@@ -378,11 +386,16 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     summary = RenderSummary()
-    for scene in collect_scenes(inputs, progress):
+    scenes = collect_scenes(inputs, progress)
+    for scene in scenes:
         summary.buildings += scene.buildings
         summary.no_geometry += scene.no_geometry
         summary.failed += scene.failed
-        render_scene(scene, out, gsd, fmt, seed, summary)
+    for _name, (tile, chunks) in sorted(plan_scenes(scenes, gsd, summary).items()):
+        uv, z, rgb = (np.concatenate(a) for a in zip(*chunks))
+        img = render_tile(tile, uv, z, rgb, seed)
+        summary.tiles.append(write_tile(tile, img, out, fmt))
+        summary.pixels += tile.width * tile.height
     summary.seconds = time.perf_counter() - t0
     return summary
 

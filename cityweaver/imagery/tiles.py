@@ -260,8 +260,16 @@ class TileIndex:
     def candidates(self, x: np.ndarray, y: np.ndarray, src_crs: Any
                    ) -> Iterator[tuple[Tile, np.ndarray, np.ndarray]]:
         """Tiles whose bounds meet the points (x, y) given in ``src_crs``, with the points in
-        each tile's CRS."""
-        for crs, idx, b in self._groups.values():
+        each tile's CRS.
+
+        Tiles of a known CRS come first. Points in an unknown CRS only meet tiles of unknown
+        CRS (nothing says how to reproject them); tiles of unknown CRS are taken to be in the
+        points' CRS.
+        """
+        groups = sorted(self._groups.values(), key=lambda g: g[0] is None)
+        for crs, idx, b in groups:
+            if src_crs is None and crs is not None:
+                continue
             tr = self.transformer(src_crs, crs)
             tx, ty = (x, y) if tr is None else tr.transform(x, y)
             tx, ty = np.asarray(tx, dtype=np.float64), np.asarray(ty, dtype=np.float64)
