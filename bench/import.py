@@ -5,6 +5,7 @@
     python bench/import.py --corpus-check  # also: every CityGML file of ../shared/corpus
                                            # imports schema-valid with the GML's counts
     python bench/import.py --plateaukit /tmp/pkenv/bin/python   # compare with plateaukit
+                                           # (add --plateaukit-synthetic for the big file)
 
 Each timed run is a fresh ``python -m cityweaver import ... --seq`` subprocess, and its peak
 RSS comes from ``os.wait4`` for that child alone. The synthetic file repeats the members of the
@@ -185,6 +186,8 @@ def main() -> int:
     ap.add_argument("--no-synthetic", action="store_true")
     ap.add_argument("--plateaukit", default=None, metavar="PYTHON",
                     help="interpreter with plateaukit installed (default: this one, if it has it)")
+    ap.add_argument("--plateaukit-synthetic", action="store_true",
+                    help="also run plateaukit on the synthetic file (slow: minutes)")
     args = ap.parse_args()
     corpus = args.corpus
     ok = True
@@ -221,7 +224,7 @@ def main() -> int:
             if a and b:
                 print(f"reader only, in process: cityweaver {a:.2f} s, plateaukit {b:.2f} s "
                       f"-> {b / a:.1f}x")
-            if big is not None:
+            if big is not None and args.plateaukit_synthetic:
                 pkb = plateaukit_run(python, big)
                 if pkb is not None:
                     report(f"plateaukit {big.name}", pkb)
