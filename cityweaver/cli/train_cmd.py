@@ -34,6 +34,10 @@ from cityweaver.cli.common import handle_errors
 @click.option("--log-every", default=10, show_default=True, type=click.IntRange(min=1))
 @click.option("--max-eval", default=512, show_default=True, type=click.IntRange(min=1),
               help="Validation samples used per evaluation.")
+@click.option("--max-len", type=click.IntRange(min=16),
+              help="Skip training samples longer than this (default: the config's max_len).")
+@click.option("--augment", is_flag=True,
+              help="Random rotation about z per sample (mesh, footprint and image together).")
 @click.option("--no-images", is_flag=True, help="Ablation: every sample gets the no-image token.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1),
               help="CPU threads (torch.set_num_threads).")
@@ -41,8 +45,8 @@ from cityweaver.cli.common import handle_errors
 def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs: float | None,
           resume: bool, device: str, seed: int, image_encoder: str, batch_size: int,
           grad_accum: int, lr: float, min_lr: float, warmup: int, eval_every: int,
-          save_every: int, log_every: int, max_eval: int, no_images: bool,
-          threads: int) -> None:
+          save_every: int, log_every: int, max_eval: int, max_len: int | None,
+          augment: bool, no_images: bool, threads: int) -> None:
     """Train the mesh generator on DATASET_DIR (from `cityweaver dataset`).
 
     \b
@@ -59,6 +63,7 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
                              eval_every=eval_every, save_every=save_every, log_every=log_every,
                              max_eval=max_eval,
                              seed=seed, device=device, image_encoder=image_encoder,
-                             use_images=not no_images, threads=threads)
+                             use_images=not no_images, threads=threads, augment=augment,
+                             max_train_len=max_len)
     final = run_training(dataset_dir, run_dir, settings, resume=resume)
     click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)

@@ -75,6 +75,8 @@ class TrainSettings:
     device: str = "auto"
     image_encoder: str = "cnn"
     use_images: bool = True
+    augment: bool = False
+    max_train_len: int | None = None
     threads: int = 2
     overrides: dict[str, Any] = field(default_factory=dict)
 
@@ -102,11 +104,12 @@ class Batch:
         self.n_tokens = int(self.mask.sum())
 
 
-def load_split(dataset_dir: Path, split: str) -> Any:
-    """The dataset module's split (training augmentation off: see TrainSettings.augment)."""
+def load_split(dataset_dir: Path, split: str, augment: bool = False) -> Any:
+    """The dataset module's split. Augmentation (random z rotation) draws from the torch RNG,
+    which the checkpoint saves, so a resumed run still repeats the same rotations."""
     from cityweaver.dataset import load_split as ds_load
 
-    return ds_load(dataset_dir, split, augment=False)
+    return ds_load(dataset_dir, split, augment=augment)
 
 
 def read_manifest(dataset_dir: Path) -> tuple[dict[str, Any], str]:
@@ -330,7 +333,10 @@ class Trainer:
         self.train_ds = load_split(self.dataset_dir, "train")
         self.val_ds = load_split(self.dataset_dir, "val")
         self.cfg = self._model_config()
-        self.train_idx, lens = usable_indices(self.train_ds, self.cfg.max_len)
+        self.train_idx, lens = usable_indices(self.train_ds, min(self.cfg.max_len,
+                                                                 s.max_train_len or 1 << 30))
+        if s.augment:  # lengths above come from the unrotated samples
+            self.train_ds = load_split(self.dataset_dir, "train", augment=True)
         self.val_idx, _ = usable_indices(self.val_ds, self.cfg.max_len)
         if len(self.train_idx) == 0:
             raise InputError("no training sample fits the model's max_len", path=str(dataset_dir))
@@ -392,7 +398,7 @@ class Trainer:
     def _check_resume_settings(self) -> None:
         saved = read_config(self.resume_from)["training"]
         keys = ("config", "steps", "epochs", "batch_size", "grad_accum", "seed", "lr", "min_lr",
-                "warmup", "use_images", "image_encoder")
+                "warmup", "use_images", "image_encoder", "augment", "max_train_len")
         diff = [k for k in keys if saved.get(k) != asdict(self.s).get(k)]
         if diff:
             raise InputError(f"--resume with settings that differ from the run's: {diff}",
