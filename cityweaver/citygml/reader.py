@@ -12,6 +12,7 @@ from __future__ import annotations
 import re
 from collections import Counter
 from collections.abc import Iterator
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -76,12 +77,30 @@ def new_stats() -> dict[str, Any]:
     return stats
 
 
+@lru_cache(maxsize=256)
+def _geom_prop(name: str) -> re.Match[str] | None:
+    """``lod2Solid`` → match (LoD, kind); cached, the same few names repeat all file long."""
+    return GEOM_PROP.match(name)
+
+
+_SPLIT: dict[str, tuple[str, str]] = {}  # tag → (namespace, local name); few distinct tags
+
+
+def _split(tag: str) -> tuple[str, str]:
+    try:
+        return _SPLIT[tag]
+    except KeyError:
+        ns, _, local = tag[1:].rpartition("}") if tag.startswith("{") else ("", "", tag)
+        _SPLIT[tag] = (ns, local)
+        return ns, local
+
+
 def _local(tag: str) -> str:
-    return tag.rsplit("}", 1)[-1]
+    return _split(tag)[1]
 
 
 def _ns(tag: str) -> str:
-    return tag[1:].split("}", 1)[0] if tag.startswith("{") else ""
+    return _split(tag)[0]
 
 
 def sniff(source: GMLSource) -> str:
@@ -353,10 +372,9 @@ class _Converter:
                   geoms: dict[int, list[tuple[str, etree._Element]]],
                   bounded: list[etree._Element],
                   children: list[tuple[etree._Element, str]]) -> None:
-        tag = child.tag
-        ns, name = _ns(tag), _local(tag)
+        ns, name = _split(child.tag)
         if ns in BLDG_NS:
-            m = GEOM_PROP.match(name)
+            m = _geom_prop(name)
             if m:
                 kind = m.group(2)
                 if kind in ("MultiCurve", "TerrainIntersection", "ImplicitRepresentation"):
@@ -419,7 +437,7 @@ class _Converter:
             for prop in surface:
                 if not isinstance(prop.tag, str):
                     continue
-                m = GEOM_PROP.match(_local(prop.tag))
+                m = _geom_prop(_local(prop.tag))
                 if m and m.group(2) == "MultiSurface":
                     by_lod.setdefault(int(m.group(1)), []).append((stype, prop))
                     self.geom.semantic_of.update(dict.fromkeys(_POLYGON_IDS(prop), stype))
