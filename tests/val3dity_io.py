@@ -2,6 +2,10 @@
 
 Only what the val3dity test suite needs: each file becomes one or more Solids (one shell; .obj
 ``o`` lines start a new object), as val3dity validates them by default.
+
+Known difference: ``test_valid/two_objects_1.obj`` / ``two_objects_2.obj`` are listed as valid,
+but the second cube's top face is ``f 5 6 7 7`` (a repeated vertex): we report 102
+CONSECUTIVE_POINTS_SAME there, val3dity's OBJ reader evidently drops the repeat.
 """
 
 from __future__ import annotations

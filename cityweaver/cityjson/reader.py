@@ -3,7 +3,7 @@
 Documents are split into one Feature per top-level CityObject (an object without ``parents``)
 with all its descendants; vertices are de-quantised with ``transform`` and re-indexed per
 feature. CityJSON 1.x is upgraded on read: the differences that matter here are the optional
-``transform`` and the CRS spelling, both handled below. CityJSONSeq is read line by line, so a
+``transform``, the CRS spelling and numeric ``lod`` values (strings in 2.0), handled below. CityJSONSeq is read line by line, so a
 sequence of any length streams in flat memory.
 """
 
@@ -41,6 +41,15 @@ def _real_vertices(doc: dict[str, Any]) -> np.ndarray:
     return verts
 
 
+def _lod_as_string(geometry: dict[str, Any]) -> dict[str, Any]:
+    """CityJSON 1.0/1.1 allowed a numeric ``lod`` (3DBAG writes 1.2, 2.2); 2.0 requires a
+    string, and a number fails the schema's geometry ``oneOf``. Upgrade on read."""
+    lod = geometry.get("lod")
+    if isinstance(lod, (int, float)) and not isinstance(lod, bool):
+        return {"lod": str(lod)}
+    return {}
+
+
 def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray) -> Feature:
     """Copy objects, keeping only the vertices they use, re-indexed from 0."""
     used: list[int] = []
@@ -56,7 +65,8 @@ def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray) -> 
         geoms = obj.get("geometry")
         if geoms:
             obj["geometry"] = [
-                {**g, "boundaries": map_boundaries(g["boundaries"], remap)}
+                {**g, "boundaries": map_boundaries(g["boundaries"], remap),
+                 **_lod_as_string(g)}
                 for g in geoms if g.get("type") != "GeometryInstance"
             ]
         out[oid] = obj

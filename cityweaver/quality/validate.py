@@ -9,6 +9,7 @@ For every Building / BuildingPart geometry of LoD ≥ ``min_lod`` (surfaces and 
   (a surface whose horizontal projection reaches more than ``protrusion_tol`` metres beyond the
   footprint: the building's ground surfaces, else the outline of its projection),
 - warning 1003 LOD2_NO_ROOF: a building whose LoD2 geometry has no roof surface (a box),
+  (LoD2.0 findings and BMQI only for LoD ≥ 2 geometry, also when ``min_lod`` is lower),
 - BMQI of the building (its highest-LoD geometry of every part combined, see bmqi.py).
 
 A building is valid when it has no error (warnings do not count).
@@ -141,7 +142,7 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
     if not geoms:
         return None
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
-    mesh = mesh_from_feature(feature, min_lod)
+    mesh = mesh_from_feature(feature, max(min_lod, 2))
     fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
     rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
     outside_v = bmqi.outside_distance(feature.vertices[:, :2], fp) if fp is not None \
@@ -149,7 +150,7 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
     for oid, gi, g in geoms:
         chk = check_geometry(g, feature.vertices)
         gtype = g.get("type", "")
-        if chk.normals is not None:
+        if chk.normals is not None and lod_value(g.get("lod")) >= 2:
             ptype = _poly_types(feature, oid, gi, g, chk, mesh)
             rep.measures[(oid, gi)] = _lod2_findings(chk, gtype, ptype, outside_v, tilt_tol,
                                                      protrusion_tol)
@@ -158,7 +159,7 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
         rep.errors += chk.errors
         rep.primitives.append({"object": oid, "geometry": gi, "type": gtype,
                                "lod": str(g.get("lod")), "validity": not chk.errors})
-    if mesh is not None and not (mesh.face_type == SURFACE_ROOF).any():
+    if mesh is not None and len(mesh.faces) and not (mesh.face_type == SURFACE_ROOF).any():
         rep.warnings.append({"code": 1003, "description": LOD2_DESCRIPTIONS[1003], "id": "",
                              "info": "LoD2 geometry without any roof surface (a box?)"})
     return rep
