@@ -547,7 +547,8 @@ def _rotate_image(image: np.ndarray, angle: float, old: NormBox, new: NormBox,
     side = max(old.xmax - old.xmin, old.ymax - old.ymin, 1e-3) * (1 + 2 * margin)
     px = side / size
     (ox, oy), (nx, ny) = old.center_xy, new.center_xy
-    fill = tuple(int(v) for v in image.reshape(-1, 3).mean(axis=0))
+    border = np.concatenate([image[0], image[-1], image[:, 0], image[:, -1]])
+    fill = tuple(int(v) for v in np.median(border, axis=0))  # the ground around the building
     out = Image.fromarray(image).rotate(np.degrees(angle), resample=Image.Resampling.BILINEAR,
                                         translate=(-(nx - ox) / px, (ny - oy) / px),
                                         fillcolor=fill)

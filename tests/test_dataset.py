@@ -162,10 +162,38 @@ def test_rotation_is_applied_alike_to_mesh_and_image(sample_dataset) -> None:
     if abs((nb.xmax - nb.xmin) - (nb.ymax - nb.ymin)) < 0.5:
         diff = np.abs(img2.astype(int) - np.rot90(img).astype(int))[4:-4, 4:-4]
         assert np.median(diff) <= 8
-    # in general: the rotated roof pixels still coincide with the rotated footprint
-    got = _roof_mask(img2)
-    orig = _roof_mask(img)
-    assert abs(got.sum() - orig.sum()) <= 0.1 * orig.sum() + 20
+
+
+def _floor_mask(tok, tokens, box, side) -> np.ndarray:
+    """The decoded floor drawn into a crop window of ``side`` metres on the box centre."""
+    import shapely
+
+    nb = NormBox.from_array(box)
+    dec = tok.decode(tokens, nb)
+    fl = dec.triangles[dec.part == PART_FLOOR][..., :2]
+    poly = shapely.union_all(shapely.polygons(np.concatenate([fl, fl[:, :1]], axis=1)))
+    return footprint_mask(poly, CropWindow(*nb.center_xy, side), 64)
+
+
+def test_rotated_images_stay_aligned_with_rotated_meshes(sample_dataset) -> None:
+    """For any angle, the rotated image's roof pixels match the rotated floor as well as the
+    unrotated ones did (same scale: the window keeps the original side)."""
+    data = load_split(sample_dataset, "train")
+    tok = data.tokenizer
+    before, after = [], []
+    for i in range(0, len(data), 4):
+        tokens, _pl, img, has, box, _sid, n_faces = data.raw(i)
+        nb = NormBox.from_array(box)
+        side = max(nb.xmax - nb.xmin, nb.ymax - nb.ymin) * 1.2
+        m0, r0 = _floor_mask(tok, tokens, box, side), _roof_mask(img)
+        for angle in (0.65, 2.0, 4.1):
+            t2, _pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, angle)
+            m1, r1 = _floor_mask(tok, t2, box2, side), _roof_mask(img2)
+            before.append((m0 & r0).sum() / (m0 | r0).sum())
+            after.append((m1 & r1).sum() / (m1 | r1).sum())
+    before, after = np.array(before), np.array(after)
+    assert np.median(after) >= np.median(before) - 0.03
+    assert np.mean(after >= before - 0.1) >= 0.95
 
 
 def test_cli_dataset_and_errors(tmp_path, samples) -> None:

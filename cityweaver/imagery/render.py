@@ -48,6 +48,7 @@ GREENNESS_THRESHOLD = 11.0  # ground is above, every (noisy) roof below
 GRID_TILE_M = 1000.0
 MIN_ABS_NZ = 0.02  # faces steeper than this are walls: invisible from straight above
 CHUNK = 1 << 22  # candidate pixels per rasterisation step (bounds memory)
+MAX_TILE_PIXELS = 250e6  # ~1 km tiles: --gsd below ~0.06 m would not fit in memory
 
 
 @dataclass
@@ -380,6 +381,9 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
     """Render stand-in orthophoto tiles of every building in ``inputs`` into ``out_dir``."""
     if not gsd > 0:
         raise InputError(f"--gsd must be positive, not {gsd}")
+    if (1000.0 / gsd) ** 2 > MAX_TILE_PIXELS:
+        raise InputError(f"--gsd {gsd} makes tiles of over {MAX_TILE_PIXELS / 1e6:.0f} "
+                         f"megapixels; use {1000 / MAX_TILE_PIXELS ** 0.5:.2f} m or more")
     if fmt not in ("png", "jpg", "jpeg"):
         raise InputError(f"unknown image format {fmt!r} (png or jpg)")
     t0 = time.perf_counter()
