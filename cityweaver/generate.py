@@ -35,6 +35,7 @@ from cityweaver.cityjson.model import Feature
 from cityweaver.errors import InputError
 from cityweaver.generate_inputs import BuildingInput, building_input, generation_targets
 from cityweaver.geometry_out import (
+    SURFACE_GROUND,
     Shell,
     compact,
     fix_t_junctions,
@@ -71,6 +72,8 @@ class GenerateOptions:
     drop_lods: tuple[str, ...] = ()   # lod prefixes dropped from the output ("2" = LoD2.x)
     chunk: int = 16
     seed: int | None = 0
+    device: str = "cpu"               # "auto" = cuda when available
+    max_faces: int = 200              # length cap of a generated sequence, in triangles
     score: bool = True                # BMQI + validate every result (needed for model)
 
 
@@ -153,7 +156,8 @@ def model_identity(path: Path) -> dict[str, str]:
 class ModelRunner:
     """Loads our checkpoint, tokenizer and sampler; turns prompts into candidate triangles."""
 
-    def __init__(self, model_path: Path, images: Path | None = None, device: str = "cpu"):
+    def __init__(self, model_path: Path, images: Path | None = None, device: str = "cpu",
+                 seed: int | None = 0):
         model_path = Path(model_path)
         if not model_path.exists():
             raise ModelUnavailable(f"no model at {model_path} (train one with `cityweaver "
@@ -166,90 +170,157 @@ class ModelRunner:
             raise ModelUnavailable(f"the model code is not available ({e}); "
                                    "use --method procedural") from e
         try:
-            self.model = load_model(model_path)
-        except InputError:
-            raise
-        except Exception as e:  # a file that is not ours: say so in one line
+            loaded = load_model(model_path, device=device)
+        except InputError as e:
+            raise ModelUnavailable(f"not a cityweaver model: {e}") from e
+        except Exception as e:
             raise ModelUnavailable(f"not a cityweaver model ({type(e).__name__}: {e})",
                                    str(model_path)) from e
+        # load_model gives the model (config.json as ``model.meta``); older builds gave a pair
+        self.model, self.meta = loaded if isinstance(loaded, tuple) else \
+            (loaded, getattr(loaded, "meta", {}) or {})
         self.sample_fn = sample
-        cfg = getattr(self.model, "config", None)
-        bins = getattr(cfg, "bins", 128) if cfg is not None else 128
-        mode = getattr(cfg, "vocab_mode", "axis") if cfg is not None else "axis"
-        self.tokenizer = MeshTokenizer(bins=bins, mode=mode)
-        self.identity = model_identity(model_path)
-        self.images = _open_images(images) if images else None
-        self.device = device
+        cfg = self.model.cfg
+        tok = self.meta.get("tokenizer") or {}
+        self.tokenizer = MeshTokenizer(bins=int(tok.get("bins", cfg.bins)),
+                                       mode=str(tok.get("mode", cfg.tokenizer_mode)))
+        self.identity = {**model_identity(model_path),
+                         "parameters": int(self.meta.get("parameters", 0))}
+        self.image_size = int(self.meta.get("image_size", 64))
+        self.images = None
+        if images:
+            try:
+                self.images = _open_images(images)
+            except InputError as e:  # one unreadable tile must not stop the city
+                print(f"cityweaver: warning: {e}; generating without images", file=sys.stderr)
+        self.seed = seed
+        self.rounds_run = 0
         self.tokens_generated = 0
+        self.sampling_seconds = 0.0
+        self.without_image = 0
 
-    def crops(self, feature_epsg: int | None, inputs: list[BuildingInput]) -> list[Any]:
-        """One image crop per building, or None where there is none (the model's "no image")."""
+    def crops(self, epsg: int | None, inputs: list[BuildingInput], warn: Any) -> list[Any]:
+        """One image crop per building, None where there is none (the model's "no image")."""
         if self.images is None:
+            self.without_image += len(inputs)
             return [None] * len(inputs)
+        from cityweaver.imagery.crop import building_crop
+        from cityweaver.imagery.tiles import parse_crs
+
+        crs = parse_crs(epsg) if epsg is not None else None
         out = []
         for b in inputs:
             try:
-                out.append(self.images.crop(b.footprint, epsg=feature_epsg))
+                img, has = building_crop(self.images, b.footprint, crs, self.image_size)
             except Exception as e:  # noqa: BLE001 - a bad tile must not stop the city
-                print(f"cityweaver: warning: {b.object_id}: image: {e}", file=sys.stderr)
-                out.append(None)
+                warn(f"{b.object_id}: image: {e}; generated without image")
+                img, has = None, False
+            if not has and img is not None:
+                warn(f"{b.object_id}: no tile covers it; generated without image")
+            self.without_image += int(not has)
+            out.append(img if has else None)
         return out
 
     def round(self, inputs: list[BuildingInput], images: list[Any], options: GenerateOptions,
-              ) -> list[list[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
-        """One sampling round: per building, ``candidates`` (vertices, faces, face_type)."""
+              ) -> list[list[np.ndarray]]:
+        """One sampling round: per building, ``candidates`` decoded triangle arrays (k, 3, 3)."""
+        from cityweaver.model.tokenizer import PART_GENERATED
+
         prompts, boxes = [], []
         for b in inputs:
-            ids, box = self.tokenizer.encode_prompt(b.footprint, b.ground_z, b.height)
+            ids, box = self.tokenizer.encode_prompt(clean_footprint(b.footprint), b.ground_z,
+                                                    b.height)
             prompts.append(ids)
             boxes.append(box)
+        seed = None if self.seed is None else self.seed + self.rounds_run
+        self.rounds_run += 1
+        t0 = time.perf_counter()
         seqs = self.sample_fn(self.model, prompts, images, n_candidates=options.candidates,
-                              top_p=options.top_p, temperature=options.temperature)
+                              top_p=options.top_p, temperature=options.temperature, seed=seed,
+                              max_faces=options.max_faces)
+        self.sampling_seconds += time.perf_counter() - t0
         out = []
         for k, box in enumerate(boxes):
             cands = []
-            for ids in _candidates_of(seqs, k, options.candidates):
-                self.tokens_generated += len(ids)
-                try:
-                    cands.append(_as_triangles(self.tokenizer.decode(ids, box)))
-                except Exception:  # noqa: BLE001, S112 - an undecodable sequence is a failed candidate
-                    continue
+            for j, ids in enumerate(_candidates_of(seqs, k, options.candidates)):
+                self.tokens_generated += max(0, len(ids) - len(prompts[k]))
+                dec = self.tokenizer.decode(ids, box)
+                cands.append(dec.triangles[dec.part == PART_GENERATED])
             out.append(cands)
         return out
 
 
 def _open_images(path: Path) -> Any:
+    """The tile index over ``path``; a missing or empty folder is a clear input error."""
     try:
-        from cityweaver.imagery import open_tiles
+        from cityweaver.imagery.tiles import TileIndex
     except ImportError as e:
         raise InputError(f"imagery support is not available ({e})", str(path)) from e
-    return open_tiles(path)
+    index = TileIndex(Path(path))
+    if not len(index):
+        raise InputError("no placed image tiles (world file, GeoTIFF or mesh-code name)",
+                         str(path))
+    return index
 
 
 def _candidates_of(seqs: Any, k: int, n: int) -> list[Any]:
-    """Candidates of prompt k, whether the sampler returns nested lists or a flat batch."""
-    if len(seqs) and isinstance(seqs[0], (list, tuple)) and seqs[0] and \
-            isinstance(seqs[0][0], (list, tuple, np.ndarray)):
-        return list(seqs[k])
+    """Candidates of prompt k from the sampler's building-major flat list."""
     return list(seqs[k * n:(k + 1) * n])
 
 
-def _as_triangles(decoded: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(vertices, faces, face_type) from whatever decode returns (BuildingMesh or tuple)."""
-    if hasattr(decoded, "faces"):
-        return (np.asarray(decoded.vertices), np.asarray(decoded.faces),
-                np.asarray(decoded.face_type))
-    v, f, t = decoded[:3]
-    return np.asarray(v), np.asarray(f), np.asarray(t)
+def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -> Shell:
+    """Generated triangles (k, 3, 3) → a shell on the exact footprint.
+
+    The floor is the input footprint itself (not the quantised prompt); generated vertices
+    within one quantisation step of a footprint corner or of the ground are moved onto it,
+    generated downward faces at ground level are dropped (the floor is already there), the
+    rest is typed by the geometry module's semantics-free rule (walls = faces touching the
+    ground ring, not "vertical faces"), coplanar same-type triangles are merged and
+    T-junctions closed.
+    """
+    from cityweaver.geometry.mesh import classify_polygons
+
+    poly = clean_footprint(b.footprint)
+    ring = np.asarray(poly.exterior.coords)[:-1, :2]
+    v = snap_to_footprint(tris.reshape(-1, 3), ring, b.ground_z, xy_tol=float(step[:2].max()),
+                          z_tol=float(step[2]))
+    floor = extrude_floor(poly, b.ground_z)
+    nf = len(floor.vertices)
+    verts = np.vstack([floor.vertices, v])
+    gen_faces = np.arange(len(v)).reshape(-1, 3) + nf
+    ftris = _fan(floor)
+    faces = np.vstack([ftris, gen_faces])
+    ftype = classify_polygons(verts, faces, np.arange(len(faces)), len(faces))
+    keep = ftype[len(ftris):] != SURFACE_GROUND
+    merged = shell_from_triangles(verts, gen_faces[keep], ftype[len(ftris):][keep])
+    # the exact floor polygon, welded onto the merged shell's vertices
+    shell = Shell(np.vstack([merged.vertices, floor.vertices]), merged.polygons, merged.types)
+    base = len(merged.vertices)
+    shell.add([[i + base for i in r] for r in floor.polygons[0]], SURFACE_GROUND)
+    return fix_t_junctions(compact(shell))
 
 
-def shell_from_candidate(cand: tuple[np.ndarray, np.ndarray, np.ndarray], b: BuildingInput,
-                         step: float) -> Shell:
-    """Decoded triangles → snapped, welded, merged, T-fixed shell."""
-    v, f, t = cand
-    ring = np.asarray(clean_footprint(b.footprint).exterior.coords)[:-1]
-    v = snap_to_footprint(v, ring, b.ground_z, xy_tol=step, z_tol=step)
-    return fix_t_junctions(compact(shell_from_triangles(v, f, t)))
+def extrude_floor(poly: Any, ground_z: float) -> Shell:
+    """The footprint as one downward-facing ground polygon (with its holes)."""
+    from cityweaver.procedural import extrude
+
+    box = extrude(poly, ground_z, ground_z + 1.0)
+    ground = box.types.index(SURFACE_GROUND)
+    used = sorted({i for r in box.polygons[ground] for i in r})
+    remap = {o: k for k, o in enumerate(used)}
+    return Shell(box.vertices[used], [[[remap[i] for i in r] for r in box.polygons[ground]]],
+                 [SURFACE_GROUND])
+
+
+def _fan(floor: Shell) -> np.ndarray:
+    """Triangles of the floor polygon (earcut with holes), for classification only."""
+    import mapbox_earcut as earcut
+
+    rings = floor.polygons[0]
+    ids = np.concatenate([np.asarray(r) for r in rings])
+    ends = np.cumsum([len(r) for r in rings]).astype(np.uint32)
+    tri = earcut.triangulate_float64(floor.vertices[ids, :2], ends).reshape(-1, 3)
+    return ids[tri][:, ::-1]  # facing down like the floor polygon
 
 
 # --- the loop ------------------------------------------------------------------------------
@@ -262,6 +333,7 @@ class Generator:
         self.options = options
         self.runner = runner
         self.scorer = scorer or Scorer()
+        self.warn: Any = lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr)
 
     def baseline(self, b: BuildingInput, method: str) -> Outcome:
         """Procedural or LoD1 solid, scored."""
@@ -292,7 +364,7 @@ class Generator:
 
     def _model_loop(self, inputs: list[BuildingInput], epsg: int | None) -> list[Outcome]:
         opts = self.options
-        images = self.runner.crops(epsg, inputs)
+        images = self.runner.crops(epsg, inputs, self.warn)
         best: list[Outcome | None] = [None] * len(inputs)
         done = np.zeros(len(inputs), dtype=bool)
         for rnd in range(1, opts.max_rounds + 1):
@@ -331,16 +403,15 @@ class Generator:
             best[i].rounds = rnd
         return False
 
-    def _quantum(self, b: BuildingInput) -> float:
-        """Size of one coordinate bin at this building (the snapping tolerance)."""
+    def _quantum(self, b: BuildingInput) -> np.ndarray:
+        """Size of one coordinate bin per axis at this building (the snapping tolerance)."""
         x0, y0, x1, y1 = b.footprint.bounds
-        span = max(x1 - x0, y1 - y0, b.height or 0.0)
-        bins = getattr(self.runner.tokenizer, "bins", 128)
-        return 1.1 * span / (0.95 * bins)
+        span = np.array([x1 - x0, y1 - y0, b.height or 0.0])
+        return 1.1 * span / (0.95 * self.runner.tokenizer.bins)
 
     def _finish(self, b: BuildingInput, o: Outcome | None) -> Outcome:
-        """Keep the model's best closed solid; otherwise the procedural fallback, recorded."""
-        if o is not None and o.shell is not None and 302 not in o.errors:
+        """Keep the model's best valid solid; if no round gave one, the procedural fallback."""
+        if o is not None and o.shell is not None and not o.errors:
             return o
         fb = self.baseline(b, "procedural")
         fb.fallback, fb.rounds = True, self.options.max_rounds
@@ -418,7 +489,7 @@ class Summary:
             self.bmqi.append(float(o.bmqi.bmqi))
         self.with_errors += int(bool(o.errors))
 
-    def text(self, images: bool | None = None, scored: str | None = None) -> str:
+    def text(self, scored: str | None = None) -> str:
         """The human summary printed on stderr."""
         t = max(self.elapsed, 1e-9)
         head = (f"generate: {self.buildings} buildings in {self.features} features, "
@@ -436,8 +507,6 @@ class Summary:
         elif scored:
             lines.append(f"  {scored}")
         lines.append(f"  with validator errors: {self.with_errors}")
-        if images is False:
-            lines.append("  no --images: the model's no-image input was used")
         return "\n".join(lines)
 
 
@@ -453,10 +522,27 @@ class GenerateStream:
         self.summary = Summary()
         self.metadata: dict[str, Any] = {}
         self.warn = warn or (lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr))
+        self.generator.warn = lambda msg: self.warn(msg)
 
     @property
     def epsg(self) -> int | None:
         return getattr(self.source, "epsg", None)
+
+    def summary_text(self) -> str:
+        """The stderr summary, with the model's sampling figures when it ran."""
+        text = self.summary.text(scored=self.generator.scorer.error)
+        r = self.runner
+        if r is None:
+            return text
+        tps = r.tokens_generated / max(r.sampling_seconds, 1e-9)
+        lines = [(f"  model {r.identity['name']} ({r.identity['sha256']}): "
+                  f"{r.tokens_generated} tokens in {r.sampling_seconds:.1f} s sampling, "
+                  f"{tps:.0f} tokens/s")]
+        if r.images is None:
+            lines.append("  no --images: the model's no-image input was used for every building")
+        elif r.without_image:
+            lines.append(f"  {r.without_image} building(s) had no image (no-image input used)")
+        return text + "\n" + "\n".join(lines)
 
     @property
     def stats(self) -> dict[str, Any]:
@@ -522,6 +608,14 @@ class GenerateStream:
             yield feature
 
 
+def _device(name: str) -> str:
+    if name != "auto":
+        return name
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
 def _is_geographic(epsg: int) -> bool:
     return epsg in (4326, 4612, 6668, 6697, 4979, 4019)
 
@@ -551,5 +645,6 @@ def generate_stream(stream: Iterable[Feature], images: str | Path | None = None,
     runner = None
     if method == "model":
         runner = ModelRunner(Path(model) if model else DEFAULT_MODEL,
-                             Path(images) if images else None)
+                             Path(images) if images else None, _device(options.device),
+                             options.seed)
     return GenerateStream(stream, options, runner)

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 # The values fixed by docs/ARCHITECTURE.md for BuildingMesh.face_type.
 SURFACE_GROUND, SURFACE_WALL, SURFACE_ROOF, SURFACE_OTHER = 0, 1, 2, 3
@@ -50,12 +51,18 @@ class Shell:
 
 
 def weld(vertices: np.ndarray, tol: float = WELD_TOL) -> tuple[np.ndarray, np.ndarray]:
-    """Merge vertices closer than ``tol`` (grid snapping); return (unique, inverse)."""
+    """Merge vertices closer than ``tol`` (chains of close pairs become one); (unique, inverse).
+
+    Pairs come from a k-d tree, so two points a hair apart are merged even when they straddle
+    a grid cell boundary (grid rounding would miss them and leave a crack in the shell).
+    """
     v = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     if not len(v):
         return v, np.zeros(0, np.int64)
-    keys = np.round(v / tol).astype(np.int64)
-    _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
+    pairs = cKDTree(v).query_pairs(tol, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(v), len(v)))
+    _, labels = connected_components(graph, directed=False)
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
     return v[first], np.asarray(inverse).reshape(-1)
 
 
@@ -139,9 +146,28 @@ def snap_to_footprint(vertices: np.ndarray, footprint_xy: np.ndarray, ground_z: 
         near = d.argmin(axis=1)
         hit = d[np.arange(len(v)), near] <= xy_tol
         v[hit, :2] = footprint_xy[near[hit], :2]
+        rest = np.flatnonzero(~hit)
+        if len(rest):
+            v[rest, :2] = _onto_edges(v[rest, :2], footprint_xy[:, :2], xy_tol)
     low = np.abs(v[:, 2] - ground_z) <= z_tol
     v[low, 2] = ground_z
     return v
+
+
+def _onto_edges(xy: np.ndarray, ring: np.ndarray, tol: float) -> np.ndarray:
+    """Points within ``tol`` of a ring edge projected onto it (walls stand on the footprint)."""
+    a = ring
+    d = np.roll(ring, -1, axis=0) - ring
+    len2 = np.maximum((d * d).sum(axis=1), 1e-18)
+    t = np.clip(((xy[:, None, :] - a[None]) * d[None]).sum(axis=2) / len2, 0.0, 1.0)
+    proj = a[None] + t[..., None] * d[None]
+    dist = np.linalg.norm(xy[:, None, :] - proj, axis=2)
+    k = dist.argmin(axis=1)
+    rows = np.arange(len(xy))
+    out = xy.copy()
+    near = dist[rows, k] <= tol
+    out[near] = proj[rows[near], k[near]]
+    return out
 
 
 def triangle_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
@@ -32,6 +33,7 @@ from cityweaver.geometry_out import (
 )
 
 ROOF_SHAPES = ("auto", "hip", "gable", "flat")
+MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
 
 
 @dataclass(frozen=True)
@@ -70,8 +72,10 @@ def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Pol
         footprint = max(footprint.geoms, key=lambda g: g.area)
     if not footprint.is_valid:
         raise FootprintError("footprint is not a valid polygon (self-intersection?)")
-    poly = orient(footprint.simplify(tol, preserve_topology=True), sign=1.0)
-    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < 0.5:
+    # corners closer than MIN_EDGE would make slivers the millimetre grid cannot keep apart
+    short = shapely.remove_repeated_points(footprint, MIN_EDGE)
+    poly = orient(short.simplify(tol, preserve_topology=True), sign=1.0)
+    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < 0.5 or not poly.is_valid:
         raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
     return poly
 

@@ -28,6 +28,7 @@ from cityweaver.procedural import (
     FootprintError,
     RoofParams,
     choose_shape,
+    clean_footprint,
     lod1_shell,
     procedural_shell,
 )
@@ -76,7 +77,7 @@ def convex_footprints(draw) -> Polygon:
 def test_pitched_roofs_are_closed_and_fit_the_footprint(fp, height, pitch, shape):
     params = RoofParams(pitch_deg=pitch, shape=shape, max_area=10_000)
     shell, got = procedural_shell(fp, 12.5, height, params)
-    _check_shell(shell, fp.simplify(0.01), 12.5, height)
+    _check_shell(shell, clean_footprint(fp), 12.5, height)
     assert got in ("hip", "gable", "flat")
 
 
@@ -84,8 +85,8 @@ def test_pitched_roofs_are_closed_and_fit_the_footprint(fp, height, pitch, shape
 @given(fp=convex_footprints(), height=st.floats(0.5, 50))
 def test_lod1_is_a_closed_box(fp, height):
     shell = lod1_shell(fp, -3.0, height)
-    _check_shell(shell, fp.simplify(0.01), -3.0, height)
-    assert len(shell.polygons) == len(fp.simplify(0.01).exterior.coords) - 1 + 2
+    _check_shell(shell, clean_footprint(fp), -3.0, height)
+    assert len(shell.polygons) == len(clean_footprint(fp).exterior.coords) - 1 + 2
 
 
 def test_gable_on_a_rectangle_has_two_roof_planes_and_gable_walls():

@@ -30,10 +30,16 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_erro
 @click.option("--pitch", type=click.FloatRange(1, 80), default=30.0, show_default=True,
               help="Procedural roof pitch in degrees.")
 @click.option("--replace-lods", is_flag=True, help="Drop the input's other LoDs.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
+              show_default=True, help="Where the model runs.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
+@click.option("--max-faces", type=click.IntRange(4, 2000), default=200, show_default=True,
+              help="Length cap of a generated building, in triangles.")
 @click.option("--quiet", "-q", is_flag=True, help="No per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
-             bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, quiet) -> None:
+             bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
+             max_faces, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
@@ -54,7 +60,8 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
 
     options = GenerateOptions(max_rounds=max_rounds, candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
-                              temperature=temperature, replace_lods=replace_lods,
+                              temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
+                              max_faces=max_faces,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
     chosen = method or "model"
     try:
@@ -72,7 +79,5 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
     if images and gen.runner is None:
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
     write_stream(gen, output, seq=seq)
-    scored = gen.generator.scorer.error
-    click.echo(gen.summary.text(images=bool(images) if gen.runner else None, scored=scored),
-               err=True)
+    click.echo(gen.summary_text(), err=True)
     sys.exit(EXIT_INVALID if gen.summary.failed else EXIT_OK)

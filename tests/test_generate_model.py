@@ -1,0 +1,148 @@
+"""The model path of `cityweaver generate`: decoded tokens → snapped, merged, closed solids; the
+recurrent loop with a real (untrained) checkpoint, its fallback, images and bad models."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from shapely.geometry import Polygon, box
+
+from cityweaver.cityjson.schema import validate_file
+from cityweaver.cli import main
+from cityweaver.generate import shell_from_candidate
+from cityweaver.generate_inputs import BuildingInput
+from cityweaver.geometry_out import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
+from cityweaver.procedural import RoofParams, procedural_shell
+
+tokenizer = pytest.importorskip("cityweaver.model.tokenizer")
+
+
+def _triangles(shell) -> tuple[np.ndarray, np.ndarray]:
+    """Fan-triangulate a shell's (convex, hole-free) polygons, as a model would emit faces."""
+    tris, types = [], []
+    for rings, t in zip(shell.polygons, shell.types):
+        r = rings[0]
+        tris += [shell.vertices[[r[0], r[k], r[k + 1]]] for k in range(1, len(r) - 1)]
+        types += [t] * (len(r) - 2)
+    return np.array(tris), np.array(types)
+
+
+@pytest.mark.parametrize("fp,shape,exact", [
+    (box(0, 0, 11.3, 7.1), "gable", True),
+    (box(0, 0, 9.0, 9.0), "hip", True),
+    # skeleton nodes inside a pentagon are quantised off their planes: triangles stay
+    (Polygon([(0, 0), (10, 0), (12, 5), (5, 9), (-1, 4)]), "hip", False),
+])
+def test_tokenised_building_comes_back_closed_on_the_exact_footprint(fp, shape, exact):
+    """Round trip through the real tokenizer (quantised to 128 bins) and the decode path."""
+    x0, y0 = 38123.4, -11876.9
+    from shapely.affinity import translate
+    fp = translate(fp, x0, y0)
+    shell, got = procedural_shell(fp, 3.2, 8.0, RoofParams(shape=shape))
+    assert got == shape
+    tris, types = _triangles(shell)
+    tok = tokenizer.MeshTokenizer(bins=128)
+    enc = tok.encode_triangles(tris, types)
+    _, box_ = tok.encode_prompt(fp, 3.2, 8.0)
+    dec = tok.decode(enc.ids, box_)
+    gen = dec.triangles[dec.part == tokenizer.PART_GENERATED]
+    b = BuildingInput("b", fp, 3.2, 8.0)
+    step = 1.1 * np.array([fp.bounds[2] - fp.bounds[0], fp.bounds[3] - fp.bounds[1], 8.0]) / (0.95 * 128)
+    out = shell_from_candidate(gen, b, step)
+    assert is_closed(out)
+    # the floor is the exact footprint, at the exact ground height
+    floor = [r for r, t in zip(out.polygons, out.types) if t == SURFACE_GROUND]
+    assert len(floor) == 1
+    fv = out.vertices[floor[0][0]]
+    assert np.allclose(fv[:, 2], 3.2)
+    assert Polygon(fv[:, :2]).symmetric_difference(fp).area < 1e-6
+    # coplanar triangles merged back: one polygon per roof plane and per wall
+    assert out.types.count(SURFACE_WALL) == shell.types.count(SURFACE_WALL)
+    if exact:
+        assert out.types.count(SURFACE_ROOF) == shell.types.count(SURFACE_ROOF)
+    else:
+        assert shell.types.count(SURFACE_ROOF) <= out.types.count(SURFACE_ROOF) \
+            <= int((types == SURFACE_ROOF).sum())
+    assert abs(out.vertices[:, 2].max() - 11.2) <= step[2]
+
+
+@pytest.fixture(scope="module")
+def random_model(tmp_path_factory):
+    """A real checkpoint of the tiny config, untrained (it cannot draw buildings yet)."""
+    torch = pytest.importorskip("torch")
+    from cityweaver.model.checkpoint import config_by_name, save_model
+    from cityweaver.model.transformer import MeshGenerator
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "untrained"
+    save_model(MeshGenerator(config_by_name("tiny")), path)
+    return path
+
+
+def _one_building(tmp_path) -> str:
+    doc = {"type": "CityJSON", "version": "2.0",
+           "transform": {"scale": [0.001] * 3, "translate": [500.0, 700.0, 0.0]},
+           "metadata": {"referenceSystem": "https://www.opengis.net/def/crs/EPSG/0/6677"},
+           "CityObjects": {"b1": {"type": "Building", "attributes": {"measuredHeight": 7.0},
+                                  "geometry": [{"type": "MultiSurface", "lod": "0",
+                                                "boundaries": [[[0, 1, 2, 3]]]}]}},
+           "vertices": [[0, 0, 4000], [10000, 0, 4000], [10000, 6000, 4000], [0, 6000, 4000]]}
+    p = tmp_path / "one.city.json"
+    p.write_text(json.dumps(doc))
+    return str(p)
+
+
+def test_untrained_model_runs_the_loop_and_falls_back_recorded(tmp_path, random_model):
+    """A real checkpoint that cannot draw buildings yet: every round fails, procedural is used
+    and recorded, the output is still schema-valid, the model's hash is in the metadata."""
+    model = random_model
+    out = tmp_path / "out.city.json"
+    res = CliRunner().invoke(main, ["generate", _one_building(tmp_path), "--model", str(model),
+                                    "--max-rounds", "1", "--candidates", "2", "--max-faces", "4",
+                                    "-o", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert validate_file(out) == []
+    doc = json.loads(out.read_text())
+    attrs = doc["CityObjects"]["b1"]["attributes"]
+    if attrs["cw_method"] == "procedural":
+        assert attrs["cw_fallback"] is True and attrs["cw_rounds"] == 1
+    else:
+        assert attrs["cw_method"] == "model" and attrs["cw_errors"] == []
+    sha = hashlib.sha256((model / "model.safetensors").read_bytes()).hexdigest()[:16]
+    assert doc["metadata"]["cw_model"]["sha256"] == sha
+    assert "tokens/s" in res.output and "no-image input" in res.output
+
+
+def _tile(folder, name: str, x0: float, y0: float, data: bytes | None = None) -> None:
+    """A 64x64 PNG with a world file, 0.3125 m pixels, upper-left corner at (x0, y0)."""
+    from PIL import Image
+
+    folder.mkdir(exist_ok=True)
+    if data is None:
+        Image.fromarray(np.full((64, 64, 3), 120, np.uint8)).save(folder / f"{name}.png")
+    else:
+        (folder / f"{name}.png").write_bytes(data)
+    (folder / f"{name}.pgw").write_text(f"0.3125\n0\n0\n-0.3125\n{x0 + 0.15625}\n{y0 - 0.15625}\n")
+
+
+def test_images_missing_or_broken_are_warnings_not_failures(tmp_path, random_model):
+    src = _one_building(tmp_path)
+    args = ["--model", str(random_model), "--max-rounds", "1", "--candidates", "1",
+            "--max-faces", "4"]
+    tiles = tmp_path / "tiles"
+    _tile(tiles, "far", 90000.0, 90020.0)  # covers nothing of ours: a missing tile
+    res = CliRunner().invoke(main, ["generate", src, "--images", str(tiles), *args,
+                                    "-o", str(tmp_path / "a.city.json")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "b1: no tile covers it" in res.output and "1 building(s) had no image" in res.output
+    assert validate_file(tmp_path / "a.city.json") == []
+    _tile(tiles, "broken", 495.0, 715.0, data=b"this is not a PNG at all")
+    res = CliRunner().invoke(main, ["generate", src, "--images", str(tiles), *args,
+                                    "-o", str(tmp_path / "b.city.json")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "broken.png: cannot read image" in res.output and "without images" in res.output
+    assert validate_file(tmp_path / "b.city.json") == []
