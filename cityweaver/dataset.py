@@ -43,8 +43,7 @@ import numpy as np
 
 from cityweaver import meshcode
 from cityweaver.errors import InputError
-from cityweaver.model.tokenizer import (
-    GROUND, OTHER, PAD, ROOF, WALL, MeshTokenizer, NormBox)
+from cityweaver.model.tokenizer import GROUND, OTHER, PAD, ROOF, WALL, MeshTokenizer, NormBox
 
 CITYWEAVER_DATASET_VERSION = 1
 SHARD_SIZE = 512
@@ -601,7 +600,22 @@ def iter_samples(dataset_dir: str | Path, split: str) -> Iterator[tuple[np.ndarr
         yield data.raw(i)
 
 
-__all__ = ["build_dataset", "BuildOptions", "load_split", "collate", "Sample", "ShardData",
-           "read_manifest", "read_shard", "iter_samples", "rotate_sample", "expand_inputs",
-           "check_mesh", "volume_ratio",
-           "source_label", "area_of", "assign_splits", "CITYWEAVER_DATASET_VERSION"]
+__all__ = [
+    "CITYWEAVER_DATASET_VERSION",
+    "BuildOptions",
+    "Sample",
+    "ShardData",
+    "area_of",
+    "assign_splits",
+    "build_dataset",
+    "check_mesh",
+    "collate",
+    "expand_inputs",
+    "iter_samples",
+    "load_split",
+    "read_manifest",
+    "read_shard",
+    "rotate_sample",
+    "source_label",
+    "volume_ratio",
+]

@@ -156,5 +156,12 @@ def cell_size_m(code_len: int, lat: float) -> tuple[float, float]:
     return dlon * m_lon, dlat * m_lat
 
 
-__all__ = ["MeshBounds", "bounds", "from_latlon", "is_meshcode", "code_from_name",
-           "cell_size_m", "LENGTHS"]
+__all__ = [
+    "LENGTHS",
+    "MeshBounds",
+    "bounds",
+    "cell_size_m",
+    "code_from_name",
+    "from_latlon",
+    "is_meshcode",
+]

@@ -10,8 +10,14 @@ import pytest
 from click.testing import CliRunner
 
 from cityweaver.dataset import (
-    CITYWEAVER_DATASET_VERSION, collate, iter_samples, load_split, read_manifest, read_shard,
-    rotate_sample)
+    CITYWEAVER_DATASET_VERSION,
+    collate,
+    iter_samples,
+    load_split,
+    read_manifest,
+    read_shard,
+    rotate_sample,
+)
 from cityweaver.imagery.crop import CropWindow, footprint_mask
 from cityweaver.imagery.render import GREENNESS_THRESHOLD
 from cityweaver.model.tokenizer import PART_FLOOR, MeshTokenizer, NormBox
@@ -147,8 +153,8 @@ def test_rotation_is_applied_alike_to_mesh_and_image(sample_dataset) -> None:
     """A quarter turn: the floor comes back rotated, the image is np.rot90 of the original."""
     data = load_split(sample_dataset, "train")
     tok = data.tokenizer
-    tokens, pl, img, has, box, sid, n_faces = data.raw(3)
-    t2, pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, np.pi / 2)
+    tokens, _pl, img, has, box, _sid, n_faces = data.raw(3)
+    t2, _pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, np.pi / 2)
     nb, nb2 = NormBox.from_array(box), NormBox.from_array(box2)
     cx, cy = nb.center_xy
     floor = tok.decode(tokens, nb).triangles[:n_faces[0]].reshape(-1, 2 + 1)

@@ -84,7 +84,7 @@ def test_crop_stitches_two_tiles_and_reprojects(tmp_path) -> None:
     crs6668 = pyproj.CRS.from_epsg(6668)
     tr = pyproj.Transformer.from_crs(6677, 6668, always_xy=True)
     lon0, lat0 = tr.transform(-10.0, 50.0)
-    lon1, lat1 = tr.transform(10.0, 50.0)
+    lon1, _ = tr.transform(10.0, 50.0)
     fp = shapely.box(lon0, lat0 - 1e-5, lon1, lat0 + 1e-5)
     img2, ok = building_crop(index, fp, crs6668, size=32, margin=0.0)
     assert ok

@@ -10,8 +10,18 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from cityweaver.model.tokenizer import (
-    BOS, EOS, GROUND, N_SPECIAL, PART_FLOOR, PART_GENERATED, ROOF, SEP, WALL, MeshTokenizer,
-    NormBox)
+    BOS,
+    EOS,
+    GROUND,
+    N_SPECIAL,
+    PART_FLOOR,
+    PART_GENERATED,
+    ROOF,
+    SEP,
+    WALL,
+    MeshTokenizer,
+    NormBox,
+)
 
 
 def _box_house(w: float = 10.0, d: float = 6.0, h: float = 5.0, ridge: float = 3.0,

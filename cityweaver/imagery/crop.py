@@ -121,5 +121,12 @@ def building_crop(index: TileIndex, footprint: Any, src_crs: Any = None,
     return img, True
 
 
-__all__ = ["CropWindow", "crop", "building_crop", "footprint_mask", "DEFAULT_SIZE",
-           "DEFAULT_MARGIN", "MIN_COVERAGE"]
+__all__ = [
+    "DEFAULT_MARGIN",
+    "DEFAULT_SIZE",
+    "MIN_COVERAGE",
+    "CropWindow",
+    "building_crop",
+    "crop",
+    "footprint_mask",
+]

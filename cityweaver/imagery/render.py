@@ -212,7 +212,7 @@ def plan_tiles(tris: np.ndarray, epsg: int | None, gsd: float
         xy = np.stack([lon, lat], axis=-1).reshape(-1, 3, 2)
         ix = np.floor((xy[..., 0] - 100.0) / _CELL_LON).astype(np.int64)
         iy = np.floor(xy[..., 1] / _CELL_LAT).astype(np.int64)
-        make = lambda j, i: _mesh_tile(int(j), int(i), gsd)  # noqa: E731
+        make = lambda j, i: _mesh_tile(int(j), int(i), gsd)
     else:
         if _is_geographic(epsg):
             raise InputError(f"render-ortho outside Japan needs a projected CRS, not EPSG:{epsg}")
@@ -404,5 +404,15 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
     return summary
 
 
-__all__ = ["render_ortho", "render_tile", "zbuffer", "plan_tiles", "shade", "TileGrid",
-           "RenderSummary", "GREENNESS_THRESHOLD", "ground_texture", "sun_vector"]
+__all__ = [
+    "GREENNESS_THRESHOLD",
+    "RenderSummary",
+    "TileGrid",
+    "ground_texture",
+    "plan_tiles",
+    "render_ortho",
+    "render_tile",
+    "shade",
+    "sun_vector",
+    "zbuffer",
+]

@@ -300,5 +300,13 @@ class TileIndex:
         return arr
 
 
-__all__ = ["Tile", "TileIndex", "open_tile", "read_world_file", "world_file_text", "parse_crs",
-           "MESH_CRS", "IMAGE_SUFFIXES"]
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "MESH_CRS",
+    "Tile",
+    "TileIndex",
+    "open_tile",
+    "parse_crs",
+    "read_world_file",
+    "world_file_text",
+]

@@ -330,6 +330,22 @@ def _earcut(poly: Any) -> np.ndarray:
     return verts[idx.reshape(-1, 3)]
 
 
-__all__ = ["MeshTokenizer", "NormBox", "Encoded", "Decoded", "PAD", "BOS", "EOS", "SEP",
-           "N_SPECIAL", "GROUND", "WALL", "ROOF", "OTHER", "PART_FLOOR", "PART_GENERATED",
-           "box_of_triangles", "footprint_triangles"]
+__all__ = [
+    "BOS",
+    "EOS",
+    "GROUND",
+    "N_SPECIAL",
+    "OTHER",
+    "PAD",
+    "PART_FLOOR",
+    "PART_GENERATED",
+    "ROOF",
+    "SEP",
+    "WALL",
+    "Decoded",
+    "Encoded",
+    "MeshTokenizer",
+    "NormBox",
+    "box_of_triangles",
+    "footprint_triangles",
+]
