@@ -48,6 +48,8 @@ def test_val_loss_falls_and_outputs(full_run):
     assert val[0]["step"] == 0 and val[-1]["step"] == STEPS
     assert val[-1]["val_loss"] < val[0]["val_loss"] - 0.3
     assert val[-1]["val_acc"] > val[0]["val_acc"]
+    base = [r for r in m if "baseline_val_acc" in r]
+    assert len(base) == 1 and 0 < base[0]["baseline_val_acc"] < 1
     train = [r for r in m if "loss" in r]
     assert len(train) == STEPS and all(r["tokens_per_s"] > 0 for r in train)
     assert all(0.1 <= r["lambda"] <= 0.5 for r in train)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 
 import click
 
@@ -66,4 +67,5 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
                              use_images=not no_images, threads=threads, augment=augment,
                              max_train_len=max_len)
     final = run_training(dataset_dir, run_dir, settings, resume=resume)
-    click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)
+    if os.environ.get("RANK", "0") == "0":
+        click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)

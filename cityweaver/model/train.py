@@ -243,16 +243,17 @@ def axis_frequency_baseline(train: Any, train_idx: np.ndarray, val: Any,
     def slots(ds: Any, idx: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
         for i in idx:
             s = ds[int(i)]
-            tgt = np.asarray(s.tokens[s.prompt_len:], dtype=np.int64)
+            tgt = np.asarray(s.tokens, dtype=np.int64)[int(s.prompt_len):]
             yield tgt, np.arange(len(tgt)) % 9
 
-    counts = np.zeros((9, int(max(int(np.max(train[int(i)].tokens)) for i in train_idx)) + 2))
+    size = 1 + max(int(np.asarray(train[int(i)].tokens).max()) for i in train_idx)
+    counts = np.zeros((9, size), dtype=np.int64)
     for tgt, slot in slots(train, train_idx):
-        np.add.at(counts, (slot, np.minimum(tgt, counts.shape[1] - 1)), 1)
+        np.add.at(counts, (slot, tgt), 1)
     best = counts.argmax(1)
     ok = n = 0
     for tgt, slot in slots(val, val_idx):
-        ok += int((best[slot] == tgt).sum())
+        ok += int((best[slot] == tgt).sum())  # (a val token beyond `size` simply misses)
         n += len(tgt)
     return ok / max(n, 1)
 
@@ -531,6 +532,13 @@ class Trainer:
                 last.update(ev)
             if self.step % s.save_every == 0 or self.step == self.total:
                 self.save_checkpoint()
+        if self.dist.main and self.step == self.total and start_step < self.total:
+            base = axis_frequency_baseline(self.train_ds, self.train_idx, self.val_ds,
+                                           self.val_idx)
+            self.log_metrics({"step": self.step, "baseline_val_acc": base})
+            _log(f"unconditional baseline (most frequent token per triangle slot): "
+                 f"val_acc {base:.4f}")
+            last["baseline_val_acc"] = base
         self.dist.close()
         return last
 

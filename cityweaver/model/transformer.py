@@ -73,10 +73,10 @@ class ModelConfig:
         return cls(**known)
 
 
-def rope_tables(positions: torch.Tensor, head_dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+def rope_tables(positions: torch.Tensor, inv_freq: torch.Tensor,
+                ) -> tuple[torch.Tensor, torch.Tensor]:
     """cos/sin tables (B, 1, T, head_dim/2) for rotary embeddings at integer positions (B, T)."""
-    inv = 1.0 / (10000 ** (torch.arange(0, head_dim, 2, device=positions.device) / head_dim))
-    ang = positions.float()[:, None, :, None] * inv
+    ang = positions.float()[:, None, :, None] * inv_freq
     return ang.cos(), ang.sin()
 
 
@@ -201,6 +201,9 @@ class MeshDecoder(nn.Module):
         self.tok = nn.Embedding(cfg.vocab_size, cfg.d_model)
         self.slot = nn.Embedding(2 * N_SLOTS, cfg.d_model)
         self.pos = nn.Embedding(cfg.max_len, cfg.d_model) if cfg.positions == "learned" else None
+        hd = cfg.d_model // cfg.n_heads
+        self.register_buffer("inv_freq", 1.0 / 10000 ** (torch.arange(0, hd, 2).float() / hd),
+                             persistent=False)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.vocab_size, bias=False)
@@ -238,7 +241,7 @@ class MeshDecoder(nn.Module):
         if self.pos is not None:
             x = x + self.pos(positions)
         else:
-            rope = rope_tables(positions, self.cfg.d_model // self.cfg.n_heads)
+            rope = rope_tables(positions, self.inv_freq)
         for i, blk in enumerate(self.blocks):
             lc = cache.layers[i] if cache is not None else None
             x = blk(x, memory, rope, mask, lc, start, cache.max_len if cache else self.cfg.max_len)
