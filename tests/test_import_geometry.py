@@ -114,3 +114,22 @@ def test_ring_coordinates_round_trip(tmp_path_factory, pts) -> None:
     (g,) = feat.root["geometry"]
     got = feat.vertices[g["boundaries"][0][0]]
     assert np.array_equal(got, np.array(ring, dtype=float))
+
+
+def test_shell_checker_batches_count_like_one_by_one(corpus: Path) -> None:
+    """Counting open shells per batch of buildings gives the per-building answer."""
+    from cityweaver.citygml import reader
+
+    path = str(corpus / "citygml-de/nrw/LoD2_32_326_5726_1_NW.gml")
+    counts = []
+    for batch in (1, 10**9):
+        original = reader.ShellChecker.__init__.__defaults__
+        reader.ShellChecker.__init__.__defaults__ = (batch,)
+        try:
+            stream = read_citygml([path])
+            list(stream)
+        finally:
+            reader.ShellChecker.__init__.__defaults__ = original
+        counts.append((stream.stats["open_shells"], stream.stats["duplicate_points"]))
+    assert counts[0] == counts[1]
+    assert counts[0][0] > 0  # this tile has shells with T-junctions (edges used once)

@@ -329,28 +329,74 @@ def canonical_ids(verts: np.ndarray, tol: float) -> np.ndarray:
     return np.asarray(canon).reshape(-1)
 
 
-def range_problems(canon: np.ndarray, ring_starts: np.ndarray, v0: int, v1: int,
-                   solid: bool) -> tuple[int, int]:
-    """(open shell 0/1, duplicate consecutive points) of the geometry made of vertices v0:v1.
+class ShellChecker:
+    """Open shells and duplicate points of many buildings, counted in batches.
 
+    The counts only feed the summary, so they need not be ready when a building is yielded:
+    buildings are queued (vertices, ring starts, geometry vertex ranges) and checked a few
+    hundred at a time with one set of numpy calls, instead of ~30 small calls per building.
     Every geometry's rings were stored consecutively while it was parsed, so its ring
-    structure is just the ring start offsets inside [v0, v1): the "next vertex" of each
-    vertex, and so all edges, come out of one vectorised expression. A closed 2-manifold shell
-    uses every undirected edge exactly twice; anything else counts as an open shell.
+    structure is just the ring start offsets inside its vertex range; a closed 2-manifold
+    shell uses every undirected edge exactly twice, anything else counts as an open shell.
     """
-    if v1 <= v0:
-        return 0, 0
-    lo, hi = np.searchsorted(ring_starts, [v0, v1])
-    starts = ring_starts[lo:hi]
-    nxt = np.arange(v0 + 1, v1 + 1)
-    ends = np.append(starts[1:], v1) - 1
-    nxt[ends - v0] = starts
-    a, b = canon[v0:v1], canon[nxt]
-    same = a == b
-    dups = int(same.sum())
-    if not solid:
+
+    def __init__(self, tol: float, batch_vertices: int = 200_000):
+        self.tol = tol
+        self.batch_vertices = batch_vertices
+        self.verts: list[np.ndarray] = []
+        self.starts: list[np.ndarray] = []
+        self.ranges: list[tuple[int, int, bool]] = []  # (first, end vertex, is solid)
+        self.n = 0
+        self.open_shells = 0
+        self.duplicates = 0
+
+    def add(self, verts: np.ndarray, ring_starts: list[int],
+            ranges: list[tuple[str, int, int]]) -> None:
+        if not ranges or len(verts) == 0:
+            return
+        self.verts.append(verts)
+        self.starts.append(np.asarray(ring_starts, dtype=np.int64) + self.n)
+        self.ranges += [(v0 + self.n, v1 + self.n, kind != "MultiSurface")
+                        for kind, v0, v1 in ranges]
+        self.n += len(verts)
+        if self.n >= self.batch_vertices:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.ranges:
+            return
+        shells, dups = _batch_problems(np.concatenate(self.verts), np.concatenate(self.starts),
+                                       self.ranges, self.tol)
+        self.open_shells += shells
+        self.duplicates += dups
+        self.verts, self.starts, self.ranges, self.n = [], [], [], 0
+
+
+def _batch_problems(verts: np.ndarray, starts: np.ndarray,
+                    ranges: list[tuple[int, int, bool]], tol: float) -> tuple[int, int]:
+    n = len(verts)
+    canon = canonical_ids(verts, tol)
+    nxt = np.arange(1, n + 1)
+    nxt[np.append(starts[1:], n) - 1] = starts  # last vertex of a ring → its first
+    same = canon == canon[nxt]
+    owner = np.full(n, -1, dtype=np.int64)  # geometry of each vertex (-1: none)
+    for g, (v0, v1, _) in enumerate(ranges):
+        owner[v0:v1] = g
+    in_geom = owner >= 0
+    dups = int((same & in_geom).sum())
+    solid = np.array([is_solid for _, _, is_solid in ranges], dtype=bool)
+    use = in_geom & ~same
+    use[use] = solid[owner[use]]
+    if not use.any():
         return 0, dups
-    a, b = a[~same], b[~same]
-    keys = np.minimum(a, b) * (int(canon.max()) + 1) + np.maximum(a, b)
-    _, counts = np.unique(keys, return_counts=True)
-    return int(np.any(counts != 2)), dups
+    a, b, g = canon[use], canon[nxt[use]], owner[use]
+    m = int(canon.max()) + 1
+    if len(ranges) * m * m < 2**62:
+        keys = (g * m + np.minimum(a, b)) * m + np.maximum(a, b)
+        uniq, counts = np.unique(keys, return_counts=True)
+        bad = uniq[counts != 2] // (m * m)
+    else:  # too many distinct vertices to pack: unique over rows instead
+        rows = np.column_stack([g, np.minimum(a, b), np.maximum(a, b)])
+        uniq, counts = np.unique(rows, axis=0, return_counts=True)
+        bad = uniq[counts != 2][:, 0]
+    return len(np.unique(bad)), dups

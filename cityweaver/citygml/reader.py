@@ -25,8 +25,7 @@ from cityweaver.citygml.geometry import (
     T_POLYGON,
     T_SURFACE_MEMBER,
     GeometryBuilder,
-    canonical_ids,
-    range_problems,
+    ShellChecker,
     semantics,
     strict_numbers,
 )
@@ -150,12 +149,14 @@ class CityGMLStream:
         self._versions: set[str] = set()
         self._center: tuple[float, float] | None = None  # of the first envelope, source CRS
         self._counter = [0]  # for ids of objects without gml:id, unique over the stream
+        self._checker: ShellChecker | None = None
 
     # public ---------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Feature]:
         for source in self.sources:
             self.current_source = source.name
             yield from self._iter_source(source)
+            self._finish_check()
             self.stats["lods"] = {str(i): self.stats[f"lod{i}"] for i in range(5)
                                   if self.stats[f"lod{i}"]}
         if self.stats["buildings"] == 0:
@@ -270,17 +271,21 @@ class CityGMLStream:
         return {"cw_import": src}
 
     def _check(self, conv: _Converter, verts: np.ndarray) -> None:
-        """Count open shells / duplicate points as they are; nothing is repaired."""
-        if not conv.ranges:
+        """Queue the building for the open-shell / duplicate-point count (nothing repaired)."""
+        if self._checker is None:
+            tol = 1e-9 if self.epsg is not None and crs_is_geographic(self.epsg) else 1e-3
+            self._checker = ShellChecker(tol)
+        self._checker.add(verts, conv.geom.ring_starts, conv.ranges)
+
+    def _finish_check(self) -> None:
+        if self._checker is None:
             return
-        tol = 1e-9 if self.epsg is not None and crs_is_geographic(self.epsg) else 1e-3
-        canon = canonical_ids(verts, tol)
-        starts = np.asarray(conv.geom.ring_starts, dtype=np.int64)
-        for kind, v0, v1 in conv.ranges:
-            shells, dups = range_problems(canon, starts, v0, v1, kind != "MultiSurface")
-            self.stats["open_shells"] += shells
-            self.stats["duplicate_points"] += dups
-            self.stats["geometry_problems"] += shells + dups
+        self._checker.flush()
+        new_shells = self._checker.open_shells - self.stats["open_shells"]
+        new_dups = self._checker.duplicates - self.stats["duplicate_points"]
+        self.stats["open_shells"] += new_shells
+        self.stats["duplicate_points"] += new_dups
+        self.stats["geometry_problems"] += new_shells + new_dups
 
 
 def _release(el: etree._Element) -> None:
