@@ -31,11 +31,18 @@ NO_VALUE = -9999
 # PLATEAU's product specification codes "unknown" as 9999 storeys and year 0001.
 UNKNOWN = {"storeysAboveGround": 9999, "storeysBelowGround": 9999, "yearOfConstruction": 1,
            "yearOfDemolition": 1}
+_URO_KEYS: dict[str, str] = {}  # uro property name → output key
 _NUM = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 
 
+_LOCAL: dict[str, str] = {}
+
+
 def _local(tag: str) -> str:
-    return tag.rsplit("}", 1)[-1]
+    try:
+        return _LOCAL[tag]
+    except KeyError:
+        return _LOCAL.setdefault(tag, tag.rsplit("}", 1)[-1])
 
 
 def _ns(tag: str) -> str:
@@ -91,23 +98,19 @@ class AttributeReader:
     def uro(self, prop: etree._Element, out: dict[str, Any]) -> None:
         """A uro property: scalar, or the object it holds as a dict (recursively)."""
         name = _local(prop.tag)
-        key = "uro:" + URO_ALIASES.get(name, name)
-        children = [c for c in prop if isinstance(c.tag, str)]
-        if not children:
+        key = _URO_KEYS.get(name) or _URO_KEYS.setdefault(
+            name, "uro:" + URO_ALIASES.get(name, name))
+        if len(prop) == 0:
             self.scalar(prop, key, out)
             return
+        children = [c for c in prop if isinstance(c.tag, str)]
+        value: dict[str, Any] = {}
         if len(children) == 1 and _local(children[0].tag)[:1].isupper():
             obj = children[0]
-            value: dict[str, Any] = {}
             cls = _local(obj.tag)
             if cls.lower() != name.lower() and name not in URO_ALIASES:
                 value["type"] = "uro:" + cls
-            for c in obj:
-                if isinstance(c.tag, str):
-                    self.uro(c, value)
-            _put(out, key, value)
-            return
-        value = {}
+            children = [c for c in obj if isinstance(c.tag, str)]
         for c in children:
             self.uro(c, value)
         _put(out, key, value)
