@@ -34,7 +34,7 @@ import numpy as np
 from cityweaver.geometry.surfaces import (
     MESH_TYPES, SOLID_TYPES, MULTISOLID_TYPES, SURFACE_GROUND, SURFACE_OTHER, SURFACE_ROOF,
     SURFACE_WALL, SurfaceSet, flatten_geometries)
-from cityweaver.geometry.triangulate import triangulate_rings
+from cityweaver.geometry.triangulate import cross, triangulate_rings
 
 SNAP_TOLERANCE = 0.001
 CLASSIFY = {
@@ -64,7 +64,7 @@ class BuildingMesh:
     def _cross(self) -> np.ndarray:
         v = self.vertices
         f = self.faces
-        return np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+        return cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
 
     @cached_property
     def face_areas(self) -> np.ndarray:
@@ -184,10 +184,8 @@ def clean_rings(ss: SurfaceSet, remap: np.ndarray) -> SurfaceSet:
 
 def _poly_normals(mesh_v: np.ndarray, faces: np.ndarray, fpoly: np.ndarray, n_polys: int
                   ) -> np.ndarray:
-    cross = np.cross(mesh_v[faces[:, 1]] - mesh_v[faces[:, 0]],
-                     mesh_v[faces[:, 2]] - mesh_v[faces[:, 0]])
-    s = np.zeros((n_polys, 3))
-    np.add.at(s, fpoly, cross)
+    c = cross(mesh_v[faces[:, 1]] - mesh_v[faces[:, 0]], mesh_v[faces[:, 2]] - mesh_v[faces[:, 0]])
+    s = np.stack([np.bincount(fpoly, c[:, k], n_polys) for k in range(3)], axis=1)
     ln = np.linalg.norm(s, axis=1, keepdims=True)
     return np.divide(s, ln, out=np.zeros_like(s), where=ln > 0)
 
@@ -228,6 +226,25 @@ def classify_polygons(vertices: np.ndarray, faces: np.ndarray, face_poly: np.nda
     return out
 
 
+def mesh_from_triangles(mesh_v: np.ndarray, faces: np.ndarray, fpoly: np.ndarray,
+                        clean: SurfaceSet, classify: dict[str, float] | None = None,
+                        group: np.ndarray | None = None) -> BuildingMesh:
+    """Mesh from already snapped vertices, in-plane triangles and cleaned rings (shared by
+    :func:`mesh_from_surfaces` and the validator, which has triangulated already)."""
+    degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) \
+        | (faces[:, 0] == faces[:, 2])
+    faces, fpoly = faces[~degenerate], fpoly[~degenerate]
+    ptype = clean.poly_type.astype(np.int8).copy()
+    semantic = bool((ptype >= 0).any())
+    missing = ptype < 0
+    if missing.any():
+        ptype[missing] = classify_polygons(mesh_v, faces, fpoly, clean.n_polys, classify,
+                                           group)[missing]
+    return BuildingMesh(vertices=mesh_v, faces=faces, face_type=ptype[fpoly], face_poly=fpoly,
+                        semantic=semantic, surfaces=clean, poly_type=ptype,
+                        poly_object=np.zeros(clean.n_polys, np.int64))
+
+
 def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_TOLERANCE,
                        classify: dict[str, float] | None = None,
                        group: np.ndarray | None = None) -> BuildingMesh:
@@ -238,18 +255,7 @@ def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_
     clean = clean_rings(ss, remap)
     faces, fpoly = triangulate_rings(mesh_v, clean.ring_verts, clean.ring_len, clean.ring_poly,
                                      ss.n_polys)
-    degenerate = (faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2]) \
-        | (faces[:, 0] == faces[:, 2])
-    faces, fpoly = faces[~degenerate], fpoly[~degenerate]
-    ptype = ss.poly_type.astype(np.int8).copy()
-    semantic = bool((ptype >= 0).any())
-    missing = ptype < 0
-    if missing.any():
-        ptype[missing] = classify_polygons(mesh_v, faces, fpoly, ss.n_polys, classify,
-                                           group)[missing]
-    return BuildingMesh(vertices=mesh_v, faces=faces, face_type=ptype[fpoly], face_poly=fpoly,
-                        semantic=semantic, surfaces=clean, poly_type=ptype,
-                        poly_object=np.zeros(ss.n_polys, np.int64))
+    return mesh_from_triangles(mesh_v, faces, fpoly, clean, classify, group)
 
 
 def mesh_from_geometry(geometry: dict[str, Any], vertices: np.ndarray,

@@ -15,6 +15,18 @@ import mapbox_earcut
 import numpy as np
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (n, 3) arrays; np.cross costs ~10x more on small arrays
+    (it moves axes around on every call), and it is called on every building."""
+    out = np.empty((max(len(a), len(b)), 3))
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    np.subtract(a1 * b2, a2 * b1, out=out[:, 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[:, 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[:, 2])
+    return out
+
+
 def newell_normals(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray
                    ) -> np.ndarray:
     """Unnormalised Newell normal of every ring (length = twice the ring's area)."""
@@ -27,7 +39,7 @@ def newell_normals(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndar
     centre = np.add.reduceat(points[ring_verts], start, axis=0) / ring_len[:, None]
     a = points[ring_verts] - centre[ring_of]
     b = points[ring_verts[nxt]] - centre[ring_of]
-    return np.add.reduceat(np.cross(a, b), start, axis=0)
+    return np.add.reduceat(cross(a, b), start, axis=0)
 
 
 def plane_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -35,9 +47,9 @@ def plane_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarra
     length = np.linalg.norm(normals, axis=1, keepdims=True)
     n = np.where(length > 0, normals / np.where(length > 0, length, 1), [0.0, 0.0, 1.0])
     helper = np.where(np.abs(n[:, 2:3]) < 0.9, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0])
-    u = np.cross(n, helper)
+    u = cross(n, helper)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
-    return u, np.cross(n, u), n
+    return u, cross(n, u), n
 
 
 def _earcut(xy: np.ndarray, ring_len: np.ndarray) -> np.ndarray:
@@ -62,7 +74,7 @@ def triangulate_polygon(rings: list[np.ndarray] | np.ndarray) -> np.ndarray:
 
 def _signed_area2(points: np.ndarray, tri: np.ndarray, n: np.ndarray) -> np.ndarray:
     a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), n)
+    return np.einsum("ij,ij->i", cross(b - a, c - a), n)
 
 
 def _quads(points: np.ndarray, q: np.ndarray, n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -21,7 +21,7 @@ import shapely
 from cityweaver.geometry.mesh import SNAP_TOLERANCE, _snap, vertex_components
 from cityweaver.geometry.surfaces import (MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet,
                                           flatten_geometry)
-from cityweaver.geometry.triangulate import plane_frames, triangulate_rings
+from cityweaver.geometry.triangulate import cross, plane_frames, triangulate_rings
 
 PLANARITY_D2P_TOL = 0.01
 PLANARITY_N_TOL = 20.0
@@ -52,6 +52,7 @@ class GeometryCheck:
     surfaces: SurfaceSet | None = None
     normals: np.ndarray | None = None     # (P, 3) fitted unit normal per polygon
     poly_ok: np.ndarray | None = None     # (P,) no 1xx/2xx error
+    mesh_parts: dict[str, Any] | None = None  # snapped vertices, triangles: reused for BMQI
 
     def add(self, code: int, where: str, info: str = "", surface: Any = None,
             value: float | None = None) -> None:
@@ -84,19 +85,24 @@ def _ring_index(ss: SurfaceSet) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _plane_fit(pts: np.ndarray, ring_poly_of_vertex: np.ndarray, n_polys: int
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Least-squares plane per polygon: (centroid, unit normal, max point distance)."""
-    cnt = np.bincount(ring_poly_of_vertex, minlength=n_polys).astype(np.float64)
-    cen = np.zeros((n_polys, 3))
-    np.add.at(cen, ring_poly_of_vertex, pts)
-    cen /= np.maximum(cnt, 1)[:, None]
-    d = pts - cen[ring_poly_of_vertex]
-    cov = np.zeros((n_polys, 3, 3))
-    np.add.at(cov, ring_poly_of_vertex, d[:, :, None] * d[:, None, :])
+    """Least-squares plane per polygon: (centroid, unit normal, max point distance).
+
+    The smallest-eigenvalue eigenvector of each polygon's point covariance (batched eigh);
+    sums by bincount, which is much faster than ufunc.at.
+    """
+    idx = ring_poly_of_vertex
+    cnt = np.maximum(np.bincount(idx, minlength=n_polys), 1).astype(np.float64)
+    cen = np.stack([np.bincount(idx, pts[:, k], n_polys) for k in range(3)], axis=1) / cnt[:, None]
+    d = pts - cen[idx]
+    cov = np.empty((n_polys, 3, 3))
+    for i in range(3):
+        for j in range(i, 3):
+            cov[:, i, j] = cov[:, j, i] = np.bincount(idx, d[:, i] * d[:, j], n_polys)
     _, vecs = np.linalg.eigh(cov)
     normal = vecs[:, :, 0]
-    dist = np.abs(np.einsum("ij,ij->i", d, normal[ring_poly_of_vertex]))
+    dist = np.abs(np.einsum("ij,ij->i", d, normal[idx]))
     worst = np.zeros(n_polys)
-    np.maximum.at(worst, ring_poly_of_vertex, dist)
+    np.maximum.at(worst, idx, dist)
     return cen, normal, worst
 
 
@@ -148,8 +154,14 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
         out.add(203, where, f"distance to plane {worst[p]:.4f} m > {d2p_tol}", path, worst[p])
     bad |= non_planar
     long_enough = clean_len >= 3
-    faces, fpoly = triangulate_rings(pts_unique, rv[keep][np.repeat(long_enough, clean_len)],
-                                     clean_len[long_enough], ss.ring_poly[long_enough], n_polys)
+    clean_rv = rv[keep][np.repeat(long_enough, clean_len)]
+    faces, fpoly = triangulate_rings(pts_unique, clean_rv, clean_len[long_enough],
+                                     ss.ring_poly[long_enough], n_polys)
+    out.mesh_parts = {"vertices": pts_unique, "faces": faces, "face_poly": fpoly,
+                      "rings": SurfaceSet(clean_rv, clean_len[long_enough],
+                                          ss.ring_poly[long_enough], ss.poly_solid,
+                                          ss.poly_shell, ss.poly_face, ss.poly_sem,
+                                          ss.poly_type, ss.poly_geom)}
     _check_normals(out, ss, pts_unique, faces, fpoly, gtype, bad, n_tol)
     out.poly_ok = ~bad
     if gtype in SOLID_TYPES + MULTISOLID_TYPES or gtype == "CompositeSurface":
@@ -272,7 +284,7 @@ def _check_normals(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, faces: n
     if len(faces) == 0:
         return
     a, b, c = pts[faces[:, 0]], pts[faces[:, 1]], pts[faces[:, 2]]
-    cr = np.cross(b - a, c - a)
+    cr = cross(b - a, c - a)
     ln = np.linalg.norm(cr, axis=1)
     ok = ln > 2e-12 * np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-300) + 1e-12
     cosang = np.einsum("ij,ij->i", cr, out.normals[fpoly]) / np.where(ln > 0, ln, 1)
@@ -308,12 +320,13 @@ def _cdt_deviation(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, p: int) 
         tri = shapely.constrained_delaunay_triangles(shapely.Polygon(ring_xy[0], ring_xy[1:]))
     except shapely.errors.GEOSException:
         return 180.0
-    lookup = {tuple(np.round(c, 9)): i for c, i in zip(np.concatenate(ring_xy).tolist(),
-                                                        np.concatenate(idx).tolist())}
+    # GEOS keeps the input coordinates exactly: match triangle corners back by value
+    lookup = dict(zip(map(tuple, np.concatenate(ring_xy).tolist()),
+                      np.concatenate(idx).tolist()))
     coords = shapely.get_coordinates(tri.geoms if hasattr(tri, "geoms") else [tri])
     n_tri = len(coords) // 4
-    ids = [lookup.get(tuple(np.round(c, 9))) for c in coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2)
-           .tolist()]
+    ids = [lookup.get(c) for c in map(tuple, coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2)
+                                      .tolist())]
     if n_tri == 0 or any(i is None for i in ids):
         return 180.0
     f = np.asarray(ids, dtype=np.int64).reshape(-1, 3)
@@ -322,7 +335,7 @@ def _cdt_deviation(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, p: int) 
 
 def _max_deviation(pts: np.ndarray, f: np.ndarray, normal: np.ndarray) -> float:
     a, b, c = pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]]
-    cr = np.cross(b - a, c - a)
+    cr = cross(b - a, c - a)
     ln = np.linalg.norm(cr, axis=1)
     ok = ln > 1e-12
     cosang = np.abs(cr[ok] @ normal) / ln[ok]
@@ -385,7 +398,7 @@ def _shell_topology(out: GeometryCheck, pts: np.ndarray, f: np.ndarray, label: s
         return
     if is_solid and not (cnt == 1).any():
         a, b, c = pts[f[:, 0]], pts[f[:, 1]], pts[f[:, 2]]
-        vol = float(np.einsum("ij,ij->i", a - a.mean(0), np.cross(b - a.mean(0),
+        vol = float(np.einsum("ij,ij->i", a - a.mean(0), cross(b - a.mean(0),
                                                               c - a.mean(0))).sum()) / 6
         if (vol < 0) if shell_index == 0 else (vol > 0):
             out.add(405, label, f"signed volume {vol:.3f}: normals point "

@@ -26,7 +26,7 @@ import numpy as np
 
 from cityweaver.geometry import (SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, footprint,
                                  lod_value, mesh_from_feature, mesh_from_geometry)
-from cityweaver.geometry.mesh import BUILDING_TYPES
+from cityweaver.geometry.mesh import BUILDING_TYPES, feature_geometries, mesh_from_triangles
 from cityweaver.geometry.surfaces import MESH_TYPES, MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.quality import bmqi
 from cityweaver.quality.checks import (DESCRIPTIONS, IMPLEMENTED, NOT_IMPLEMENTED,
@@ -135,6 +135,19 @@ def _lod2_findings(chk: GeometryCheck, gtype: str, ptype: np.ndarray, outside_v:
     return {"tilt_deg": np.where(facade, tilt, np.nan), "outside_m": outside}
 
 
+def _building_mesh(feature: Any, min_lod: float, checks: dict[tuple[str, int], GeometryCheck]
+                   ) -> Any:
+    """The BMQI mesh: reuses the validator's triangulation when one geometry represents the
+    whole building (the common case), else :func:`mesh_from_feature`."""
+    picked = feature_geometries(feature, min_lod)
+    if len(picked) == 1 and picked[0] in checks and checks[picked[0]].mesh_parts is not None:
+        mp = checks[picked[0]].mesh_parts
+        mesh = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], mp["rings"])
+        mesh.objects, mesh.geometries = [picked[0][0]], [picked[0][1]]
+        return mesh
+    return mesh_from_feature(feature, min_lod)
+
+
 def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
                      min_lod: float = 2) -> FeatureReport | None:
     """Validate one building; None when it has no Building/BuildingPart geometry ≥ min_lod."""
@@ -142,13 +155,14 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
     if not geoms:
         return None
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
-    mesh = mesh_from_feature(feature, max(min_lod, 2))
+    checks = {(oid, gi): check_geometry(g, feature.vertices) for oid, gi, g in geoms}
+    mesh = _building_mesh(feature, max(min_lod, 2), checks)
     fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
     rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
     outside_v = bmqi.outside_distance(feature.vertices[:, :2], fp) if fp is not None \
         else np.zeros(len(feature.vertices))
     for oid, gi, g in geoms:
-        chk = check_geometry(g, feature.vertices)
+        chk = checks[(oid, gi)]
         gtype = g.get("type", "")
         if chk.normals is not None and lod_value(g.get("lod")) >= 2:
             ptype = _poly_types(feature, oid, gi, g, chk, mesh)
