@@ -452,7 +452,9 @@ def cw_attributes(o: Outcome) -> dict[str, Any]:
 
 
 def drop_lods(feature: Feature, prefixes: tuple[str, ...]) -> None:
-    """Remove geometries whose lod starts with one of ``prefixes`` (e.g. strip LoD2 inputs)."""
+    """Remove input geometries whose lod starts with one of ``prefixes`` (strip LoD2 inputs).
+
+    Called before the generated solids are attached, so ``("2",)`` never drops those."""
     if not prefixes:
         return
     for oid, obj in feature.city_objects.items():
@@ -476,7 +478,7 @@ class Summary:
     rounds: Counter = field(default_factory=Counter)
     bmqi: list[float] = field(default_factory=list)
     with_errors: int = 0
-    problems: list[str] = field(default_factory=list)
+    records: list[tuple[str, float | None, int]] = field(default_factory=list)
     started: float = field(default_factory=time.perf_counter)
     elapsed: float = 0.0
 
@@ -485,9 +487,11 @@ class Summary:
         self.by_method[o.method] += 1
         self.fallbacks += int(o.fallback)
         self.rounds[o.rounds] += 1
-        if o.bmqi is not None:
-            self.bmqi.append(float(o.bmqi.bmqi))
+        value = float(o.bmqi.bmqi) if o.bmqi is not None else None
+        if value is not None:
+            self.bmqi.append(value)
         self.with_errors += int(bool(o.errors))
+        self.records.append((o.method + ("-fallback" if o.fallback else ""), value, len(o.errors)))
 
     def text(self, scored: str | None = None) -> str:
         """The human summary printed on stderr."""
@@ -595,6 +599,8 @@ class GenerateStream:
                     self.warn(f"{oid}: {b.problem}; passed through unchanged")
                     continue
                 jobs.append((feature, b))
+        for feature in chunk:  # inputs are read: now the stripped LoDs may go
+            drop_lods(feature, self.options.drop_lods)
         outcomes = self.generator.run([b for _, b in jobs], self.epsg)
         for (feature, b), o in zip(jobs, outcomes):
             if o.shell is None:
@@ -603,9 +609,7 @@ class GenerateStream:
                 continue
             attach(feature, b.object_id, o, self.options)
             self.summary.add(o)
-        for feature in chunk:
-            drop_lods(feature, self.options.drop_lods)
-            yield feature
+        yield from chunk
 
 
 def _device(name: str) -> str:

@@ -130,6 +130,12 @@ def _from_solid(geoms: list[dict], verts: np.ndarray) -> tuple[Any, float | None
                 and verts[r[0], 2].max() - zmin < 0.5]
         if base:
             return _union([_poly2d(r, verts) for r in base]), zmin, f"lod{_lod_rank(g)} base"
+    for g in geoms:  # no floor at all (parts resting on another part): the roofs' projection
+        roofs = [r for r, t in polygons(g) if t == "RoofSurface" and r and len(r[0]) >= 3]
+        if roofs:
+            zmin = float(min(verts[r[0], 2].min() for r, _ in polygons(g) if r and len(r[0])))
+            return (_union([_poly2d(r, verts) for r in roofs]), zmin,
+                    f"lod{_lod_rank(g)} roof projection")
     return None, None, ""
 
 

@@ -34,6 +34,8 @@ from cityweaver.geometry_out import (
 
 ROOF_SHAPES = ("auto", "hip", "gable", "flat")
 MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
+MIN_AREA = 0.05  # square metres: smaller footprints (slivers) get no solid
+MIN_HOLE = 1.0  # square metres: smaller courtyards are dropped
 
 
 @dataclass(frozen=True)
@@ -72,12 +74,32 @@ def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Pol
         footprint = max(footprint.geoms, key=lambda g: g.area)
     if not footprint.is_valid:
         raise FootprintError("footprint is not a valid polygon (self-intersection?)")
+    footprint = _drop_bad_holes(footprint)
     # corners closer than MIN_EDGE would make slivers the millimetre grid cannot keep apart
     short = shapely.remove_repeated_points(footprint, MIN_EDGE)
     poly = orient(short.simplify(tol, preserve_topology=True), sign=1.0)
-    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < 0.5 or not poly.is_valid:
+    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < MIN_AREA or not poly.is_valid:
         raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
     return poly
+
+
+def _drop_bad_holes(poly: Polygon) -> Polygon:
+    """Without courtyards under MIN_HOLE m² or touching the outline or each other.
+
+    Such holes are digitising artefacts, and one touching the outline at a point would make
+    the solid non-manifold there (val3dity 303) although the polygon itself is valid.
+    """
+    if not poly.interiors:
+        return poly
+    outer = shapely.LinearRing(poly.exterior.coords)
+    keep: list[shapely.LinearRing] = []
+    for ring in poly.interiors:
+        r = shapely.LinearRing(ring.coords)
+        if (Polygon(r).area < MIN_HOLE or r.distance(outer) < MIN_EDGE
+                or any(r.distance(k) < MIN_EDGE for k in keep)):
+            continue
+        keep.append(r)
+    return Polygon(poly.exterior.coords, [k.coords for k in keep])
 
 
 def _ring(coords) -> np.ndarray:

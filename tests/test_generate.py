@@ -109,8 +109,9 @@ def test_lod2_stripped_and_regenerated_scores_well(corpus, tmp_path):
     assert gen.summary.failed == 0 and gen.summary.buildings == 16
     for f in feats:
         for obj in f.city_objects.values():
-            assert not [g for g in obj.get("geometry", []) if g["lod"].startswith("2")
-                        and g["lod"] != "2.0"]
+            lods = [g["lod"] for g in obj.get("geometry", [])]
+            assert lods.count("2.0") == 1 and not [x for x in lods if x.startswith("2.")
+                                                   and x != "2.0" or x == "2"]
     good = [b for b in gen.summary.bmqi if b >= 0.9]
     assert len(good) / len(gen.summary.bmqi) >= 0.95
     assert gen.summary.with_errors == 0
