@@ -207,3 +207,15 @@ def test_geographic_crs_is_refused(tmp_path, corpus):
     p.write_text(json.dumps(doc))
     res = _run(["generate", str(p), "--method", "lod1", "-o", str(tmp_path / "o.city.json")])
     assert res.exit_code == 2 and "geographic" in res.output
+
+
+def test_without_a_model_the_default_falls_back_clearly(corpus, tmp_path, monkeypatch):
+    import cityweaver.generate as g
+
+    monkeypatch.setattr(g, "DEFAULT_MODEL", tmp_path / "no-model-here")
+    out = tmp_path / "out.city.json"
+    res = _run(["generate", str(corpus / MINATO), "-o", str(out)])
+    assert res.exit_code == 1
+    assert "no model at" in res.output and "--method procedural instead" in res.output
+    assert validate_file(out) == []
+    assert _check_generated(json.loads(out.read_text()), "procedural") == 2

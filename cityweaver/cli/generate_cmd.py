@@ -47,7 +47,11 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
       cityweaver generate city.city.json --images tiles/ -o city_lod2.city.json
       cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
 
-    Exit codes: 0 all generated, 1 some buildings failed (others still written), 2 bad input.
+    Without --method, the model is used when one is available; otherwise the procedural
+    baseline is used, with a warning and exit code 1.
+
+    Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
+    (procedural used instead), 2 bad input or an unusable --model.
     """
     from cityweaver.cityjson import write_stream
     from cityweaver.generate import (
@@ -71,13 +75,17 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
         if method == "model" or model_path is not None:
             click.echo(f"cityweaver: error: {e}", err=True)
             sys.exit(EXIT_USAGE)
-        # no explicit choice: say clearly that the baseline is used instead of the model
-        click.echo(f"cityweaver: warning: {e}; using --method procedural", err=True)
+        # no explicit choice: say clearly that the baseline is used instead, and exit 1
+        click.echo(f"cityweaver: warning: {e}; generating with --method procedural instead "
+                   "(exit code 1)", err=True)
         gen = generate_stream(open_buildings(list(inputs)), method="procedural", options=options)
+        fell_back = True
+    else:
+        fell_back = False
     if quiet:
         gen.warn = lambda msg: None
     if images and gen.runner is None:
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
     write_stream(gen, output, seq=seq)
     click.echo(gen.summary_text(), err=True)
-    sys.exit(EXIT_INVALID if gen.summary.failed else EXIT_OK)
+    sys.exit(EXIT_INVALID if gen.summary.failed or fell_back else EXIT_OK)
