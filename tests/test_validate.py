@@ -59,8 +59,11 @@ def _tilted(f: Feature, poly: int, degrees: float) -> Feature:
     ids, n, z0, _ = _wall_frame(m, poly)
     geom = g.root["geometry"][m.geometries[0]]
     ss = flatten_geometry(geom)
-    raw = np.unique(ss.ring_verts[np.repeat(ss.ring_poly == poly, ss.ring_len)])
+    wall = np.unique(ss.ring_verts[np.repeat(ss.ring_poly == poly, ss.ring_len)])
     v = g.vertices
+    # the importer keeps one vertex per ring point: move every copy of the wall's points
+    near = np.linalg.norm(v[:, None, :] - v[wall][None, :, :], axis=2).min(axis=1) < 1e-3
+    raw = np.flatnonzero(near)
     v[raw, :2] += np.outer((v[raw, 2] - z0) * math.tan(math.radians(degrees)), n[:2])
     return g
 
@@ -101,7 +104,7 @@ def test_tilted_wall_flagged_at_default_not_at_2deg(osaka):
     assert hits, rep.errors
     assert any(abs(e["value"] - 1.5) < 0.05 for e in hits)
     assert all(e["object"] == f.id and "surface" in e for e in hits)
-    assert not [e for e in validate_feature(t, tilt_tol=2.0).errors if e["code"] == 1001]
+    assert validate_feature(t, tilt_tol=2.0).validity  # neighbours followed: still closed
     assert not [e for e in validate_feature(f).errors if e["code"] == 1001]
 
 

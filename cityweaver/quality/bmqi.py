@@ -17,9 +17,10 @@ BMQI = geometric mean of r_AA, r_FV and r_OE, each in [0, 1]:
   footprint (horizontal projection), additively smoothed: (T_in + δ) / (T_bldg + δ), so that a
   building with one protruding part still ranks above the same with two.
 
-Shares count faces (triangles of non-zero area) as the paper does; ``weighting: "area"`` weights
-them by area instead. Counting ranks broken copies better: deleting a large flat roof face lowers
-an area-weighted flat share enough to hide the hole it leaves.
+S_geom counts faces (triangles of non-zero area) as the paper does: with area weights, deleting a
+large flat roof face lowers the flat share enough to hide the hole it leaves. r_FV weights faces
+by area: millimetre quantisation tilts tiny wall triangles (slivers at roof lines) by degrees,
+and a count would let them outweigh whole facades.
 
 Choices not fixed by the paper, all in :data:`CONSTANTS` (written into output metadata as
 ``cw_bmqi_definition``): the combination (geometric mean, as r_AA's own rule), the bins, α, β,
@@ -48,7 +49,8 @@ CONSTANTS: dict[str, Any] = {
     "alpha": 0.5,
     "beta": 0.5,
     "normal_bins": {"azimuth": 4, "elevation": 3},  # 60° bands; flat faces: azimuth sector 0
-    "weighting": "count",  # faces counted as in the paper ("area": weighted by face area)
+    # how faces are counted in the shares: "count" (the paper) or "area" (weighted by area)
+    "weighting": {"s_geom": "count", "r_fv": "area"},
     "parallel_tol_deg": 1.0,
     "fv_tol_deg": 1.0,
     "oe_tol_m": 0.1,
@@ -135,15 +137,15 @@ def _normal_bins(normals: np.ndarray) -> np.ndarray:
     return ie * nb["azimuth"] + ia
 
 
-def _weights(mesh: BuildingMesh) -> np.ndarray:
-    """Per-face weight of the shares: 1 (the paper's face counts) or the face area."""
-    if CONSTANTS["weighting"] == "area":
+def _weights(mesh: BuildingMesh, term: str) -> np.ndarray:
+    """Per-face weight of a share: 1 (the paper's face counts) or the face area."""
+    if CONSTANTS["weighting"][term] == "area":
         return mesh.face_areas
     return (mesh.face_areas > 0).astype(np.float64)
 
 
 def s_geom(mesh: BuildingMesh) -> float:
-    area = _weights(mesh)
+    area = _weights(mesh, "s_geom")
     total = area.sum()
     if total <= 0:
         return 0.0
@@ -165,7 +167,7 @@ def facade_tilt_deg(normals: np.ndarray) -> np.ndarray:
 def r_fv(mesh: BuildingMesh, tol_deg: float | None = None) -> float:
     tol = CONSTANTS["fv_tol_deg"] if tol_deg is None else tol_deg
     wall = mesh.face_type == SURFACE_WALL
-    area = _weights(mesh)[wall]
+    area = _weights(mesh, "r_fv")[wall]
     if area.sum() <= 0:
         return 1.0
     ok = facade_tilt_deg(mesh.face_normals[wall]) <= tol
