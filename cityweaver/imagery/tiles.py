@@ -200,6 +200,17 @@ def _crs_key(crs: Any) -> str:
     return "" if crs is None else crs.to_wkt()
 
 
+def _bbox_hits(bounds: np.ndarray, x: Any, y: Any) -> np.ndarray:
+    """Which tile bounds (k, 4) meet the bounding box of the finite points (x, y)."""
+    x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+    ok = np.isfinite(x) & np.isfinite(y)
+    if not ok.any():
+        return np.zeros(len(bounds), dtype=bool)
+    lo_x, hi_x, lo_y, hi_y = x[ok].min(), x[ok].max(), y[ok].min(), y[ok].max()
+    return ((bounds[:, 0] <= hi_x) & (bounds[:, 2] >= lo_x) & (bounds[:, 1] <= hi_y)
+            & (bounds[:, 3] >= lo_y))
+
+
 @dataclass
 class TileIndex:
     """Every placed image under a folder, grouped by CRS, with a small cache of pixels.
@@ -267,19 +278,22 @@ class TileIndex:
         points' CRS.
         """
         groups = sorted(self._groups.values(), key=lambda g: g[0] is None)
+        x, y = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        # the points' bbox outline (corners and edge midpoints) decides which tiles to try,
+        # so only groups that may hold the points pay for reprojecting all of them
+        gx = np.array([x.min(), (x.min() + x.max()) / 2, x.max()])
+        gy = np.array([y.min(), (y.min() + y.max()) / 2, y.max()])
+        ox, oy = (a.ravel() for a in np.meshgrid(gx, gy))
         for crs, idx, b in groups:
             if src_crs is None and crs is not None:
                 continue
             tr = self.transformer(src_crs, crs)
+            hit = _bbox_hits(b, *((ox, oy) if tr is None else tr.transform(ox, oy)))
+            if not hit.any():
+                continue
             tx, ty = (x, y) if tr is None else tr.transform(x, y)
             tx, ty = np.asarray(tx, dtype=np.float64), np.asarray(ty, dtype=np.float64)
-            ok = np.isfinite(tx) & np.isfinite(ty)
-            if not ok.any():
-                continue
-            lo_x, hi_x = tx[ok].min(), tx[ok].max()
-            lo_y, hi_y = ty[ok].min(), ty[ok].max()
-            hit = (b[:, 0] <= hi_x) & (b[:, 2] >= lo_x) & (b[:, 1] <= hi_y) & (b[:, 3] >= lo_y)
-            for j in np.flatnonzero(hit):
+            for j in np.flatnonzero(hit & _bbox_hits(b, tx, ty)):
                 yield self.tiles[idx[j]], tx, ty
 
     def pixels(self, tile: Tile) -> np.ndarray:
