@@ -77,22 +77,22 @@ READER_CODE = {
     "cityweaver": ("import sys, time\n"
                    "from cityweaver.citygml import read_citygml\n"
                    "import pyproj\n"
-                   "t = time.perf_counter()\n"
+                   "t = time.process_time()\n"
                    "n = sum(1 for _ in read_citygml([sys.argv[1]]))\n"
-                   "print(n, time.perf_counter() - t, file=sys.stderr)\n"),
+                   "print(n, time.process_time() - t, file=sys.stderr)\n"),
     "plateaukit": ("import sys, time\n"
                    "from plateaukit.readers.citygml.parsers.city_gml_parser import "
                    "PLATEAUCityGMLParser\n"
                    "p = PLATEAUCityGMLParser(target_epsg=6677)\n"
-                   "t = time.perf_counter()\n"
+                   "t = time.process_time()\n"
                    "with open(sys.argv[1], 'rb') as fh:\n"
                    "    n = sum(1 for _ in p.iterparse(fh))\n"
-                   "print(n, time.perf_counter() - t, file=sys.stderr)\n"),
+                   "print(n, time.process_time() - t, file=sys.stderr)\n"),
 }
 
 
 def reader_only(python: str, which: str, path: Path) -> float | None:
-    """Seconds spent iterating the reader alone (no interpreter start-up, no writing)."""
+    """CPU seconds spent iterating the reader alone (no start-up, no writing; robust to load)."""
     try:
         _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
     except FileNotFoundError:
@@ -222,7 +222,7 @@ def main() -> int:
             a = reader_only(sys.executable, "cityweaver", plateau)
             b = reader_only(python, "plateaukit", plateau)
             if a and b:
-                print(f"reader only, in process: cityweaver {a:.2f} s, plateaukit {b:.2f} s "
+                print(f"reader only, CPU time in process: cityweaver {a:.2f} s, plateaukit {b:.2f} s "
                       f"-> {b / a:.1f}x")
             if big is not None and args.plateaukit_synthetic:
                 pkb = plateaukit_run(python, big)
