@@ -212,6 +212,7 @@ class Area:
     name: str
     source: str
     truth: Path
+    input: Path
     stripped: list[Feature]
     epsg: int | None
     refs: dict[str, ev.Reference]
@@ -249,10 +250,10 @@ def prepare_area(path: str, out: Path, max_buildings: int) -> Area | None:
     (out / "input").mkdir(parents=True, exist_ok=True)
     tpath = out / "truth" / f"{name}.city.json"
     write_stream(ListStream(truth, epsg=stream.epsg), str(tpath))
-    write_stream(ListStream(copy.deepcopy(stripped), epsg=stream.epsg),
-                 str(out / "input" / f"{name}.city.json"))
+    ipath = out / "input" / f"{name}.city.json"
+    write_stream(ListStream(copy.deepcopy(stripped), epsg=stream.epsg), str(ipath))
     refs, _ = ev.load_references([tpath])
-    return Area(name, path, tpath, stripped, stream.epsg, refs)
+    return Area(name, path, tpath, ipath, stripped, stream.epsg, refs)
 
 
 def render_tiles(areas: list[Area], out: Path) -> tuple[Path | None, str]:
@@ -286,7 +287,7 @@ class Run:
 
 def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
                     ) -> dict[str, Any] | str:
-    """generate_stream arguments of a method, or why it cannot run."""
+    """`cityweaver generate` settings of a method, or why it cannot run."""
     if name == "procedural":
         return {"method": "procedural"}
     if name == "lod1":
@@ -307,39 +308,67 @@ def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
     return settings
 
 
-def generate_area(area: Area, settings: dict[str, Any]) -> tuple[list[Feature], int, dict | None]:
-    """Generated features of one area (input copied, so methods never see each other's output)."""
-    from cityweaver.generate import GenerateOptions, generate_stream
+class MethodFailed(Exception):
+    """A method could not produce output for an area (reason in the message)."""
 
-    options = GenerateOptions()
+
+def generate_cmd(area: Area, settings: dict[str, Any], target: Path) -> list[str]:
+    """The `cityweaver generate` command line of one method on one area's stripped input."""
+    cmd = [sys.executable, "-m", "cityweaver", "generate", str(area.input), "-o", str(target),
+           "--method", settings["method"], "-q"]
+    if settings.get("model"):
+        cmd += ["--model", str(settings["model"])]
+    if settings.get("images"):
+        cmd += ["--images", str(settings["images"])]
     for key in ("max_rounds", "candidates"):
         if key in settings:
-            setattr(options, key, settings[key])
-    gen = generate_stream(ListStream(copy.deepcopy(area.stripped), epsg=area.epsg),
-                          images=settings.get("images"), method=settings["method"],
-                          model=settings.get("model"), options=options)
-    gen.warn = lambda msg: None
-    feats = list(gen)
-    model = gen.runner.identity if gen.runner is not None else None
-    return feats, gen.summary.fallbacks, model
+            cmd += [f"--{key.replace('_', '-')}", str(settings[key])]
+    return cmd
+
+
+def generate_area(area: Area, settings: dict[str, Any], target: Path, budget: float
+                  ) -> tuple[list[Feature], int, dict | None]:
+    """Run `cityweaver generate` on the area (a subprocess, so a method that is too slow for
+    the time budget is stopped and reported instead of stalling the experiment); return the
+    generated features, how many fell back to the procedural baseline, and the model id."""
+    import subprocess
+
+    from cityweaver.cityjson.reader import CityJSONStream
+
+    cmd = generate_cmd(area, settings, target)
+    try:
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget, 1.0),
+                             cwd=ROOT, check=False)
+    except subprocess.TimeoutExpired:
+        raise MethodFailed(f"did not finish {area.name} within the {budget:.0f} s left of its "
+                           "time budget (--method-budget)") from None
+    if res.returncode not in (0, 1) or not target.is_file():
+        last = (res.stderr.strip().splitlines() or ["no output"])[-1]
+        raise MethodFailed(f"generate exited {res.returncode}: {last}")
+    stream = CityJSONStream(target)
+    feats = list(stream)
+    fallbacks = sum(bool(o.get("attributes", {}).get("cw_fallback"))
+                    for f in feats for o in f.city_objects.values())
+    return feats, fallbacks, stream.metadata.get("cw_model")
 
 
 def run_method(name: str, areas: list[Area], settings: dict[str, Any] | str, samples: int,
-               out: Path) -> Run:
+               out: Path, budget: float) -> Run:
+    """Generate every area with one method (within ``budget`` seconds in all), then evaluate."""
     if isinstance(settings, str):
         return Run(settings)
     t0 = time.perf_counter()
     pairs, fallbacks, model = [], 0, None
+    (out / "generated").mkdir(parents=True, exist_ok=True)
     try:
         for area in areas:
-            feats, fb, model = generate_area(area, settings)
+            target = out / "generated" / f"{_slug(name)}-{area.name}.city.json"
+            feats, fb, model = generate_area(area, settings, target,
+                                             budget - (time.perf_counter() - t0))
             fallbacks += fb
             pairs += [(area.name, f) for f in feats]
-            (out / "generated").mkdir(parents=True, exist_ok=True)
-            write_stream(ListStream(feats, epsg=area.epsg),
-                         str(out / "generated" / f"{_slug(name)}-{area.name}.city.json"))
-    except (InputError, ImportError) as e:  # ModelUnavailable is an InputError
-        return Run(f"{type(e).__name__}: {e}")
+    except MethodFailed as e:
+        return Run(str(e), time.perf_counter() - t0)
     seconds = time.perf_counter() - t0
     refs = {k: r for a in areas for k, r in a.refs.items()}
     evaluation = ev.evaluate_features(pairs, refs, name, samples)
@@ -453,6 +482,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--unified-model", type=Path, default=None)
     p.add_argument("--methods", default="all",
                    help="comma list of full,unified,noimage,oneround,procedural,lod1")
+    p.add_argument("--method-budget", type=float, default=600.0,
+                   help="seconds of generation allowed per method (all areas); a method that "
+                        "needs more is reported as not finished")
     p.add_argument("--no-render", action="store_true", help="skip the ortho tiles")
     p.add_argument("--no-figures", action="store_true")
     return p.parse_args(argv)
@@ -514,7 +546,7 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, Run] = {}
     for name in wanted:
         runs[name] = run_method(name, areas, method_settings(name, args, tiles), args.samples,
-                                out)
+                                out, args.method_budget)
         r = runs[name]
         log(f"{name}: " + (r.evaluation if isinstance(r.evaluation, str) else
                            f"{r.generated} generated in {r.seconds:.0f} s"))
