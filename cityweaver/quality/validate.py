@@ -93,6 +93,10 @@ def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
     if mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries):
         k = list(zip(mesh.objects, mesh.geometries)).index((oid, gi))
         guess = mesh.poly_type[mesh.poly_object == k]
+    elif chk.mesh_parts is not None:
+        mp = chk.mesh_parts
+        guess = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"],
+                                    mp["rings"]).poly_type
     else:
         guess = mesh_from_geometry(geom, feature.vertices).poly_type
     if len(guess) == len(ptype):
@@ -137,15 +141,43 @@ def _lod2_findings(chk: GeometryCheck, gtype: str, ptype: np.ndarray, outside_v:
 
 def _building_mesh(feature: Any, min_lod: float, checks: dict[tuple[str, int], GeometryCheck]
                    ) -> Any:
-    """The BMQI mesh: reuses the validator's triangulation when one geometry represents the
-    whole building (the common case), else :func:`mesh_from_feature`."""
+    """The BMQI mesh of the building's picked geometries, built from the validator's snapped
+    vertices and triangles (no second triangulation); parts are re-snapped together so that
+    touching BuildingParts share vertices, as in :func:`mesh_from_feature`."""
     picked = feature_geometries(feature, min_lod)
-    if len(picked) == 1 and picked[0] in checks and checks[picked[0]].mesh_parts is not None:
-        mp = checks[picked[0]].mesh_parts
+    parts = [checks[k].mesh_parts if k in checks else None for k in picked]
+    if not picked or any(p is None for p in parts):
+        return mesh_from_feature(feature, min_lod)
+    if len(parts) == 1:
+        mp = parts[0]
         mesh = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], mp["rings"])
-        mesh.objects, mesh.geometries = [picked[0][0]], [picked[0][1]]
-        return mesh
-    return mesh_from_feature(feature, min_lod)
+    else:
+        mesh = _combined_mesh(parts)
+    mesh.objects, mesh.geometries = [k[0] for k in picked], [k[1] for k in picked]
+    return mesh
+
+
+def _combined_mesh(parts: list[dict[str, Any]]) -> Any:
+    from cityweaver.geometry.mesh import _snap
+    from cityweaver.geometry.surfaces import SurfaceSet
+
+    v_off = np.cumsum([0] + [len(p["vertices"]) for p in parts])
+    p_off = np.cumsum([0] + [p["rings"].n_polys for p in parts])
+    verts = np.concatenate([p["vertices"] for p in parts])
+    merged, remap = _snap(verts, np.arange(len(verts)), SNAP_TOLERANCE)
+    faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off)])]
+    fpoly = np.concatenate([p["face_poly"] + o for p, o in zip(parts, p_off)])
+    rs = [p["rings"] for p in parts]
+    cat = lambda name: np.concatenate([getattr(r, name) for r in rs])  # noqa: E731
+    rings = SurfaceSet(remap[np.concatenate([r.ring_verts + o for r, o in zip(rs, v_off)])],
+                       cat("ring_len"),
+                       np.concatenate([r.ring_poly + o for r, o in zip(rs, p_off)]),
+                       cat("poly_solid"), cat("poly_shell"), cat("poly_face"), cat("poly_sem"),
+                       cat("poly_type"),
+                       np.repeat(np.arange(len(parts)), [r.n_polys for r in rs]))
+    mesh = mesh_from_triangles(merged, faces, fpoly, rings, group=rings.poly_geom)
+    mesh.poly_object = rings.poly_geom.copy()
+    return mesh
 
 
 def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
