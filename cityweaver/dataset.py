@@ -59,6 +59,7 @@ SOURCE_KEYWORDS = (("plateau", "PLATEAU"), ("nrw", "NRW"), ("citygml-de", "NRW")
                    ("denhaag", "DenHaag"), ("den_haag", "DenHaag"), ("citygml-nl", "NL"),
                    ("conformance", "conformance"))
 SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint")
+VALIDATE_MODES = ("shell", "strict", "minimal")
 VOLUME_RATIO = (0.25, 1.5)  # minimal validity check: volume / (footprint area × height)
 
 
@@ -198,6 +199,28 @@ def volume_ratio(mesh: Any) -> float:
     return float(vol / max(area * height, 1e-9))
 
 
+def validation_codes(feature: Any) -> list[int] | None:
+    """Error codes ``cityweaver.quality.validate`` finds in the building (None: no validator)."""
+    try:
+        from cityweaver.quality.validate import validate_feature
+    except ImportError:
+        return None
+    rep = validate_feature(feature)
+    return sorted({int(e["code"]) for e in rep.errors}) if rep is not None else []
+
+
+def fatal_codes(codes: list[int], mode: str) -> list[int]:
+    """The codes that make a building unusable: ``strict`` all; ``shell`` shell and solid
+    errors (3xx-4xx: not closed, non-manifold, wrongly oriented, self-intersecting, ...) and
+    not ring or polygon defects (1xx-2xx), which meshing absorbs, nor LoD2.0 findings (10xx),
+    which are about quality rather than validity; ``minimal`` none."""
+    if mode == "strict":
+        return codes
+    if mode == "shell":
+        return [c for c in codes if 300 <= c < 1000]
+    return []
+
+
 def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     """Tokenise a checked mesh; a skip reason when quantisation leaves no floor or no body."""
     from cityweaver.geometry import footprint
@@ -271,6 +294,7 @@ class BuildOptions:
     image_size: int = 64
     margin: float = 0.1
     mask_outside: bool = False
+    validate: str = "shell"
     shard_size: int = SHARD_SIZE
     progress: bool = True
 
@@ -293,6 +317,10 @@ class _Build:
         self.files: list[dict[str, Any]] = []
         self.failed_files: list[dict[str, str]] = []
         self.stats = Counter()
+        self.codes_seen: Counter = Counter()
+        self.codes_fatal: Counter = Counter()
+        self.validator_missing = False
+        self.validator_note = ""
 
     def skip(self, reason: str, fid: str, path: str) -> None:
         self.skipped[reason] += 1
@@ -330,6 +358,8 @@ class _Build:
         if mesh is None or not len(mesh.faces):
             return self.skip("no_lod2", feature.id, path)
         reason = check_mesh(mesh, self.opts.max_faces)
+        if reason is None and self.opts.validate != "minimal":
+            reason = self.validate(feature)
         prep = prepare(mesh, self.tok) if reason is None else reason
         if isinstance(prep, str):
             return self.skip(prep, feature.id, path)
@@ -342,6 +372,22 @@ class _Build:
                                 image=image, has_image=has_image, id=feature.id, source=src,
                                 area=area, n_faces=prep.n_faces)
         self.counts[split][src] += 1
+
+    def validate(self, feature: Any) -> str | None:
+        """``invalid_geometry`` when the validator finds a fatal error (codes counted)."""
+        try:
+            codes = validation_codes(feature)
+        except Exception as e:  # noqa: BLE001 - a validator crash must not stop the build
+            self.stats["validator_failures"] += 1
+            self.validator_note = f"{type(e).__name__}: {e}"[:200]
+            return None
+        if codes is None:
+            self.validator_missing = True
+            return None
+        self.codes_seen.update(codes)
+        fatal = fatal_codes(codes, self.opts.validate)
+        self.codes_fatal.update(fatal)
+        return "invalid_geometry" if fatal else None
 
     def image(self, prep: Prepared, epsg: int | None) -> tuple[np.ndarray, bool]:
         s = self.opts.image_size
@@ -428,7 +474,11 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
                    "overhang_clipped": b.stats["clipped"]},
         "skipped": {r: b.skipped.get(r, 0) for r in SKIP_REASONS},
         "skipped_examples": b.skip_examples,
-        "invalid_geometry_check": _validity_rule(),
+        "invalid_geometry_check": _validity_rule(opts.validate, b.validator_missing),
+        "validation": {"mode": opts.validate, "error_codes_seen": _codes(b.codes_seen),
+                       "error_codes_skipped": _codes(b.codes_fatal),
+                       "validator_failures": b.stats["validator_failures"],
+                       "last_validator_failure": b.validator_note},
         "sources": b.files,
         "failed_files": b.failed_files,
         "shards": {s: w.shards for s, w in b.writers.items()},
@@ -436,9 +486,17 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
     }
 
 
-def _validity_rule() -> str:
-    return ("minimal check (cityweaver.quality not used): finite, has wall and roof faces, "
-            f"enclosed volume in {VOLUME_RATIO[0]}..{VOLUME_RATIO[1]} x ground area x height")
+def _codes(c: Counter) -> dict[str, int]:
+    return {str(k): v for k, v in sorted(c.items())}
+
+
+def _validity_rule(mode: str, missing: bool) -> str:
+    base = ("finite, has wall and roof faces, enclosed volume in "
+            f"{VOLUME_RATIO[0]}..{VOLUME_RATIO[1]} x ground area x height")
+    if mode == "minimal" or missing:
+        return f"minimal check only ({'no validator installed' if missing else mode}): {base}"
+    which = "any error" if mode == "strict" else "shell/solid errors 3xx-4xx"
+    return f"{base}; and cityweaver.quality.validate reports no {which}"
 
 
 def _replace_dir(tmp: Path, out: Path) -> None:

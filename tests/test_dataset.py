@@ -245,3 +245,19 @@ def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
     assert per["PLATEAU"]["train"] + per["PLATEAU"]["val"] == 2
     assert m["counts"]["with_image"] == m["counts"]["train"] + m["counts"]["val"]
     assert sum(f["samples"] for f in m["sources"]) == m["counts"]["train"] + m["counts"]["val"]
+
+
+def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
+    """Osaka 52350302 has buildings with shell errors (non-manifold vertices, 303): the default
+    ``shell`` mode skips exactly those as invalid geometry, ``minimal`` keeps them."""
+    from cityweaver.dataset import BuildOptions, build_dataset
+
+    src = [corpus / "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"]
+    shell = build_dataset(src, tmp_path / "a", BuildOptions(progress=False))
+    minimal = build_dataset(src, tmp_path / "b", BuildOptions(progress=False, validate="minimal"))
+    skipped = shell["validation"]["error_codes_skipped"]
+    assert skipped and all(300 <= int(c) < 1000 for c in skipped)
+    n = lambda m: m["counts"]["train"] + m["counts"]["val"]  # noqa: E731
+    extra = shell["skipped"]["invalid_geometry"] - minimal["skipped"]["invalid_geometry"]
+    assert extra > 0 and n(minimal) - n(shell) == extra
+    assert "validate" in shell["invalid_geometry_check"]

@@ -29,11 +29,15 @@ from cityweaver.cli.common import EXIT_INVALID, handle_errors
 @click.option("--margin", default=0.1, show_default=True, type=float,
               help="Crop margin around the footprint, as a share of its longer side.")
 @click.option("--mask-outside", is_flag=True, help="Black out crop pixels outside the footprint.")
+@click.option("--validate", "validate_mode", default="shell", show_default=True,
+              type=click.Choice(["shell", "strict", "minimal"]),
+              help="Which validator errors skip a building: shell/solid errors (3xx-4xx), "
+                   "any error, or none (only the minimal volume check; fastest).")
 @click.option("-q", "--quiet", is_flag=True, help="No progress or summary on stderr.")
 @handle_errors
 def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_crs: str | None,
             max_faces: int, split: float, bins: int, mode: str, image_size: int, margin: float,
-            mask_outside: bool, quiet: bool) -> None:
+            mask_outside: bool, validate_mode: str, quiet: bool) -> None:
     """Build a training dataset from every LoD2 building of INPUT (CityGML, CityJSON, folders).
 
     Train and validation are split by area (PLATEAU mesh code, else source file).
@@ -50,7 +54,8 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
 
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces, split=split,
                         bins=bins, mode=mode, image_size=image_size, margin=margin,
-                        mask_outside=mask_outside, progress=not quiet)
+                        mask_outside=mask_outside, validate=validate_mode,
+                        progress=not quiet)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         m = build_dataset(list(inputs), out_dir, opts)
