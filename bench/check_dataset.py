@@ -1,0 +1,75 @@
+"""Check a built dataset against its sources: shard counts vs the manifest, and decoded samples
+vs the buildings they came from.
+
+    python bench/check_dataset.py DATASET_DIR [--per-file 3]
+
+For every source file in the manifest, up to ``--per-file`` samples are decoded and compared to
+the building re-read from the file: the worst vertex error in half-bins (≤ 1 = within half a bin
+per axis; buildings with roof overhangs beyond the box margin are reported apart).
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import Counter
+
+import numpy as np
+
+from cityweaver.dataset import read_manifest, read_shard
+from cityweaver.geometry import mesh_from_feature
+from cityweaver.model.tokenizer import MeshTokenizer, NormBox
+from cityweaver.sources import open_buildings
+
+
+def shard_counts(d: str, m: dict) -> tuple[Counter, dict[str, list]]:
+    counts: Counter = Counter()
+    by_file: dict[str, list] = {}
+    for split, shards in m["shards"].items():
+        for s in shards:
+            a = read_shard(f"{d}/{s['file']}")
+            for i, (src, area) in enumerate(zip(a["source"], a["area"], strict=True)):
+                counts[(str(src), split)] += 1
+                by_file.setdefault(str(area), []).append(
+                    (str(a["id"][i]), a["tokens"][a["offsets"][i]:a["offsets"][i + 1]],
+                     a["box"][i]))
+    return counts, by_file
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dataset")
+    ap.add_argument("--per-file", type=int, default=3)
+    a = ap.parse_args()
+    m = read_manifest(a.dataset)
+    counts, by_area = shard_counts(a.dataset, m)
+    want = Counter({(src, sp): n for src, v in m["counts"]["per_source"].items()
+                    for sp, n in v.items() if n})
+    print("shard counts match the manifest:", counts == want, dict(sorted(counts.items())))
+    tok = MeshTokenizer.from_config(m["tokenizer"])
+    worst, clipped, n = 0.0, 0, 0
+    for f in m["sources"]:
+        samples = {sid: (t, b) for sid, t, b in by_area.get(f["area"], [])}
+        if not samples or not f["samples"]:
+            continue
+        taken = 0
+        for feat in open_buildings([f["file"]]):
+            if feat.id[:96] not in samples or taken >= a.per_file:
+                continue
+            mesh = mesh_from_feature(feat, min_lod=2)
+            tokens, box = samples[feat.id[:96]]
+            nb = NormBox.from_array(box)
+            tris = mesh.vertices[mesh.faces].reshape(-1, 3)
+            if (np.abs(nb.normalise(tris)) > 1).any():
+                clipped += 1
+                continue
+            dec = tok.decode(tokens, nb).triangles.reshape(-1, 3)
+            err = (np.abs(dec[:, None] - tris[None]) / tok.half_bin(nb)).max(axis=2).min(axis=1)
+            worst = max(worst, float(err.max()))
+            n += 1
+            taken += 1
+    print(f"decoded {n} samples against their source buildings: worst vertex error "
+          f"{worst:.3f} half-bins; {clipped} sampled buildings with clipped overhangs skipped")
+
+
+if __name__ == "__main__":
+    main()
