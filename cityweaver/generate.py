@@ -74,6 +74,7 @@ class GenerateOptions:
     seed: int | None = 0
     device: str = "cpu"               # "auto" = cuda when available
     max_faces: int = 200              # length cap of a generated sequence, in triangles
+    threads: int | None = 1           # torch CPU threads (1 is fastest on a busy small machine)
     score: bool = True                # BMQI + validate every result (needed for model)
 
 
@@ -157,7 +158,7 @@ class ModelRunner:
     """Loads our checkpoint, tokenizer and sampler; turns prompts into candidate triangles."""
 
     def __init__(self, model_path: Path, images: Path | None = None, device: str = "cpu",
-                 seed: int | None = 0):
+                 seed: int | None = 0, threads: int | None = 1):
         model_path = Path(model_path)
         if not model_path.exists():
             raise ModelUnavailable(f"no model at {model_path} (train one with `cityweaver "
@@ -169,6 +170,11 @@ class ModelRunner:
         except ImportError as e:
             raise ModelUnavailable(f"the model code is not available ({e}); "
                                    "use --method procedural") from e
+        if threads and device == "cpu":
+            # oversubscribed intra-op threads made sampling ~20x slower on a shared 2-core box
+            import torch
+
+            torch.set_num_threads(int(threads))
         try:
             loaded = load_model(model_path, device=device)
         except InputError as e:
@@ -650,5 +656,5 @@ def generate_stream(stream: Iterable[Feature], images: str | Path | None = None,
     if method == "model":
         runner = ModelRunner(Path(model) if model else DEFAULT_MODEL,
                              Path(images) if images else None, _device(options.device),
-                             options.seed)
+                             options.seed, options.threads)
     return GenerateStream(stream, options, runner)

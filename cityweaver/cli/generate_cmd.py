@@ -33,13 +33,15 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_erro
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
               show_default=True, help="Where the model runs.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Sampling seed.")
+@click.option("--threads", type=click.IntRange(0, 256), default=1, show_default=True,
+              help="CPU threads for the model (0 = torch's default).")
 @click.option("--max-faces", type=click.IntRange(4, 2000), default=200, show_default=True,
               help="Length cap of a generated building, in triangles.")
 @click.option("--quiet", "-q", is_flag=True, help="No per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
              bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
-             max_faces, quiet) -> None:
+             threads, max_faces, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
@@ -65,7 +67,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
     options = GenerateOptions(max_rounds=max_rounds, candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
-                              max_faces=max_faces,
+                              max_faces=max_faces, threads=threads or None,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
     chosen = method or "model"
     try:
