@@ -3,8 +3,9 @@
     python bench/validate.py [--corpus ../shared/corpus] [--sources plateau,3dbag,...] [--limit N]
 
 Buildings are read first (reading is not timed: the CityGML importer has its own bench), then
-``validate_feature`` runs on one core. Prints buildings/s per source and overall, and the error
-counts per code. Target (issue 3): ≥ 1,000 LoD2 buildings/s on one core.
+``validate_feature`` runs on one core. Prints buildings per CPU second (process time, so other
+jobs on a shared machine do not distort it) and per wall second, per source and overall, and
+the error counts per code. Target (issue 3): ≥ 1,000 LoD2 buildings/s on one core.
 """
 
 from __future__ import annotations
@@ -35,19 +36,20 @@ def main() -> None:
             if args.limit and len(feats) >= args.limit:
                 feats = feats[:args.limit]
                 break
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         reps = [r for r in (validate_feature(f) for f in feats) if r is not None]
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         if not reps:
             continue
         invalid = sum(not r.validity for r in reps)
         for r in reps:
             codes.update({e["code"] for e in r.errors})
-        print(f"{source:17s} {len(reps):5d} LoD2 buildings  {len(reps) / dt:7.0f} buildings/s  "
-              f"invalid {invalid / len(reps):.1%}", flush=True)
+        print(f"{source:17s} {len(reps):5d} LoD2 buildings  {len(reps) / cpu:7.0f} buildings/s "
+              f"per CPU second ({len(reps) / dt:.0f}/s wall)  invalid {invalid / len(reps):.1%}",
+              flush=True)
         total_n += len(reps)
-        total_t += dt
-    print(f"\nALL {total_n} LoD2 buildings in {total_t:.1f} s: {total_n / total_t:.0f} "
+        total_t += cpu
+    print(f"\nALL {total_n} LoD2 buildings in {total_t:.1f} CPU s: {total_n / total_t:.0f} "
           f"buildings/s on one core (target 1,000)")
     print("buildings per error code:", dict(sorted(codes.items())))
 

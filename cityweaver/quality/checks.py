@@ -201,6 +201,10 @@ def _check_simple(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, rv: np.nd
     if len(cand) == 0:
         return
     xy = _project(out, ss, pts, ring_of)
+    out._xy = xy  # type: ignore[attr-defined]
+    cand = cand[~_strictly_convex(xy, ss, ring_of)[cand]]  # convex rings are simple
+    if len(cand) == 0:
+        return
     sel = np.isin(ring_of, cand)
     rings = shapely.linearrings(xy[sel], indices=np.unique(ring_of[sel], return_inverse=True)[1])
     simple = shapely.is_simple(rings)
@@ -219,6 +223,25 @@ def _check_simple(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, rv: np.nd
         out.add(104, where, "ring intersects itself", path)
         bad[p] = True
     out._xy = xy  # type: ignore[attr-defined]
+
+
+def _strictly_convex(xy: np.ndarray, ss: SurfaceSet, ring_of: np.ndarray) -> np.ndarray:
+    """Per ring: every turn has the same sign, well above noise, and the ring winds once."""
+    start = ss.ring_start
+    pos = np.arange(len(ring_of)) - start[ring_of]
+    ln = ss.ring_len[ring_of]
+    nxt = start[ring_of] + (pos + 1) % ln
+    prv = start[ring_of] + (pos - 1) % ln
+    e1, e2 = xy - xy[prv], xy[nxt] - xy
+    turn = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    scale = np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    n = len(ss.ring_len)
+    pos_ok = np.bincount(ring_of, turn > 1e-9 * scale + 1e-12, n) == ss.ring_len
+    neg_ok = np.bincount(ring_of, turn < -1e-9 * scale - 1e-12, n) == ss.ring_len
+    ang = np.arctan2(turn, np.einsum("ij,ij->i", e1, e2))
+    winding = np.abs(np.bincount(ring_of, ang, n)) < 2 * np.pi + 1e-6
+    short = np.bincount(ring_of, np.linalg.norm(e2, axis=1) < SNAP_TOLERANCE, n) > 0
+    return (pos_ok | neg_ok) & winding & ~short
 
 
 def _check_rings(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, start: np.ndarray,
@@ -417,5 +440,6 @@ def _non_manifold_vertices(f: np.ndarray, n: int, cnt: np.ndarray, inv: np.ndarr
     m = len(node_a)
     lab = vertex_components(len(nodes), np.stack([idx[:m], idx[m:]], axis=1))
     owner = nodes // n
-    fans = np.unique(np.stack([owner, lab], axis=1), axis=0)[:, 0]
+    key = np.unique(owner * (int(lab.max()) + 1) + lab)
+    fans = key // (int(lab.max()) + 1)
     return bool((np.bincount(fans) > 1).any())
