@@ -167,10 +167,13 @@ def strip_feature(feature: Feature) -> Feature | None:
 
     Per Building / BuildingPart with LoD2 geometry: its footprint (from its own LoD2 mesh) at
     its lowest z, and ``measuredHeight`` = its LoD2 height span; every other geometry and every
-    other child (installations) is dropped. None when no object has LoD2.
+    other child (installations) is dropped. None when no object has LoD2 or the top-level
+    object is not a Building.
     """
     from cityweaver.geometry import footprint, mesh_from_geometry, pick_geometry
 
+    if feature.root.get("type") != "Building":  # e.g. 3DBAG's test-edited "BuildingZ"
+        return None
     objects: dict[str, dict] = {}
     verts: list[np.ndarray] = []
     for oid, obj in feature.city_objects.items():
