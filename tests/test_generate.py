@@ -219,3 +219,19 @@ def test_without_a_model_the_default_falls_back_clearly(corpus, tmp_path, monkey
     assert "no model at" in res.output and "--method procedural instead" in res.output
     assert validate_file(out) == []
     assert _check_generated(json.loads(out.read_text()), "procedural") == 2
+
+
+def test_stdin_seq_regenerated_replaces_its_own_solid(corpus):
+    """CityJSONSeq on stdin (`-`); running generate on its own output keeps one LoD2.0 solid."""
+    first = subprocess.run([sys.executable, "-m", "cityweaver", "generate", str(corpus / MINATO),
+                            "--method", "procedural", "--seq", "-q"], capture_output=True,
+                           check=True)
+    again = subprocess.run([sys.executable, "-m", "cityweaver", "generate", "-", "--method",
+                            "lod1", "--seq", "-q"], input=first.stdout, capture_output=True,
+                           check=True)
+    feats = [json.loads(x) for x in again.stdout.decode().splitlines()[1:]]
+    assert len(feats) == 2
+    for f in feats:
+        root = f["CityObjects"][f["id"]]
+        assert [g["lod"] for g in root["geometry"]].count("2.0") == 1
+        assert root["attributes"]["cw_method"] == "lod1"
