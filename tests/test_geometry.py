@@ -12,8 +12,14 @@ from hypothesis import strategies as st
 
 from cityweaver.cityjson import read_cityjson
 from cityweaver.geometry import (
-    SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, footprint, mesh_from_feature, mesh_from_geometry,
-    triangulate_polygon)
+    SURFACE_GROUND,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    footprint,
+    mesh_from_feature,
+    mesh_from_geometry,
+    triangulate_polygon,
+)
 
 
 def _frame(tilt: float, azim: float) -> np.ndarray:
@@ -44,10 +50,10 @@ def _tri_area_normal(pts: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.
     return 0.5 * np.linalg.norm(c, axis=1), c
 
 
-polygon_args = dict(
-    radii=st.lists(st.floats(2.0, 4.0), min_size=3, max_size=24),
-    tilt=st.floats(0, math.pi), azim=st.floats(0, 2 * math.pi),
-    offset=st.tuples(*[st.floats(-1e5, 1e5)] * 3), hole=st.booleans())
+polygon_args = {
+    "radii": st.lists(st.floats(2.0, 4.0), min_size=3, max_size=24),
+    "tilt": st.floats(0, math.pi), "azim": st.floats(0, 2 * math.pi),
+    "offset": st.tuples(*[st.floats(-1e5, 1e5)] * 3), "hole": st.booleans()}
 
 
 @settings(max_examples=150, deadline=None)

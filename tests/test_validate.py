@@ -8,7 +8,6 @@ import json
 import math
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -26,7 +25,7 @@ OSAKA = "52350301_bldg_6697_op.gml"
 
 def _cli(*args: str, stdin: bytes | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "cityweaver", "validate", *args],
-                          input=stdin, capture_output=True, timeout=300)
+                          input=stdin, capture_output=True, timeout=300, check=False)
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +55,7 @@ def _tilted(f: Feature, poly: int, degrees: float) -> Feature:
     base, moving the vertices it shares with its neighbours too)."""
     g = _copy(f)
     m = mesh_from_feature(g)
-    ids, n, z0, _ = _wall_frame(m, poly)
+    _, n, z0, _ = _wall_frame(m, poly)
     geom = g.root["geometry"][m.geometries[0]]
     ss = flatten_geometry(geom)
     wall = np.unique(ss.ring_verts[np.repeat(ss.ring_poly == poly, ss.ring_len)])

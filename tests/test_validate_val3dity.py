@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from val3dity_io import solids
 
 from cityweaver.cityjson import read_cityjson
 from cityweaver.quality.checks import IMPLEMENTED, check_geometry
-from val3dity_io import solids
 
 # cases our reader cannot express as val3dity does, with the reason
 EXCLUDED = {
@@ -28,7 +28,7 @@ ACCEPT = {"303_cs": {302, 303}}  # "As a Solid error 302, but CompositeSurface 3
 def _metadata(root: Path) -> dict[str, str]:
     text = (root / "test_metadata.yml").read_text()
     out = {}
-    for m in re.finditer(r'^\s+"?([\w.\-]+)"?:\s*"?(.*?)"?\s*$', text, re.M):
+    for m in re.finditer(r'^\s+"?([\w.\-]+)"?:\s*"?(.*?)"?\s*$', text, re.MULTILINE):
         out[m.group(1)] = m.group(2)
     return out
 
@@ -114,7 +114,7 @@ def test_val3dity_suite_agreement(corpus, capsys):
     with capsys.disabled():
         print("\nval3dity test suite: case, expected, cityweaver, status")
         for r in rows:
-            print(f"  {r[0]:32s} {str(r[1] or 'valid'):6s} {str(r[2]):16s} {r[3]}")
+            print(f"  {r[0]:32s} {r[1] or 'valid'!s:6s} {r[2]!s:16s} {r[3]}")
         agree = sum(r[3] == "ok" for r in rows)
         judged = sum(r[3] in ("ok", "MISMATCH") for r in rows)
         print(f"  agreement {agree}/{judged} judged cases")

@@ -80,8 +80,12 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
     from cityweaver.atomic import atomic_output
     from cityweaver.cityjson import CityJSONWriter
     from cityweaver.quality import bmqi
-    from cityweaver.quality.validate import (annotate_feature, build_report, parameters,
-                                             validate_stream)
+    from cityweaver.quality.validate import (
+        annotate_feature,
+        build_report,
+        parameters,
+        validate_stream,
+    )
     from cityweaver.sources import open_buildings
 
     start = time.perf_counter()

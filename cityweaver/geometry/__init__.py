@@ -7,11 +7,27 @@ See :mod:`cityweaver.geometry.mesh` for the mesh and the semantics-free face cla
 
 from cityweaver.geometry.footprint import footprint, projected_union
 from cityweaver.geometry.mesh import (
-    CLASSIFY, SNAP_TOLERANCE, BuildingMesh, classify_polygons, feature_geometries, lod_value,
-    mesh_from_feature, mesh_from_geometry, mesh_from_surfaces, pick_geometry)
+    CLASSIFY,
+    SNAP_TOLERANCE,
+    BuildingMesh,
+    classify_polygons,
+    feature_geometries,
+    lod_value,
+    mesh_from_feature,
+    mesh_from_geometry,
+    mesh_from_surfaces,
+    pick_geometry,
+)
 from cityweaver.geometry.surfaces import (
-    SURFACE_GROUND, SURFACE_NAMES, SURFACE_OTHER, SURFACE_ROOF, SURFACE_WALL, SurfaceSet,
-    flatten_geometries, flatten_geometry)
+    SURFACE_GROUND,
+    SURFACE_NAMES,
+    SURFACE_OTHER,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    SurfaceSet,
+    flatten_geometries,
+    flatten_geometry,
+)
 from cityweaver.geometry.triangulate import newell_normals, plane_frames, triangulate_polygon
 
 
@@ -36,10 +52,31 @@ def connected_components(mesh: BuildingMesh):
 
 
 __all__ = [
-    "BuildingMesh", "SurfaceSet", "SURFACE_GROUND", "SURFACE_WALL", "SURFACE_ROOF",
-    "SURFACE_OTHER", "SURFACE_NAMES", "SNAP_TOLERANCE", "CLASSIFY", "mesh_from_feature",
-    "mesh_from_geometry", "mesh_from_surfaces", "triangulate_polygon", "footprint",
-    "projected_union", "face_normals", "face_areas", "edge_adjacency", "connected_components",
-    "classify_polygons", "flatten_geometry", "flatten_geometries", "newell_normals",
-    "plane_frames", "pick_geometry", "feature_geometries", "lod_value",
+    "CLASSIFY",
+    "SNAP_TOLERANCE",
+    "SURFACE_GROUND",
+    "SURFACE_NAMES",
+    "SURFACE_OTHER",
+    "SURFACE_ROOF",
+    "SURFACE_WALL",
+    "BuildingMesh",
+    "SurfaceSet",
+    "classify_polygons",
+    "connected_components",
+    "edge_adjacency",
+    "face_areas",
+    "face_normals",
+    "feature_geometries",
+    "flatten_geometries",
+    "flatten_geometry",
+    "footprint",
+    "lod_value",
+    "mesh_from_feature",
+    "mesh_from_geometry",
+    "mesh_from_surfaces",
+    "newell_normals",
+    "pick_geometry",
+    "plane_frames",
+    "projected_union",
+    "triangulate_polygon",
 ]

@@ -32,8 +32,16 @@ from typing import Any
 import numpy as np
 
 from cityweaver.geometry.surfaces import (
-    MESH_TYPES, SOLID_TYPES, MULTISOLID_TYPES, SURFACE_GROUND, SURFACE_OTHER, SURFACE_ROOF,
-    SURFACE_WALL, SurfaceSet, flatten_geometries)
+    MESH_TYPES,
+    MULTISOLID_TYPES,
+    SOLID_TYPES,
+    SURFACE_GROUND,
+    SURFACE_OTHER,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    SurfaceSet,
+    flatten_geometries,
+)
 from cityweaver.geometry.triangulate import cross, triangulate_rings
 
 SNAP_TOLERANCE = 0.001
@@ -101,7 +109,7 @@ class BuildingMesh:
             z = np.zeros(0, np.int64)
             return np.zeros((0, 2), np.int64), z, z
         key = e[:, 0] * (len(self.vertices) + 1) + e[:, 1]
-        uniq, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True,
+        _, first, inverse, counts = np.unique(key, return_index=True, return_inverse=True,
                                                  return_counts=True)
         return e[first], inverse.reshape(-1), counts
 

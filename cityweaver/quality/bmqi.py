@@ -39,7 +39,8 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from cityweaver.geometry import CLASSIFY, SNAP_TOLERANCE, BuildingMesh, footprint as _footprint
+from cityweaver.geometry import CLASSIFY, SNAP_TOLERANCE, BuildingMesh
+from cityweaver.geometry import footprint as _footprint
 from cityweaver.geometry.surfaces import SURFACE_ROOF, SURFACE_WALL
 
 CONSTANTS: dict[str, Any] = {

@@ -15,8 +15,7 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
-from cityweaver.geometry import (SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, BuildingMesh,
-                                 footprint)
+from cityweaver.geometry import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, BuildingMesh, footprint
 
 
 def _copy(mesh: BuildingMesh, vertices: np.ndarray | None = None, faces: np.ndarray | None = None,

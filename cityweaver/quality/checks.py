@@ -19,8 +19,7 @@ import numpy as np
 import shapely
 
 from cityweaver.geometry.mesh import SNAP_TOLERANCE, _snap, vertex_components
-from cityweaver.geometry.surfaces import (MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet,
-                                          flatten_geometry)
+from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet, flatten_geometry
 from cityweaver.geometry.triangulate import cross, plane_frames, triangulate_rings
 
 PLANARITY_D2P_TOL = 0.01
@@ -143,7 +142,7 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
         bad[p] = True
 
     pts = pts_unique[rv]
-    cen, normal, worst = _plane_fit(pts, ss.ring_poly[ring_of], n_polys)
+    _, normal, worst = _plane_fit(pts, ss.ring_poly[ring_of], n_polys)
     out.normals = _orient(normal, pts_unique, ss, rv, start)
     _check_simple(out, ss, pts, rv, ring_of, start, gtype, bad)
     _check_rings(out, ss, pts, start, gtype, bad)

@@ -24,15 +24,32 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geometry import (SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, footprint,
-                                 lod_value, mesh_from_feature, mesh_from_geometry)
-from cityweaver.geometry.mesh import BUILDING_TYPES, feature_geometries, mesh_from_triangles
+from cityweaver.geometry import (
+    SURFACE_GROUND,
+    SURFACE_ROOF,
+    SURFACE_WALL,
+    footprint,
+    lod_value,
+    mesh_from_feature,
+    mesh_from_geometry,
+)
+from cityweaver.geometry.mesh import (
+    BUILDING_TYPES,
+    SNAP_TOLERANCE,
+    feature_geometries,
+    mesh_from_triangles,
+)
 from cityweaver.geometry.surfaces import MESH_TYPES, MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.quality import bmqi
-from cityweaver.quality.checks import (DESCRIPTIONS, IMPLEMENTED, NOT_IMPLEMENTED,
-                                       PLANARITY_D2P_TOL, PLANARITY_N_TOL, GeometryCheck,
-                                       check_geometry)
-from cityweaver.geometry.mesh import SNAP_TOLERANCE
+from cityweaver.quality.checks import (
+    DESCRIPTIONS,
+    IMPLEMENTED,
+    NOT_IMPLEMENTED,
+    PLANARITY_D2P_TOL,
+    PLANARITY_N_TOL,
+    GeometryCheck,
+    check_geometry,
+)
 
 LOD2_DESCRIPTIONS = {1001: "LOD2_FACADE_TILTED", 1002: "LOD2_OUTSIDE_FOOTPRINT",
                      1003: "LOD2_NO_ROOF"}
@@ -168,7 +185,7 @@ def _combined_mesh(parts: list[dict[str, Any]]) -> Any:
     faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off)])]
     fpoly = np.concatenate([p["face_poly"] + o for p, o in zip(parts, p_off)])
     rs = [p["rings"] for p in parts]
-    cat = lambda name: np.concatenate([getattr(r, name) for r in rs])  # noqa: E731
+    cat = lambda name: np.concatenate([getattr(r, name) for r in rs])
     rings = SurfaceSet(remap[np.concatenate([r.ring_verts + o for r, o in zip(rs, v_off)])],
                        cat("ring_len"),
                        np.concatenate([r.ring_poly + o for r, o in zip(rs, p_off)]),
@@ -337,5 +354,12 @@ def annotate_feature(feature: Any, rep: FeatureReport | None) -> Any:
     return type(feature)(feature.id, objects, feature.vertices)
 
 
-__all__ = ["FeatureReport", "validate_feature", "validate_stream", "build_report",
-           "annotate_feature", "parameters", "validated_geometries"]
+__all__ = [
+    "FeatureReport",
+    "annotate_feature",
+    "build_report",
+    "parameters",
+    "validate_feature",
+    "validate_stream",
+    "validated_geometries",
+]
