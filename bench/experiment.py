@@ -425,6 +425,29 @@ def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
     return "\n".join(lines)
 
 
+def overall_table(runs: dict[str, Run]) -> str:
+    """One row per method over all areas: the table to quote (README), like Table 1's rows."""
+    head = ["method", "buildings", "RMSE (m) mean / median", "BMQI mean / median", "valid",
+            "model fallbacks", "generation s"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, run in runs.items():
+        if isinstance(run.evaluation, str):
+            lines.append(f"| {name} | – | not available: {run.evaluation} | – | – | – | – |")
+            continue
+        s = run.evaluation.summary()["overall"]
+        lines.append("| " + " | ".join([
+            name, f"{s['pairs']} / {s['ground_truth_lod2']}", _cell(s.get("rmse")),
+            _cell(s.get("bmqi_generated")), _cell(s.get("valid_generated"), "{:.0%}"),
+            str(run.fallbacks), f"{run.seconds:.0f}"]) + " |")
+    gt = next((r.evaluation.summary()["overall"] for r in runs.values()
+               if not isinstance(r.evaluation, str)), None)
+    if gt is not None:
+        lines.append(f"| (ground truth itself) | {gt['ground_truth_lod2']} | 0 | "
+                     f"{_cell(gt.get('bmqi_ground_truth'))} | "
+                     f"{_cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – |")
+    return "\n".join(lines)
+
+
 def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list[str],
                  figures: list[str], command: str, seconds: float) -> None:
     model = next((r.model for r in runs.values() if r.model), None)
@@ -442,6 +465,12 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
         "directions (see `cityweaver evaluate`); BMQI of the generated building with the "
         "ground-truth footprint; 'fallback' = buildings where the model produced no closed "
         "solid and the procedural baseline was used."),
+        "",
+        "## All areas",
+        "",
+        overall_table(runs),
+        "",
+        "## Per area",
         "",
         results_table(runs, areas),
         "",
@@ -564,7 +593,7 @@ def main(argv: list[str] | None = None) -> int:
                                                        (argv if argv is not None else sys.argv[1:]))
     write_report(runs, areas, out, notes, figures, command, time.perf_counter() - t0)
     log(f"wrote {out / 'experiment.md'} in {(time.perf_counter() - t0) / 60:.1f} min")
-    print(results_table(runs, areas))
+    print(overall_table(runs))
     return 0
 
 

@@ -34,6 +34,7 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
     assert "| procedural | tile_901_trimmed | 8 / 8 |" in text
     assert "| lod1 | **overall** | 8 / 8 |" in text
     assert "paper's method | 0.22 / 0.25 / 0.23" in text
+    assert "| (ground truth itself) | 8 | 0 |" in text and "## Per area" in text
     data = json.loads((tmp_path / "experiment.json").read_text(encoding="utf-8"))
     assert isinstance(data["methods"]["model (full)"], str)
     lod1 = data["methods"]["lod1"]["summary"]["overall"]
