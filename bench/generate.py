@@ -91,7 +91,8 @@ def run_one(path: Path, args) -> dict:
 
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,
                            candidates=args.candidates, roof=RoofParams(pitch_deg=args.pitch),
-                           device=args.device)
+                           device=args.device, max_faces=args.max_faces,
+                           threads=args.threads)
     src = Counting(open_buildings([str(path)]))
     gen = generate_stream(src, images=args.images, method=args.method, model=args.model,
                           options=opts)
@@ -136,6 +137,8 @@ def main() -> None:
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--pitch", type=float, default=30.0)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--max-faces", type=int, default=200)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--nrw", type=int, default=0, help="also the first N NRW LoD2 tiles")
     args = ap.parse_args()
     paths = [Path(p) for p in args.inputs] or [CORPUS / s for s in DEFAULT_SETS]
