@@ -359,7 +359,7 @@ class Generator:
         try:
             return self.scorer.score(shell, clean_footprint(b.footprint), b.object_id)
         except Exception as e:  # noqa: BLE001 - a scorer bug must not lose the building
-            print(f"cityweaver: warning: {b.object_id}: scoring failed: {e}", file=sys.stderr)
+            self.warn(f"{b.object_id}: scoring failed: {e}")
             return None, [] if is_closed(shell) else [302]
 
     def run(self, inputs: list[BuildingInput], epsg: int | None) -> list[Outcome]:
@@ -373,6 +373,7 @@ class Generator:
         images = self.runner.crops(epsg, inputs, self.warn)
         best: list[Outcome | None] = [None] * len(inputs)
         done = np.zeros(len(inputs), dtype=bool)
+        ran = 0
         for rnd in range(1, opts.max_rounds + 1):
             todo = np.flatnonzero(~done)
             if not len(todo):
@@ -380,11 +381,13 @@ class Generator:
             try:
                 cands = self.runner.round([inputs[i] for i in todo], [images[i] for i in todo], opts)
             except Exception as e:  # noqa: BLE001 - the fallback below still builds every building
-                print(f"cityweaver: warning: sampling failed in round {rnd}: {e}", file=sys.stderr)
+                self.warn(f"sampling failed in round {rnd} ({type(e).__name__}: {e}); "
+                          "the procedural baseline is used")
                 break
+            ran = rnd
             for i, cs in zip(todo, cands):
                 done[i] = self._take_best(inputs[i], cs, rnd, best, i)
-        return [self._finish(b, o) for b, o in zip(inputs, best)]
+        return [self._finish(b, o, ran) for b, o in zip(inputs, best)]
 
     def _take_best(self, b: BuildingInput, cands: list, rnd: int, best: list, i: int) -> bool:
         """Score a round's candidates for one building; True when one passes."""
@@ -415,12 +418,12 @@ class Generator:
         span = np.array([x1 - x0, y1 - y0, b.height or 0.0])
         return 1.1 * span / (0.95 * self.runner.tokenizer.bins)
 
-    def _finish(self, b: BuildingInput, o: Outcome | None) -> Outcome:
+    def _finish(self, b: BuildingInput, o: Outcome | None, ran: int) -> Outcome:
         """Keep the model's best valid solid; if no round gave one, the procedural fallback."""
         if o is not None and o.shell is not None and not o.errors:
             return o
         fb = self.baseline(b, "procedural")
-        fb.fallback, fb.rounds = True, self.options.max_rounds
+        fb.fallback, fb.rounds = True, ran
         return fb
 
 
