@@ -19,10 +19,14 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_erro
 @click.option("--seq", is_flag=True, help="Write CityJSONSeq (one feature per line).")
 @click.option("--method", type=click.Choice(["model", "procedural", "lod1"]), default=None,
               help="model (default when a model is available), procedural or lod1.")
-@click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True)
-@click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True)
-@click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True)
-@click.option("--top-p", type=click.FloatRange(0, 1, min_open=True), default=0.95, show_default=True)
+@click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True,
+              help="Sampling rounds per building before keeping the best candidate.")
+@click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True,
+              help="Candidates sampled per building and round (one batch).")
+@click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True,
+              help="Stop at the first valid candidate with at least this BMQI.")
+@click.option("--top-p", type=click.FloatRange(0, 1, min_open=True), default=0.95,
+              show_default=True, help="Nucleus sampling mass.")
 @click.option("--temperature", type=click.FloatRange(0, min_open=True), default=1.0,
               show_default=True)
 @click.option("--roof", type=click.Choice(["auto", "hip", "gable", "flat"]), default="auto",
