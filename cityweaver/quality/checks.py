@@ -5,9 +5,11 @@ default tolerances: snap 0.001, planarity 0.01 m to the fitted plane, 20° norma
 As in val3dity, checks are hierarchical: a polygon with a ring error (1xx) is not tested for
 planarity (2xx), and a shell with polygon errors is not tested as a shell (3xx).
 
-Implemented: 101 102 104 201 202 203 204 206 207 208 301 302 303 305 307 405 902; 103 is a GML
-notion (CityJSON rings are implicitly closed) and is reported for GML inputs only when the ring
-survives import. Not implemented (reported as such, never as "valid"): see NOT_IMPLEMENTED.
+Implemented: 101 102 104 201 202 203 204 206 207 208 301 302 303 305 307 405 902. 103
+RING_NOT_CLOSED is a GML notion: CityJSON rings are closed implicitly and the CityGML importer
+drops the repeated closing point, so an unclosed GML ring cannot be told apart after reading;
+it is reported as not checked. Not implemented (reported as such, never as "valid"): see
+NOT_IMPLEMENTED.
 """
 
 from __future__ import annotations
@@ -38,9 +40,9 @@ DESCRIPTIONS = {
     501: "INTERSECTION_SOLIDS", 502: "DUPLICATED_SOLIDS", 503: "DISCONNECTED_SOLIDS",
     601: "BUILDINGPARTS_OVERLAP", 902: "EMPTY_PRIMITIVE",
 }
-IMPLEMENTED = [101, 102, 103, 104, 201, 202, 203, 204, 206, 207, 208, 301, 302, 303, 305, 307,
+IMPLEMENTED = [101, 102, 104, 201, 202, 203, 204, 206, 207, 208, 301, 302, 303, 305, 307,
                405, 902]
-NOT_IMPLEMENTED = [205, 306, 401, 402, 403, 404, 501, 502, 503, 601]
+NOT_IMPLEMENTED = [103, 205, 306, 401, 402, 403, 404, 501, 502, 503, 601]
 
 
 @dataclass

@@ -260,8 +260,10 @@ def build_report(reports: list[FeatureReport], params: dict[str, Any], skipped: 
                                                        for e in r.errors).items())],
         "checked_codes": IMPLEMENTED + sorted(LOD2_DESCRIPTIONS),
         "not_checked": [{"code": c, "description": DESCRIPTIONS[c],
-                         "note": "not implemented: a geometry without reported errors may still "
-                                 "have this one"} for c in NOT_IMPLEMENTED],
+                         "note": ("rings are read closed (CityJSON implicitly; the CityGML "
+                                  "importer drops the closing point)" if c == 103 else
+                                  "not implemented: a geometry without reported errors may "
+                                  "still have this one")} for c in NOT_IMPLEMENTED],
         "bmqi_overview": ({"median": float(np.median(scores)), "min": float(np.min(scores)),
                            "mean": float(np.mean(scores))} if scores else {}),
         "bmqi_definition": bmqi.definition(),
