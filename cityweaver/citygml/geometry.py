@@ -20,6 +20,9 @@ from lxml import etree
 
 from cityweaver.errors import InputError
 
+fromstring = np.fromstring
+float64 = np.float64
+
 GML = "http://www.opengis.net/gml"
 XLINK_HREF = "{http://www.w3.org/1999/xlink}href"
 GML_ID = f"{{{GML}}}id"
@@ -175,13 +178,37 @@ class GeometryBuilder:
         lists = list(poly.iter(T_POSLIST))
         if lists and len(lists) == len(poly) and poly[0].tag == T_EXTERIOR:
             rings = []
-            for i, pl in enumerate(lists):
-                idx = self._poslist_ring(pl)
+            first = True
+            for pl in lists:
+                # _poslist_ring + _add inlined for the common 3D posList ring (hot loop)
+                try:
+                    vals = fromstring(pl.text or "", dtype=float64, sep=" ")
+                except (ValueError, DeprecationWarning):
+                    vals = _floats(pl.text, pl, self.path)  # raises the one-line error
+                n = len(vals)
+                if n % 3 or (pl.get("srsDimension") or "3") != "3":
+                    idx = self._poslist_ring(pl)  # unusual: the general path decides / raises
+                else:
+                    n //= 3
+                    if n > 1 and vals[0] == vals[-3] and vals[1] == vals[-2] and \
+                            vals[2] == vals[-1]:
+                        n -= 1
+                    if n < 3:
+                        self.stats["geometry_problems"] += 1
+                        self.stats["degenerate_rings"] += 1
+                        idx = None
+                    else:
+                        self.chunks.append(vals[:3 * n].reshape(n, 3))
+                        c = self.count
+                        self.ring_starts.append(c)
+                        self.count = c + n
+                        idx = list(range(c, c + n))
                 if idx is None:
-                    if i == 0:
+                    if first:
                         return None
-                    continue
-                rings.append(idx)
+                else:
+                    rings.append(idx)
+                first = False
             return [r[::-1] for r in rings] if reverse else rings
         return self._polygon_general(poly, reverse)
 
@@ -264,15 +291,38 @@ class GeometryBuilder:
         """Surfaces (and their semantic types, if known) of a MultiSurface-like property."""
         surfaces: list[Rings] = []
         sem: list[str | None] = []
-        if self.oriented:
-            pairs: Iterator[tuple[str | None, Rings]] = self.surfaces(prop)
-        else:
-            pairs = ((p.get(GML_ID), r) for p in self._polygons(prop)
-                     if (r := self.polygon(p)) is not None)
         semantic_of = self.semantic_of
-        for gid, rings in pairs:
-            surfaces.append(rings)
-            sem.append(semantic_of.get(gid) if gid else None)
+        if self.oriented:
+            for gid, rings in self.surfaces(prop):
+                surfaces.append(rings)
+                sem.append(semantic_of.get(gid) if gid else None)
+            return surfaces, sem
+        # hot path: one flat loop (no generator layers) over the polygons in document order
+        polygon = self.polygon
+        for node in prop.iter(T_POLYGON, T_SURFACE_MEMBER, T_TRIANGLE):
+            if node.tag == T_SURFACE_MEMBER:
+                href = node.get(XLINK_HREF)
+                if href is None or len(node):
+                    continue
+                target = self.index.get(href.lstrip("#"))
+                if target is None:
+                    self.stats["geometry_problems"] += 1
+                    self.stats["unresolved_xlinks"] += 1
+                    continue
+                if target.tag != T_POLYGON:  # a referenced composite may itself hold xlinks
+                    for p in self._polygons(target, 1):
+                        rings = polygon(p)
+                        if rings is not None:
+                            gid = p.get(GML_ID)
+                            surfaces.append(rings)
+                            sem.append(semantic_of.get(gid) if gid else None)
+                    continue
+                node = target
+            rings = polygon(node)
+            if rings is not None:
+                gid = node.get(GML_ID)
+                surfaces.append(rings)
+                sem.append(semantic_of.get(gid) if gid else None)
         return surfaces, sem
 
     def solid(self, solid: etree._Element) -> tuple[list[list[Rings]], list[list[str | None]]]:

@@ -59,7 +59,6 @@ GEOM_PROP = re.compile(r"^lod(\d)(Solid|MultiSurface|FootPrint|RoofEdge|Geometry
                        r"TerrainIntersection|ImplicitRepresentation)$")
 SKIPPED = {"interiorBuildingInstallation", "interiorRoom", "appearance",
            "generalizesTo", "boundedBy_envelope"}
-_POLYGON_IDS = etree.XPath(".//gml:Polygon/@gml:id", namespaces={"gml": GML})
 _LOD_ORDER = {"highest", "all", "0", "1", "2", "3", "4"}
 
 
@@ -190,7 +189,8 @@ class CityGMLStream:
         with source.open() as fh:
             context = etree.iterparse(
                 fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
-                load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True)
+                load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True,
+                remove_blank_text=True)  # no whitespace nodes: less to build, walk, free
             try:
                 for _, el in context:
                     if _local(el.tag) == "Envelope":
@@ -445,7 +445,9 @@ class _Converter:
                 m = _geom_prop(_local(prop.tag))
                 if m and m.group(2) == "MultiSurface":
                     by_lod.setdefault(int(m.group(1)), []).append((stype, prop))
-                    self.geom.semantic_of.update(dict.fromkeys(_POLYGON_IDS(prop), stype))
+                    # a C-level iter, not an XPath call per surface (~3x cheaper here)
+                    self.geom.semantic_of.update(
+                        {gid: stype for p in prop.iter(T_POLYGON) if (gid := p.get(GML_ID))})
                 elif _local(prop.tag) == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
