@@ -222,9 +222,10 @@ class Reprojector:
             return pts
         if self.identity:
             return pts[:, [1, 0, 2]] if self.swap_output else pts
-        x, y = (pts[:, 1], pts[:, 0]) if self.swap_input else (pts[:, 0], pts[:, 1])
-        ox, oy, oz = self._tr.transform(x, y, pts[:, 2])
-        return np.column_stack([ox, oy, oz])
+        # one contiguous (3, n) copy transformed in place: no per-axis buffer copies in pyproj
+        xyz = pts.T[[1, 0, 2] if self.swap_input else [0, 1, 2]].astype(np.float64, order="C")
+        self._tr.transform(xyz[0], xyz[1], xyz[2], inplace=True)
+        return np.ascontiguousarray(xyz.T)
 
 
 def choose_target(source: SourceCRS, crs: str, lat_lon: tuple[float, float] | None,

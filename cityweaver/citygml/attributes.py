@@ -33,6 +33,7 @@ UNKNOWN = {"storeysAboveGround": 9999, "storeysBelowGround": 9999, "yearOfConstr
            "yearOfDemolition": 1}
 _URO_KEYS: dict[str, str] = {}  # uro property name → output key
 _NUM = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
+_INT = re.compile(r"[+-]?\d+")  # compiled once: re.fullmatch(str) pays a cache lookup per call
 
 
 _LOCAL: dict[str, str] = {}
@@ -89,7 +90,10 @@ class AttributeReader:
                     self.generic(child, inner)
             _put(out, name, inner)
             return
-        value = el.find("{*}value")
+        # first child named value, any namespace (what find("{*}value") does, without the
+        # path machinery: this runs for every generic attribute)
+        value = next((c for c in el if isinstance(c.tag, str) and _local(c.tag) == "value"),
+                     None)
         if value is None:
             return
         self.scalar(value, name, out, GEN_TYPES.get(kind, str))
@@ -148,7 +152,7 @@ def _typed(text: str, kind: type | None, numeric_hint: bool = False) -> Any:
         if not _NUM.match(text) or (len(text) > 1 and text.lstrip("+-")[:1] == "0"
                                     and text.lstrip("+-")[1:2] != "."):
             return text  # not a number, or a zero-padded code such as "05170052"
-        kind = int if re.fullmatch(r"[+-]?\d+", text) and not numeric_hint else float
+        kind = int if _INT.fullmatch(text) and not numeric_hint else float
     if kind is str:
         return text
     try:

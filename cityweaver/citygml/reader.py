@@ -253,10 +253,10 @@ class CityGMLStream:
         proj = self._projectors.get(srs.epsg)
         if proj is None:
             proj = self._projectors[srs.epsg] = Reprojector(srs, self.epsg)
-        if not np.all(np.isfinite(verts)):
+        if not np.isfinite(verts).all():
             raise InputError("coordinates are not finite numbers", source.name)
         out = proj(verts)
-        if not np.all(np.isfinite(out)):
+        if not np.isfinite(out).all():
             raise InputError(f"coordinates cannot be transformed from EPSG:{srs.epsg} to "
                              f"EPSG:{self.epsg} (wrong srsName or axis order?); see "
                              f"--crs-override", source.name)
