@@ -58,9 +58,10 @@ SOURCE_KEYWORDS = (("plateau", "PLATEAU"), ("nrw", "NRW"), ("citygml-de", "NRW")
                    ("wien", "Vienna"), ("zurich", "Zürich"), ("zürich", "Zürich"),
                    ("denhaag", "DenHaag"), ("den_haag", "DenHaag"), ("citygml-nl", "NL"),
                    ("conformance", "conformance"))
-SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint")
+SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint", "duplicate")
 VALIDATE_MODES = ("shell", "strict", "minimal")
 VOLUME_RATIO = (0.25, 1.5)  # minimal validity check: volume / (footprint area × height)
+WRONG_ORIENTATION = 405  # val3dity: the shell is oriented inward throughout
 
 
 # ----- inputs, sources, areas -------------------------------------------------------------
@@ -318,6 +319,7 @@ class _Build:
         self.failed_files: list[dict[str, str]] = []
         self.stats = Counter()
         self.codes_seen: Counter = Counter()
+        self.seen: set[tuple[str, str]] = set()  # (area, id): ~100 bytes a building
         self.codes_fatal: Counter = Counter()
         self.validator_missing = False
         self.validator_note = ""
@@ -351,6 +353,10 @@ class _Build:
         from cityweaver.geometry import mesh_from_feature
 
         self.stats["buildings_read"] += 1
+        key = (area, feature.id)
+        if key in self.seen:  # e.g. two PLATEAU releases of one mesh: keep the first
+            return self.skip("duplicate", feature.id, path)
+        self.seen.add(key)
         try:
             mesh = mesh_from_feature(feature, min_lod=2)
         except (ValueError, IndexError, KeyError, TypeError):
@@ -359,7 +365,7 @@ class _Build:
             return self.skip("no_lod2", feature.id, path)
         reason = check_mesh(mesh, self.opts.max_faces)
         if reason is None and self.opts.validate != "minimal":
-            reason = self.validate(feature)
+            reason = self.validate(feature, volume_ratio(mesh) < 0)
         prep = prepare(mesh, self.tok) if reason is None else reason
         if isinstance(prep, str):
             return self.skip(prep, feature.id, path)
@@ -373,8 +379,12 @@ class _Build:
                                 area=area, n_faces=prep.n_faces)
         self.counts[split][src] += 1
 
-    def validate(self, feature: Any) -> str | None:
-        """``invalid_geometry`` when the validator finds a fatal error (codes counted)."""
+    def validate(self, feature: Any, inverted: bool) -> str | None:
+        """``invalid_geometry`` when the validator finds a fatal error (codes counted).
+
+        A shell oriented inward throughout (negative volume) is wrongly oriented to the
+        validator (405), but :func:`prepare` flips it, so 405 alone does not skip it.
+        """
         try:
             codes = validation_codes(feature)
         except Exception as e:  # noqa: BLE001 - a validator crash must not stop the build
@@ -385,7 +395,8 @@ class _Build:
             self.validator_missing = True
             return None
         self.codes_seen.update(codes)
-        fatal = fatal_codes(codes, self.opts.validate)
+        fatal = [c for c in fatal_codes(codes, self.opts.validate)
+                 if not (inverted and c == WRONG_ORIENTATION)]
         self.codes_fatal.update(fatal)
         return "invalid_geometry" if fatal else None
 

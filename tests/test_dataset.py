@@ -72,7 +72,7 @@ def test_manifest_and_shards(sample_dataset) -> None:
     assert sum(f["samples"] for f in m["sources"]) == sum(n.values())
     assert c["with_image"] == sum(n.values())  # every sample building lies on a tile
     assert set(m["skipped"]) == {"no_lod2", "too_many_faces", "invalid_geometry",
-                                 "no_footprint"}
+                                 "no_footprint", "duplicate"}
 
 
 def test_decoded_samples_give_the_buildings_back(sample_dataset, samples) -> None:
@@ -200,6 +200,23 @@ def test_rotated_images_stay_aligned_with_rotated_meshes(sample_dataset) -> None
     before, after = np.array(before), np.array(after)
     assert np.median(after) >= np.median(before) - 0.03
     assert np.mean(after >= before - 0.1) >= 0.95
+
+
+def test_same_building_twice_in_one_area_is_kept_once(tmp_path, samples) -> None:
+    """Two releases of one mesh (same area, same ids) give each building once."""
+    import shutil
+
+    from cityweaver.dataset import BuildOptions, build_dataset
+
+    one = samples / "51357382_bldg_6697_op.gml"
+    (tmp_path / "r1").mkdir()
+    (tmp_path / "r2").mkdir()
+    shutil.copy(one, tmp_path / "r1" / one.name)
+    shutil.copy(one, tmp_path / "r2" / "51357382_bldg_6697.gml")
+    m = build_dataset([tmp_path / "r1", tmp_path / "r2"], tmp_path / "d",
+                      BuildOptions(progress=False, validate="minimal"))
+    assert m["counts"]["train"] + m["counts"]["val"] == 4
+    assert m["skipped"]["duplicate"] == 4
 
 
 def test_cli_dataset_and_errors(tmp_path, samples) -> None:
