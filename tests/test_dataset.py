@@ -274,7 +274,7 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     minimal = build_dataset(src, tmp_path / "b", BuildOptions(progress=False, validate="minimal"))
     skipped = shell["validation"]["error_codes_skipped"]
     assert skipped and all(300 <= int(c) < 1000 for c in skipped)
-    n = lambda m: m["counts"]["train"] + m["counts"]["val"]  # noqa: E731
+    n = lambda m: m["counts"]["train"] + m["counts"]["val"]
     extra = shell["skipped"]["invalid_geometry"] - minimal["skipped"]["invalid_geometry"]
     assert extra > 0 and n(minimal) - n(shell) == extra
     assert "validate" in shell["invalid_geometry_check"]
