@@ -8,7 +8,9 @@
                                            # (add --plateaukit-synthetic for the big file)
 
 Each timed run is a fresh ``python -m cityweaver import ... --seq`` subprocess, and its peak
-RSS comes from ``os.wait4`` for that child alone. The synthetic file repeats the members of the
+RSS and CPU time (user + sys) come from ``os.wait4`` for that child alone. The machine is shared,
+so comparisons with plateaukit are made on CPU time (wall time is printed too, and is only
+comparable on an idle machine). The synthetic file repeats the members of the
 largest PLATEAU file (ids prefixed per copy so they stay unique) and is written to /tmp, never
 to the repository.
 """
@@ -29,13 +31,17 @@ ROOT = Path(__file__).resolve().parent.parent
 CORPUS = ROOT.parent / "shared" / "corpus"
 
 
+CPU: dict[str, float] = {}  # CPU seconds (user + sys) of the last timed() child
+
+
 def timed(cmd: list[str]) -> tuple[float, float, int, str]:
-    """(seconds, peak RSS in MB, exit code, stderr) of one subprocess."""
+    """(wall seconds, peak RSS in MB, exit code, stderr) of one subprocess; CPU in ``CPU``."""
     start = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     err = proc.stderr.read().decode("utf-8", "replace")
     _, status, usage = os.wait4(proc.pid, 0)
     proc.returncode = os.waitstatus_to_exitcode(status)
+    CPU["last"] = usage.ru_utime + usage.ru_stime
     return time.perf_counter() - start, usage.ru_maxrss / 1024, proc.returncode, err
 
 
@@ -47,14 +53,15 @@ def run_import(path: Path, out: Path) -> dict[str, float]:
     m = re.search(r"buildings (\d+)", err)
     buildings = int(m.group(1)) if m else 0
     mb = path.stat().st_size / 1e6
-    return {"seconds": secs, "rss_mb": rss, "buildings": buildings, "mb": mb,
+    return {"seconds": secs, "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
             "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
 
 
 def report(label: str, r: dict[str, float]) -> None:
     print(f"{label:<44} {r['mb']:8.1f} MB {r['buildings']:7.0f} bldg {r['seconds']:7.1f} s "
           f"{r['buildings_per_s']:8.0f} bldg/s {r['mb_per_s']:6.2f} MB/s "
-          f"peak RSS {r['rss_mb']:6.0f} MB", flush=True)
+          f"peak RSS {r['rss_mb']:6.0f} MB | CPU {r['cpu']:6.1f} s "
+          f"{r['buildings'] / r['cpu']:6.0f} bldg/s {r['mb'] / r['cpu']:6.2f} MB/s", flush=True)
 
 
 def synthetic(source: Path, target_mb: float, dest: Path) -> Path:
@@ -77,29 +84,48 @@ READER_CODE = {
     "cityweaver": ("import sys, time\n"
                    "from cityweaver.citygml import read_citygml\n"
                    "import pyproj\n"
-                   "t = time.process_time()\n"
+                   "t, w = time.process_time(), time.perf_counter()\n"
                    "n = sum(1 for _ in read_citygml([sys.argv[1]]))\n"
-                   "print(n, time.process_time() - t, file=sys.stderr)\n"),
+                   "print(n, time.process_time() - t, time.perf_counter() - w, "
+                   "file=sys.stderr)\n"),
     "plateaukit": ("import sys, time\n"
                    "from plateaukit.readers.citygml.parsers.city_gml_parser import "
                    "PLATEAUCityGMLParser\n"
                    "p = PLATEAUCityGMLParser(target_epsg=6677)\n"
-                   "t = time.process_time()\n"
+                   "t, w = time.process_time(), time.perf_counter()\n"
                    "with open(sys.argv[1], 'rb') as fh:\n"
                    "    n = sum(1 for _ in p.iterparse(fh))\n"
-                   "print(n, time.process_time() - t, file=sys.stderr)\n"),
+                   "print(n, time.process_time() - t, time.perf_counter() - w, "
+                   "file=sys.stderr)\n"),
 }
 
 
-def reader_only(python: str, which: str, path: Path) -> float | None:
-    """CPU seconds spent iterating the reader alone (no start-up, no writing; robust to load)."""
-    try:
-        _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
-    except FileNotFoundError:
-        return None
-    if rc != 0:
-        return None
-    return float(err.strip().splitlines()[-1].split()[1])
+def reader_only(python: str, which: str, path: Path, runs: int = 3) -> tuple[float, float] | None:
+    """(CPU, wall) seconds iterating the reader alone (no start-up, no writing), best of
+    ``runs`` fresh processes: CPU time is what is robust to a loaded machine."""
+    best: tuple[float, float] | None = None
+    for _ in range(runs):
+        try:
+            _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
+        except FileNotFoundError:
+            return None
+        if rc != 0:
+            return None
+        _, cpu, wall = err.strip().splitlines()[-1].split()[:3]
+        if best is None or float(cpu) < best[0]:
+            best = (float(cpu), float(wall))
+    return best
+
+
+def compare(label: str, path: Path, python: str, runs: int) -> None:
+    """Print the reader-only CPU and wall times of both readers on ``path`` and the ratios."""
+    a = reader_only(sys.executable, "cityweaver", path, runs)
+    b = reader_only(python, "plateaukit", path, runs)
+    if a and b:
+        print(f"reader only on {label}, in process, best of {runs}: "
+              f"CPU cityweaver {a[0]:.2f} s, plateaukit {b[0]:.2f} s -> {b[0] / a[0]:.2f}x "
+              f"(target >= 3x: {'met' if b[0] / a[0] >= 3 else 'NOT met'}); "
+              f"wall {a[1]:.2f} s vs {b[1]:.2f} s -> {b[1] / a[1]:.2f}x", flush=True)
 
 
 def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
@@ -120,7 +146,7 @@ def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
         return None
     mb = path.stat().st_size / 1e6
     buildings = int(err.strip().splitlines()[-1])
-    return {"seconds": secs, "rss_mb": rss, "buildings": buildings, "mb": mb,
+    return {"seconds": secs, "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
             "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
 
 
@@ -217,17 +243,21 @@ def main() -> int:
         else:
             report(f"plateaukit {plateau.name}", pk)
             ours = run_import(plateau, out)
-            print(f"throughput ratio cityweaver import / plateaukit (whole process): "
-                  f"{ours['mb_per_s'] / pk['mb_per_s']:.1f}x")
-            a = reader_only(sys.executable, "cityweaver", plateau)
-            b = reader_only(python, "plateaukit", plateau)
-            if a and b:
-                print(f"reader only, CPU time in process: cityweaver {a:.2f} s, plateaukit {b:.2f} s "
-                      f"-> {b / a:.1f}x")
+            print(f"whole process (cityweaver import --seq incl. start-up and writing, vs "
+                  f"plateaukit's reader): CPU {ours['cpu']:.2f} s vs {pk['cpu']:.2f} s -> "
+                  f"{pk['cpu'] / ours['cpu']:.2f}x; wall {ours['seconds']:.2f} s vs "
+                  f"{pk['seconds']:.2f} s -> {pk['seconds'] / ours['seconds']:.2f}x")
+            compare(plateau.name, plateau, python, runs=5)
             if big is not None and args.plateaukit_synthetic:
                 pkb = plateaukit_run(python, big)
                 if pkb is not None:
                     report(f"plateaukit {big.name}", pkb)
+                    oursb = run_import(big, out)
+                    print(f"whole process on {big.name}: CPU {oursb['cpu']:.1f} s vs "
+                          f"{pkb['cpu']:.1f} s -> {pkb['cpu'] / oursb['cpu']:.2f}x; wall "
+                          f"{oursb['seconds']:.1f} s vs {pkb['seconds']:.1f} s -> "
+                          f"{pkb['seconds'] / oursb['seconds']:.2f}x")
+                    compare(big.name, big, python, runs=1)
         if big is not None:
             big.unlink(missing_ok=True)
         # last: the check grows this process, and a forked child's peak RSS counts the parent's
