@@ -138,25 +138,50 @@ def triangulate_rings(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.n
 def _earcut_polys(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray,
                   ring_poly: np.ndarray, start: np.ndarray, normal: np.ndarray,
                   polys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Earcut the given polygons in their planes (the one per-polygon Python loop)."""
-    u, v, _ = plane_frames(normal)
-    ring_ok = ring_len >= 3
+    """Earcut the given polygons in their planes.
+
+    The in-plane coordinates of all their rings are computed in one batch (centred on each
+    polygon's first ring, as before); the per-polygon Python loop only slices and calls earcut.
+    """
+    sel_p = np.zeros(len(normal), bool)
+    sel_p[polys] = True
+    ring_sel = sel_p[ring_poly] & (ring_len >= 3)
+    if not ring_sel.any():
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
+    rings = np.flatnonzero(ring_sel)
+    rl = ring_len[rings]
+    rp = ring_poly[rings]
+    idx = ring_verts[_ring_points(start[rings], rl)]
+    # first selected ring of each polygon: its points centre the polygon's frame
+    first = np.flatnonzero(np.r_[True, rp[1:] != rp[:-1]])
+    polys_in = rp[first]
+    vstart = np.concatenate([[0], np.cumsum(rl)[:-1]])
+    pts = points[idx]
+    ext_len = rl[first]
+    centre = np.add.reduceat(pts[_ring_points(vstart[first], ext_len)],
+                             np.concatenate([[0], np.cumsum(ext_len)[:-1]]), axis=0) \
+        / ext_len[:, None]
+    u, v, _ = plane_frames(normal[polys_in])
+    poly_of_v = np.repeat(np.arange(len(first)), np.add.reduceat(rl, first))
+    d = pts - centre[poly_of_v]
+    xy = np.stack([np.einsum("ij,ij->i", d, u[poly_of_v]),
+                   np.einsum("ij,ij->i", d, v[poly_of_v])], axis=1)
+    bounds = np.r_[vstart[first], len(idx)]
+    rend = np.cumsum(rl)
+    rbounds = np.r_[first, len(rings)]
     out_f, out_p = [], []
-    rings_of = np.split(np.arange(len(ring_poly)), np.flatnonzero(np.diff(ring_poly)) + 1)
-    poly_rings = {int(ring_poly[r[0]]): r for r in rings_of}
-    for p in polys.tolist():
-        rr = poly_rings[p]
-        rr = rr[ring_ok[rr]]
-        if len(rr) == 0:
-            continue
-        idx = np.concatenate([ring_verts[start[r]:start[r] + ring_len[r]] for r in rr])
-        pts = points[idx]
-        pts = pts - pts[: ring_len[rr[0]]].mean(axis=0)
-        xy = np.stack([pts @ u[p], pts @ v[p]], axis=1)
-        t = _earcut(xy, ring_len[rr])
+    for k, p in enumerate(polys_in.tolist()):
+        a, b = int(bounds[k]), int(bounds[k + 1])
+        ends = (rend[rbounds[k]:rbounds[k + 1]] - a).astype(np.uint32)
+        t = mapbox_earcut.triangulate_float64(xy[a:b], ends)
         if len(t):
-            out_f.append(idx[t])
-            out_p.append(np.full(len(t), p, np.int64))
+            out_f.append(idx[a:b][np.asarray(t, dtype=np.int64).reshape(-1, 3)])
+            out_p.append(np.full(len(t) // 3, p, np.int64))
     if not out_f:
         return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     return np.concatenate(out_f), np.concatenate(out_p)
+
+
+def _ring_points(start: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """Indices start[i] .. start[i] + length[i] - 1 of every ring, concatenated."""
+    return np.repeat(start - np.cumsum(length) + length, length) + np.arange(length.sum())
