@@ -105,6 +105,17 @@ def _crs_info(epsg: int) -> tuple[bool, bool]:
     return geo, True
 
 
+@lru_cache(maxsize=64)
+def _horizontal(code: int) -> int:
+    """The horizontal part of a compound EPSG code (the code itself otherwise), cached."""
+    from pyproj import CRS
+
+    crs = CRS.from_epsg(code)
+    if crs.is_compound:
+        return int(crs.sub_crs_list[0].to_epsg() or code)
+    return code
+
+
 def crs_is_geographic(epsg: int) -> bool:
     """Whether an EPSG code (or a compound's horizontal part) is geographic (degrees)."""
     return _crs_info(epsg)[0]
@@ -159,13 +170,7 @@ def parse_srs_name(name: str, path: str | None = None) -> SourceCRS:
     else:
         code = _single_epsg(text)
         if code is not None and _known(code):
-            horizontal = code
-            from pyproj import CRS
-
-            crs = CRS.from_epsg(code)
-            if crs.is_compound:
-                horizontal = int(crs.sub_crs_list[0].to_epsg() or code)
-            return SourceCRS(text, code, horizontal)
+            return SourceCRS(text, code, _horizontal(code))
     raise InputError(f"unknown srsName {name!r}; give the CRS with --crs-override EPSG:N", path)
 
 

@@ -24,6 +24,7 @@ from cityweaver.citygml.geometry import (
     GML_ID,
     T_POLYGON,
     T_SURFACE_MEMBER,
+    XLINK_HREF,
     GeometryBuilder,
     ShellChecker,
     semantics,
@@ -94,7 +95,10 @@ def _split(tag: str) -> tuple[str, str]:
 
 
 def _local(tag: str) -> str:
-    return _split(tag)[1]
+    try:
+        return _SPLIT[tag][1]
+    except KeyError:
+        return _split(tag)[1]
 
 
 def _ns(tag: str) -> str:
@@ -552,14 +556,19 @@ class _Converter:
 
     def _outside_solid(self, surfaces: list, solids: list[etree._Element]) -> None:
         """Count boundary polygons that no solid of the same LoD refers to (not written)."""
-        used = {h.lstrip("#") for s in solids for h in
-                (e.get("{http://www.w3.org/1999/xlink}href") for e in s.iter(T_SURFACE_MEMBER))
-                if h}
-        used |= {p.get(GML_ID) for s in solids for p in s.iter(T_POLYGON)}
+        used: set[str | None] = set()
+        for s in solids:  # one walk per solid: xlink targets and inline polygon ids
+            for e in s.iter(T_SURFACE_MEMBER, T_POLYGON):
+                if e.tag == T_POLYGON:
+                    used.add(e.get(GML_ID))
+                elif h := e.get(XLINK_HREF):
+                    used.add(h.lstrip("#"))
+        outside = 0
         for _, prop in surfaces:
             for poly in prop.iter(T_POLYGON):
                 if poly.get(GML_ID) not in used:
-                    self.stats["surfaces_outside_solid"] += 1
+                    outside += 1
+        self.stats["surfaces_outside_solid"] += outside
 
 
 def read_citygml(inputs: list[str], lod: str = "highest", crs: str = "auto",
