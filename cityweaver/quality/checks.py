@@ -409,7 +409,7 @@ def _shell_topology(out: GeometryCheck, pts: np.ndarray, f: np.ndarray, label: s
         return
     if is_solid and (cnt == 1).any():
         out.add(302, label, f"{int((cnt == 1).sum())} edges with one face")
-    if (cnt > 2).any() or _non_manifold_vertices(f, n, cnt, inv):
+    if (cnt > 2).any() or _non_manifold_vertices(f, edges, inv):
         out.add(303, label, f"{int((cnt > 2).sum())} edges with > 2 faces or a vertex "
                 "where separate fans meet")
         return
@@ -429,18 +429,21 @@ def _shell_topology(out: GeometryCheck, pts: np.ndarray, f: np.ndarray, label: s
                     f"{'inwards' if shell_index == 0 else 'outwards'}")
 
 
-def _non_manifold_vertices(f: np.ndarray, n: int, cnt: np.ndarray, inv: np.ndarray) -> bool:
-    """Whether some vertex has incident faces forming more than one fan (touching cubes)."""
-    # link of vertex v in face (v, a, b) is the edge a-b; fans = components of the link graph
-    v = f.reshape(-1)
-    a = f[:, [1, 2, 0]].reshape(-1)
-    b = f[:, [2, 0, 1]].reshape(-1)
-    node_a, node_b = v * n + a, v * n + b
-    nodes, idx = np.unique(np.concatenate([node_a, node_b]), return_inverse=True)
-    idx = idx.reshape(-1)
-    m = len(node_a)
-    lab = vertex_components(len(nodes), np.stack([idx[:m], idx[m:]], axis=1))
-    owner = nodes // n
-    key = np.unique(owner * (int(lab.max()) + 1) + lab)
-    fans = key // (int(lab.max()) + 1)
-    return bool((np.bincount(fans) > 1).any())
+def _non_manifold_vertices(f: np.ndarray, edges: np.ndarray, inv: np.ndarray) -> bool:
+    """Whether some vertex has incident faces forming more than one fan (touching cubes).
+
+    The link of vertex v in face (v, a, b) is the edge (v,a)-(v,b); fans are the components of
+    that link graph. A node (v, a) is the undirected mesh edge v-a seen from v, so it is
+    numbered 2 * edge + (v is the edge's larger end) without another np.unique; every link
+    component has exactly one root (label == own index), so fans per vertex = roots per owner.
+    """
+    inv3 = inv.reshape(-1, 3)
+    nxt, prv = f[:, [1, 2, 0]], f[:, [2, 0, 1]]
+    node_a = (2 * inv3 + (f > nxt)).reshape(-1)
+    node_b = (2 * inv3[:, [2, 0, 1]] + (f > prv)).reshape(-1)
+    lab = vertex_components(2 * len(edges), np.stack([node_a, node_b], axis=1))
+    used = np.zeros(2 * len(edges), bool)
+    used[node_a] = used[node_b] = True
+    roots = np.flatnonzero(used & (lab == np.arange(len(lab))))
+    owner = edges.reshape(-1)[roots]
+    return bool((np.bincount(owner) > 1).any())
