@@ -59,3 +59,14 @@ def test_seq_header_then_features(tmp_path, corpus):
     assert head["type"] == "CityJSON" and head["CityObjects"] == {} and "transform" in head
     assert head["metadata"]["referenceSystem"].endswith("/EPSG/0/6677")
     assert all(json.loads(x)["type"] == "CityJSONFeature" for x in lines[1:])
+
+
+def test_output_gets_the_usual_file_mode(tmp_path, corpus):
+    import os
+
+    features = list(read_cityjson(corpus / REAL[1]))
+    target = tmp_path / "x.city.json"
+    write_stream(ListStream(features, epsg=6677), str(target))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert target.stat().st_mode & 0o777 == 0o666 & ~mask
