@@ -153,3 +153,23 @@ def test_vocab_matches_tokenizer():
     for mode in ("axis", "unified"):
         assert ModelConfig(tokenizer_mode=mode).vocab_size == MeshTokenizer(mode=mode).vocab_size
     assert np.all(MeshTokenizer().axis_range(2)[1] == ModelConfig().vocab_size)
+
+
+def test_shipped_default_model_loads_and_samples(sample_dataset):
+    """The packaged default model loads without pickle, matches its tokenizer, and finishes a
+    real footprint prompt with EOS on its own."""
+    from pathlib import Path
+
+    from cityweaver.dataset import load_split
+    from cityweaver.model.sample import sample
+
+    d = Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default"
+    assert (d / "model.safetensors").stat().st_size <= 30 * 2**20
+    m = load_model(d)
+    assert m.cfg.name == "tiny" and m.num_parameters() <= 5e6
+    assert m.meta["tokenizer"]["bins"] == m.cfg.bins and m.meta["step"] == m.meta["total_steps"]
+    s = load_split(sample_dataset, "train")[0]
+    outs = sample(m, [s.tokens[: s.prompt_len].numpy()], [s.image.numpy()], n_candidates=2,
+                  max_faces=150, seed=0)
+    # top-p sampling stops on its own (EOS before the 150-face cap)
+    assert all(o[-1] == 2 and len(o) < s.prompt_len + 9 * 150 + 1 for o in outs)

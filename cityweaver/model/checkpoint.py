@@ -43,6 +43,7 @@ def _atomic_write_bytes(path: Path, writer) -> None:
     os.close(fd)
     try:
         writer(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a model folder is meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
