@@ -206,7 +206,9 @@ def validation_codes(feature: Any) -> list[int] | None:
         from cityweaver.quality.validate import validate_feature
     except ImportError:
         return None
-    rep = validate_feature(feature)
+    # the validator gets its own vertex array, so nothing it does can change the sample
+    copy = dataclasses.replace(feature, vertices=np.array(feature.vertices, copy=True))
+    rep = validate_feature(copy)
     return sorted({int(e["code"]) for e in rep.errors}) if rep is not None else []
 
 

@@ -34,7 +34,8 @@ def sample_dataset(tmp_path_factory) -> Path:
     from cityweaver.imagery.render import render_ortho
 
     root = tmp_path_factory.mktemp("sample_dataset")
-    render_ortho([SAMPLES], root / "tiles", gsd=0.5)
+    gml = sorted(SAMPLES.glob("*.gml"))  # the three PLATEAU files, whatever else lies there
+    render_ortho(gml, root / "tiles", gsd=0.5)
     out = root / "dataset"
-    build_dataset([SAMPLES], out, BuildOptions(images=str(root / "tiles"), progress=False))
+    build_dataset(gml, out, BuildOptions(images=str(root / "tiles"), progress=False))
     return out
