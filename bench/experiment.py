@@ -98,25 +98,25 @@ def val_files_from_manifest(manifest: Path) -> list[str]:
 
 
 def training_manifest(model: Path) -> tuple[Path | None, str]:
-    """The dataset manifest a checkpoint was trained on (its config.json records the path and
-    sha256), if that dataset is still here and unchanged."""
+    """The dataset manifest a checkpoint was trained on: the copy shipped beside the weights
+    (``dataset_manifest.json``) or the dataset folder its config.json names, whichever is here
+    with the sha256 the config records."""
     import hashlib
 
     cfg_path = model / "config.json"
     if not cfg_path.is_file():
         return None, f"no {_rel(cfg_path)}"
     ds = json.loads(cfg_path.read_text(encoding="utf-8")).get("dataset") or {}
-    if not ds.get("path"):
-        return None, "the checkpoint does not record its dataset"
-    path = Path(ds["path"])
-    path = path if path.is_absolute() else ROOT / path
-    manifest = path / "manifest.json"
-    if not manifest.is_file():
-        return None, f"the training dataset {ds['path']} is not here"
-    digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
-    if ds.get("manifest_sha256") and digest != ds["manifest_sha256"]:
-        return None, f"{_rel(manifest)} changed since training (sha256 differs)"
-    return manifest, f"the training dataset {_rel(path)}"
+    cands = [model / "dataset_manifest.json"]
+    if ds.get("path"):
+        cands.append(Path(ds["path"]) / "manifest.json")
+    for manifest in cands:
+        if not manifest.is_file():
+            continue
+        digest = hashlib.sha256(manifest.read_bytes()).hexdigest()
+        if ds.get("manifest_sha256") in (None, digest):
+            return manifest, f"the model's training dataset ({_rel(manifest)})"
+    return None, "the model's training dataset manifest is not here (or its sha256 differs)"
 
 
 def val_files_default(corpus: Path) -> list[str]:
