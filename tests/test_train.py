@@ -113,3 +113,16 @@ def test_bad_dataset_is_one_line_error(tmp_path):
     res = CliRunner().invoke(main, ["train", str(tmp_path), "-o", str(tmp_path / "r")])
     assert res.exit_code == 2
     assert "no manifest.json" in res.output
+
+
+def test_augment_and_no_images_ablation(dataset, tmp_path):
+    """Rotation augmentation and the no-image ablation run through the same loop and are
+    recorded in the checkpoint config."""
+    run = tmp_path / "abl"
+    args = [a if a != str(STEPS) else "2" for a in ARGS]
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *args, "--augment",
+                                    "--no-images", "--max-len", "600"])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((run / "config.json").read_text())["training"]
+    assert cfg["augment"] and not cfg["use_images"] and cfg["max_train_len"] == 600
+    assert all(r["contrastive"] == 0.0 for r in metrics(run) if "loss" in r)
