@@ -110,7 +110,8 @@ def _split_open_edges(mesh: BuildingMesh, tol: float) -> tuple[int, int]:
         segs.append(np.stack([chain[:-1], chain[1:]], axis=1))
     unsplit = open_e[~on.any(axis=1)]
     allseg = np.sort(np.concatenate([unsplit, *segs]) if segs else unsplit, axis=1)
-    _, c = np.unique(allseg, axis=0, return_counts=True)
+    # one int64 key per segment: 1-D unique is several times cheaper than unique(axis=0)
+    _, c = np.unique(allseg[:, 0] * (len(v) + 1) + allseg[:, 1], return_counts=True)
     return good + int(np.sum(c == 2)), total - len(open_e) + len(c)
 
 
