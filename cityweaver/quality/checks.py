@@ -54,6 +54,7 @@ class GeometryCheck:
     normals: np.ndarray | None = None     # (P, 3) fitted unit normal per polygon
     poly_ok: np.ndarray | None = None     # (P,) no 1xx/2xx error
     mesh_parts: dict[str, Any] | None = None  # snapped vertices, triangles: reused for BMQI
+    poly_errors: list[tuple[int, int]] = field(default_factory=list)  # (error index, polygon)
 
     def add(self, code: int, where: str, info: str = "", surface: Any = None,
             value: float | None = None) -> None:
@@ -63,6 +64,12 @@ class GeometryCheck:
         if value is not None:
             e["value"] = round(float(value), 6)
         self.errors.append(e)
+
+    def add_at(self, p: int, code: int, where: str, info: str = "", surface: Any = None,
+               value: float | None = None) -> None:
+        """:meth:`add` for an error of polygon ``p`` (remembered, see :func:`_reuse`)."""
+        self.add(code, where, info, surface, value)
+        self.poly_errors.append((len(self.errors) - 1, p))
 
 
 def _where(ss: SurfaceSet, p: int, gtype: str) -> tuple[str, list[int]]:
@@ -109,8 +116,13 @@ def _plane_fit(pts: np.ndarray, ring_poly_of_vertex: np.ndarray, n_polys: int
 
 def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
                    snap: float = SNAP_TOLERANCE, d2p_tol: float = PLANARITY_D2P_TOL,
-                   n_tol: float = PLANARITY_N_TOL) -> GeometryCheck:
-    """All implemented val3dity checks of one geometry (boundaries index ``vertices``)."""
+                   n_tol: float = PLANARITY_N_TOL, cache: dict | None = None) -> GeometryCheck:
+    """All implemented val3dity checks of one geometry (boundaries index ``vertices``).
+
+    ``cache`` (one dict per feature, same ``vertices``): geometries with the very same rings (a
+    MultiSurface and a Solid of the same LoD, as in Vienna) share the ring and polygon stage
+    (1xx, 2xx, normals, triangles); only the labels and the shell checks are redone.
+    """
     out = GeometryCheck()
     gtype = geometry.get("type", "")
     ss = flatten_geometry(geometry)
@@ -118,6 +130,39 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
     if ss.n_polys == 0 or len(ss.ring_verts) == 0:
         out.add(902, "", "geometry has no surface")
         return out
+    key = (ss.ring_verts.tobytes(), ss.ring_len.tobytes(), ss.ring_poly.tobytes(), ss.n_polys,
+           snap, d2p_tol, n_tol)
+    if cache is not None and key in cache:
+        bad = _reuse(out, cache[key], ss, gtype)
+    else:
+        bad = _polygon_checks(out, ss, vertices, gtype, snap, d2p_tol, n_tol)
+        if cache is not None:
+            cache[key] = out
+    pts_unique, faces, fpoly = (out.mesh_parts[k] for k in ("vertices", "faces", "face_poly"))
+    if gtype in SOLID_TYPES + MULTISOLID_TYPES or gtype == "CompositeSurface":
+        _check_shells(out, ss, pts_unique, faces, fpoly, gtype, bad)
+    return out
+
+
+def _reuse(out: GeometryCheck, done: GeometryCheck, ss: SurfaceSet, gtype: str) -> np.ndarray:
+    """The ring/polygon stage of ``done`` (same rings) relabelled for this geometry."""
+    for i, p in done.poly_errors:
+        where, path = _where(ss, p, gtype)
+        out.errors.append({**done.errors[i], "id": where, "surface": path})
+        out.poly_errors.append((len(out.errors) - 1, p))
+    out.normals, out.poly_ok = done.normals, done.poly_ok
+    out._rv = done._rv  # type: ignore[attr-defined]
+    mp = done.mesh_parts
+    r = mp["rings"]
+    out.mesh_parts = {**mp, "rings": SurfaceSet(r.ring_verts, r.ring_len, r.ring_poly,
+                                                ss.poly_solid, ss.poly_shell, ss.poly_face,
+                                                ss.poly_sem, ss.poly_type, ss.poly_geom)}
+    return ~done.poly_ok
+
+
+def _polygon_checks(out: GeometryCheck, ss: SurfaceSet, vertices: np.ndarray, gtype: str,
+                    snap: float, d2p_tol: float, n_tol: float) -> np.ndarray:
+    """101-104, 2xx, fitted normals and the triangulation; returns the bad-polygon mask."""
     vertices = np.asarray(vertices, dtype=np.float64)
     used = np.unique(ss.ring_verts)
     pts_unique, remap = _snap(vertices, used, snap)
@@ -135,12 +180,12 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
     for r in np.flatnonzero(dup_ring).tolist():
         p = int(ss.ring_poly[r])
         where, path = _where(ss, p, gtype)
-        out.add(102, where, f"ring {r - int(np.flatnonzero(ss.ring_poly == p)[0])}", path)
+        out.add_at(p, 102, where, f"ring {r - int(np.flatnonzero(ss.ring_poly == p)[0])}", path)
         bad[p] = True
     for r in np.flatnonzero(clean_len < 3).tolist():
         p = int(ss.ring_poly[r])
         where, path = _where(ss, p, gtype)
-        out.add(101, where, f"{int(clean_len[r])} distinct points", path)
+        out.add_at(p, 101, where, f"{int(clean_len[r])} distinct points", path)
         bad[p] = True
 
     pts = pts_unique[rv]
@@ -152,7 +197,7 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
     non_planar = ~bad & (worst > d2p_tol)
     for p in np.flatnonzero(non_planar).tolist():
         where, path = _where(ss, p, gtype)
-        out.add(203, where, f"distance to plane {worst[p]:.4f} m > {d2p_tol}", path, worst[p])
+        out.add_at(p, 203, where, f"distance to plane {worst[p]:.4f} m > {d2p_tol}", path, worst[p])
     bad |= non_planar
     long_enough = clean_len >= 3
     clean_rv = rv[keep][np.repeat(long_enough, clean_len)]
@@ -165,9 +210,7 @@ def check_geometry(geometry: dict[str, Any], vertices: np.ndarray,
                                           ss.poly_type, ss.poly_geom)}
     _check_normals(out, ss, pts_unique, faces, fpoly, gtype, bad, n_tol)
     out.poly_ok = ~bad
-    if gtype in SOLID_TYPES + MULTISOLID_TYPES or gtype == "CompositeSurface":
-        _check_shells(out, ss, pts_unique, faces, fpoly, gtype, bad)
-    return out
+    return bad.copy()
 
 
 def _orient(normal: np.ndarray, pts: np.ndarray, ss: SurfaceSet, rv: np.ndarray,
@@ -188,8 +231,8 @@ def _project(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, ring_of: np.nd
     """2-D coordinates of every ring point in its polygon's fitted plane."""
     u, v, _ = plane_frames(out.normals)
     pp = ss.ring_poly[ring_of]
-    ctr = np.zeros((ss.n_polys, 3))
-    np.add.at(ctr, pp, pts)
+    # bincount sums in input order like np.add.at (same values), at a fraction of its cost
+    ctr = np.stack([np.bincount(pp, pts[:, k], ss.n_polys) for k in range(3)], axis=1)
     ctr /= np.maximum(np.bincount(pp, minlength=ss.n_polys), 1)[:, None]
     d = pts - ctr[pp]
     return np.stack([np.einsum("ij,ij->i", d, u[pp]), np.einsum("ij,ij->i", d, v[pp])], axis=1)
@@ -221,7 +264,7 @@ def _check_simple(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, rv: np.nd
         if bad[p]:
             continue
         where, path = _where(ss, p, gtype)
-        out.add(104, where, "ring intersects itself", path)
+        out.add_at(p, 104, where, "ring intersects itself", path)
         bad[p] = True
     out._xy = xy  # type: ignore[attr-defined]
 
@@ -261,7 +304,7 @@ def _check_rings(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, start: np.
         code, info = _ring_relations(geo)
         if code:
             where, path = _where(ss, p, gtype)
-            out.add(code, where, info, path)
+            out.add_at(p, code, where, info, path)
             bad[p] = True
 
 
@@ -320,7 +363,7 @@ def _check_normals(out: GeometryCheck, ss: SurfaceSet, pts: np.ndarray, faces: n
         if worst[p] <= n_tol:
             continue
         where, path = _where(ss, p, gtype)
-        out.add(204, where, f"triangle normal deviates {worst[p]:.1f}° > {n_tol}°", path,
+        out.add_at(p, 204, where, f"triangle normal deviates {worst[p]:.1f}° > {n_tol}°", path,
                 worst[p])
         bad[p] = True
 

@@ -204,7 +204,8 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
     if not geoms:
         return None
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
-    checks = {(oid, gi): check_geometry(g, feature.vertices) for oid, gi, g in geoms}
+    cache: dict = {}  # geometries of this feature with the same rings share the polygon stage
+    checks = {(oid, gi): check_geometry(g, feature.vertices, cache=cache) for oid, gi, g in geoms}
     mesh = _building_mesh(feature, max(min_lod, 2), checks)
     fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
     rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
