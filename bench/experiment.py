@@ -403,7 +403,7 @@ def _cell(stat: dict | None, fmt: str = "{:.3f}") -> str:
 def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
     """Method x area: RMSE and BMQI (mean / median), like Table 1, plus what else matters."""
     head = ["method", "area", "pairs / GT", "RMSE (m)", "BMQI", "BMQI GT", "valid",
-            "fallback", "gen. s"]
+            "fallback (objects)", "gen. s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, run in runs.items():
         if isinstance(run.evaluation, str):
@@ -428,7 +428,7 @@ def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
 def overall_table(runs: dict[str, Run]) -> str:
     """One row per method over all areas: the table to quote (README), like Table 1's rows."""
     head = ["method", "buildings", "RMSE (m) mean / median", "BMQI mean / median", "valid",
-            "model fallbacks", "generation s"]
+            "model fallbacks (objects)", "generation s"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, run in runs.items():
         if isinstance(run.evaluation, str):
