@@ -449,4 +449,6 @@ def _batch_problems(verts: np.ndarray, starts: np.ndarray,
         rows = np.column_stack([g, np.minimum(a, b), np.maximum(a, b)])
         uniq, counts = np.unique(rows, axis=0, return_counts=True)
         bad = uniq[counts != 2][:, 0]
-    return len(np.unique(bad)), dups
+    # ``bad`` is sorted (np.unique output, geometry index leading): count its runs rather
+    # than call np.unique again, whose no-index form imports numpy.ma (~20 ms once)
+    return int(np.count_nonzero(bad[1:] != bad[:-1])) + (len(bad) > 0), dups
