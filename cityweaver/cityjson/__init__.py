@@ -4,4 +4,4 @@ from cityweaver.cityjson.model import Feature, FeatureStream, ListStream
 from cityweaver.cityjson.reader import read_cityjson
 from cityweaver.cityjson.writer import CityJSONWriter, write_stream
 
-__all__ = ["Feature", "FeatureStream", "ListStream", "read_cityjson", "CityJSONWriter", "write_stream"]
+__all__ = ["CityJSONWriter", "Feature", "FeatureStream", "ListStream", "read_cityjson", "write_stream"]

@@ -210,4 +210,4 @@ def is_cityjson_path(path: str | Path) -> bool:
     return p == "-" or p.endswith((".json", ".jsonl", ".city.json", ".city.jsonl", ".cjseq"))
 
 
-__all__ = ["read_cityjson", "CityJSONStream", "is_cityjson_path"]
+__all__ = ["CityJSONStream", "is_cityjson_path", "read_cityjson"]

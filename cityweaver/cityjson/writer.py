@@ -12,7 +12,7 @@ import json
 import shutil
 import tempfile
 from collections.abc import Iterable
-from typing import IO, Any
+from typing import IO, Any, Self
 
 import numpy as np
 
@@ -28,10 +28,11 @@ def _is_geographic(epsg: int | None) -> bool:
     if epsg is None:
         return False
     from pyproj import CRS
+    from pyproj.exceptions import CRSError
 
     try:
         return CRS.from_epsg(epsg).is_geographic
-    except Exception:  # unknown code: treat as projected metres
+    except CRSError:  # unknown code: treat as projected metres
         return False
 
 
@@ -70,7 +71,7 @@ class CityJSONWriter:
         self._hi = np.full(3, -np.inf)
 
     # context management -------------------------------------------------------------
-    def __enter__(self) -> CityJSONWriter:
+    def __enter__(self) -> Self:
         self._out_cm = atomic_output(self.target, "w")
         self._out = self._out_cm.__enter__()
         if not self.seq:
