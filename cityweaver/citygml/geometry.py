@@ -175,16 +175,23 @@ class GeometryBuilder:
         GML puts the exterior before the interiors, so when every ring is a posList the
         rings are simply the polygon's posLists in document order.
         """
-        lists = list(poly.iter(T_POSLIST))
+        return self._polygon(poly, list(poly.iter(T_POSLIST)), None, reverse)
+
+    def _polygon(self, poly: etree._Element, lists: list[etree._Element],
+                 parsed: list[np.ndarray] | None, reverse: bool = False) -> Rings | None:
+        """:meth:`polygon` with the posLists already found (and maybe parsed: ``parsed``)."""
         if lists and len(lists) == len(poly) and poly[0].tag == T_EXTERIOR:
             rings = []
             first = True
-            for pl in lists:
+            for k, pl in enumerate(lists):
                 # _poslist_ring + _add inlined for the common 3D posList ring (hot loop)
-                try:
-                    vals = fromstring(pl.text or "", dtype=float64, sep=" ")
-                except (ValueError, DeprecationWarning):
-                    vals = _floats(pl.text, pl, self.path)  # raises the one-line error
+                if parsed is not None:
+                    vals = parsed[k]
+                else:
+                    try:
+                        vals = fromstring(pl.text or "", dtype=float64, sep=" ")
+                    except (ValueError, DeprecationWarning):
+                        vals = _floats(pl.text, pl, self.path)  # raises the one-line error
                 n = len(vals)
                 if n % 3 or (pl.get("srsDimension") or "3") != "3":
                     idx = self._poslist_ring(pl)  # unusual: the general path decides / raises
@@ -297,8 +304,9 @@ class GeometryBuilder:
                 surfaces.append(rings)
                 sem.append(semantic_of.get(gid) if gid else None)
             return surfaces, sem
-        # hot path: one flat loop (no generator layers) over the polygons in document order
-        polygon = self.polygon
+        # hot path: one flat loop (no generator layers) over the polygons in document order,
+        # then all their posLists parsed with one call (:meth:`_parse_all`)
+        nodes: list[etree._Element] = []
         for node in prop.iter(T_POLYGON, T_SURFACE_MEMBER, T_TRIANGLE):
             if node.tag == T_SURFACE_MEMBER:
                 href = node.get(XLINK_HREF)
@@ -310,15 +318,15 @@ class GeometryBuilder:
                     self.stats["unresolved_xlinks"] += 1
                     continue
                 if target.tag != T_POLYGON:  # a referenced composite may itself hold xlinks
-                    for p in self._polygons(target, 1):
-                        rings = polygon(p)
-                        if rings is not None:
-                            gid = p.get(GML_ID)
-                            surfaces.append(rings)
-                            sem.append(semantic_of.get(gid) if gid else None)
+                    nodes += self._polygons(target, 1)
                     continue
                 node = target
-            rings = polygon(node)
+            nodes.append(node)
+        lists = [list(node.iter(T_POSLIST)) for node in nodes]
+        parsed = _parse_all(lists)
+        polygon = self._polygon
+        for i, node in enumerate(nodes):
+            rings = polygon(node, lists[i], parsed[i] if parsed is not None else None)
             if rings is not None:
                 gid = node.get(GML_ID)
                 surfaces.append(rings)
@@ -340,6 +348,40 @@ class GeometryBuilder:
                         shells.append(surfaces)
                         sems.append(sem)
         return shells, sems
+
+
+def _parse_all(lists: list[list[etree._Element]]) -> list[list[np.ndarray]] | None:
+    """Every posList text of many polygons parsed by one ``np.fromstring`` call, split back
+    per posList (views); None when that cannot be done exactly, and each ring is then parsed
+    on its own (which also raises the one-line error for a bad number).
+
+    The texts are joined with ``nan`` separators: a text holding a nan of its own shows up
+    as a wrong separator count. Saves the per-call cost of ~15 separate parses per building.
+    """
+    texts = [pl.text or "" for ls in lists for pl in ls]
+    if len(texts) < 2:
+        return None
+    try:
+        flat = fromstring(" nan ".join(texts), dtype=float64, sep=" ")
+    except (ValueError, DeprecationWarning):
+        return None
+    seps = np.flatnonzero(np.isnan(flat))
+    if len(seps) != len(texts) - 1:
+        return None
+    bounds = seps.tolist()
+    bounds.append(len(flat))
+    out: list[list[np.ndarray]] = []
+    a = 0
+    k = 0
+    for ls in lists:
+        arrs = []
+        for _ in ls:
+            b = bounds[k]
+            arrs.append(flat[a:b])
+            a = b + 1
+            k += 1
+        out.append(arrs)
+    return out
 
 
 def semantics(values: list[Any]) -> dict[str, Any] | None:
