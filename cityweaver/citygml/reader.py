@@ -257,10 +257,12 @@ class CityGMLStream:
         proj = self._projectors.get(srs.epsg)
         if proj is None:
             proj = self._projectors[srs.epsg] = Reprojector(srs, self.epsg)
-        if not np.isfinite(verts).all():
-            raise InputError("coordinates are not finite numbers", source.name)
         out = proj(verts)
+        # one finiteness check per building on the result: a nan/inf input stays non-finite
+        # through the transform, and only then is the input looked at for the message
         if not np.isfinite(out).all():
+            if not np.isfinite(verts).all():
+                raise InputError("coordinates are not finite numbers", source.name)
             raise InputError(f"coordinates cannot be transformed from EPSG:{srs.epsg} to "
                              f"EPSG:{self.epsg} (wrong srsName or axis order?); see "
                              f"--crs-override", source.name)
@@ -448,10 +450,11 @@ class _Converter:
                     continue
                 m = _geom_prop(_local(prop.tag))
                 if m and m.group(2) == "MultiSurface":
-                    by_lod.setdefault(int(m.group(1)), []).append((stype, prop))
-                    # a C-level iter, not an XPath call per surface (~3x cheaper here)
-                    self.geom.semantic_of.update(
-                        {gid: stype for p in prop.iter(T_POLYGON) if (gid := p.get(GML_ID))})
+                    # a C-level iter, not an XPath call per surface (~3x cheaper here); the
+                    # ids (None for a polygon without one) are kept for _outside_solid
+                    gids = [p.get(GML_ID) for p in prop.iter(T_POLYGON)]
+                    by_lod.setdefault(int(m.group(1)), []).append((stype, prop, gids))
+                    self.geom.semantic_of.update({gid: stype for gid in gids if gid})
                 elif _local(prop.tag) == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
@@ -510,7 +513,7 @@ class _Converter:
         """One MultiSurface of a LoD's boundedBy surfaces, each typed by its surface."""
         surfaces: list = []
         sem: list = []
-        for stype, prop in bounded:
+        for stype, prop, _ in bounded:
             s, _ = self.geom.multi_surface(prop)
             surfaces += s
             sem += [stype] * len(s)
@@ -563,11 +566,8 @@ class _Converter:
                     used.add(e.get(GML_ID))
                 elif h := e.get(XLINK_HREF):
                     used.add(h.lstrip("#"))
-        outside = 0
-        for _, prop in surfaces:
-            for poly in prop.iter(T_POLYGON):
-                if poly.get(GML_ID) not in used:
-                    outside += 1
+        contains = used.__contains__  # the polygon ids were listed by _semantic_index
+        outside = sum(len(gids) - sum(map(contains, gids)) for _, _, gids in surfaces)
         self.stats["surfaces_outside_solid"] += outside
 
 
