@@ -47,8 +47,6 @@ from cityweaver.model.checkpoint import (
 from cityweaver.model.encoders import parse_encoder_option
 from cityweaver.model.transformer import PAD, MeshGenerator, ModelConfig
 
-N_SPECIAL = 4
-
 
 @dataclass
 class TrainSettings:

@@ -18,8 +18,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-PAD, BOS, EOS, SEP = 0, 1, 2, 3
-N_SPECIAL = 4
+# the token ids are the tokenizer's; re-exported here for the sampler and the tests
+from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
+
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
