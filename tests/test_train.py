@@ -14,9 +14,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from safetensors.numpy import load_file
 
 from cityweaver.cli import main
+from cityweaver.model.tokenizer import MeshTokenizer
+from cityweaver.model.train import axis_to_unified, load_split
+
+SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
 
 STEPS = 12
 ARGS = ["--config", "tiny", "--steps", str(STEPS), "--batch-size", "4", "--lr", "2e-3",
@@ -126,3 +132,65 @@ def test_augment_and_no_images_ablation(dataset, tmp_path):
     cfg = json.loads((run / "config.json").read_text())["training"]
     assert cfg["augment"] and not cfg["use_images"] and cfg["max_train_len"] == 600
     assert all(r["contrastive"] == 0.0 for r in metrics(run) if "loss" in r)
+
+
+def test_batch_larger_than_split_is_one_line_error(dataset, tmp_path):
+    """Was a ZeroDivisionError: now exit 2 and the largest batch size that fits."""
+    n = len(load_split(dataset, "train"))
+    args = [a if a != "4" else str(n + 1) for a in ARGS]
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(tmp_path / "r"), *args])
+    assert res.exit_code == 2, res.output
+    assert f"--batch-size {n + 1} is larger than the" in res.output
+    assert "Traceback" not in res.output
+
+
+def test_unified_view_decodes_to_the_axis_mesh(dataset):
+    """Every sample of the real dataset, converted to unified ids on load, decodes (with a
+    unified tokenizer) to exactly the triangles the axis ids decode to."""
+    axis, uni = load_split(dataset, "train"), load_split(dataset, "train", unified_bins=128)
+    ta, tu = MeshTokenizer(128, "axis"), MeshTokenizer(128, "unified")
+    assert len(axis) == len(uni) > 0
+    for i in range(len(axis)):
+        a, u = axis[i], uni[i]
+        assert u.prompt_len == a.prompt_len and len(u.tokens) == len(a.tokens)
+        assert int(u.tokens.max()) < tu.vocab_size
+        da, du = ta.decode(a.tokens, a.box.numpy()), tu.decode(u.tokens, u.box.numpy())
+        assert len(da.triangles) > 0
+        np.testing.assert_array_equal(da.triangles, du.triangles)
+        np.testing.assert_array_equal(da.part, du.part)
+
+
+@settings(max_examples=60, deadline=None)
+@given(bins=st.integers(2, 256), seed=st.integers(0, 2**32 - 1), n=st.integers(1, 30))
+def test_conversion_equals_unified_encoding(bins, seed, n):
+    """Converting axis ids gives the very ids a unified tokenizer encodes the mesh to."""
+    rng = np.random.default_rng(seed)
+    tris = rng.uniform(-50, 50, (n, 3, 3))
+    types = rng.integers(0, 4, n)
+    ea = MeshTokenizer(bins, "axis").encode_triangles(tris, types)
+    eu = MeshTokenizer(bins, "unified").encode_triangles(tris, types, ea.box)
+    np.testing.assert_array_equal(axis_to_unified(ea.ids, bins), eu.ids)
+
+
+def test_unified_config_trains_and_generates(dataset, tmp_path):
+    """tiny_unified on the axis dataset: a 132-id model whose checkpoint says "unified", and
+    `cityweaver generate --model` runs it (the sampler's unified constraints)."""
+    run = tmp_path / "uni"
+    args = [a if a not in ("tiny", str(STEPS)) else {"tiny": "tiny_unified"}.get(a, "2")
+            for a in ARGS]
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *args])
+    assert res.exit_code == 0, res.output
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["model"]["tokenizer_mode"] == "unified" and cfg["model"]["bins"] == 128
+    assert cfg["tokenizer"]["mode"] == "unified" and cfg["tokenizer"]["vocab_size"] == 132
+    assert cfg["tokenizer"]["converted_from"] == "axis"
+    assert load_file(str(run / "model.safetensors"))["decoder.tok.weight"].shape[0] == 132
+    out = tmp_path / "gen.city.json"
+    res = CliRunner().invoke(main, ["generate", str(SAMPLES / "osaka_51357382.city.json"),
+                                    "--model", str(run), "--method", "model", "--max-rounds",
+                                    "1", "--candidates", "2", "--max-faces", "12", "-q", "-o",
+                                    str(out)], catch_exceptions=False)
+    assert res.exit_code in (0, 1), res.output
+    doc = json.loads(out.read_text())
+    assert len(doc["CityObjects"]) >= 4
+    assert doc["metadata"]["cw_model"]["sha256"]

@@ -19,6 +19,7 @@ logs and saves.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -45,6 +46,7 @@ from cityweaver.model.checkpoint import (
     write_json,
 )
 from cityweaver.model.encoders import parse_encoder_option
+from cityweaver.model.tokenizer import N_SPECIAL, MeshTokenizer
 from cityweaver.model.transformer import PAD, MeshGenerator, ModelConfig
 
 
@@ -102,12 +104,41 @@ class Batch:
         self.n_tokens = int(self.mask.sum())
 
 
-def load_split(dataset_dir: Path, split: str, augment: bool = False) -> Any:
+def load_split(dataset_dir: Path, split: str, augment: bool = False,
+               unified_bins: int | None = None) -> Any:
     """The dataset module's split. Augmentation (random z rotation) draws from the torch RNG,
-    which the checkpoint saves, so a resumed run still repeats the same rotations."""
+    which the checkpoint saves, so a resumed run still repeats the same rotations.
+    ``unified_bins``: the split of an axis-mode dataset seen through :class:`UnifiedView`."""
     from cityweaver.dataset import load_split as ds_load
 
-    return ds_load(dataset_dir, split, augment=augment)
+    ds = ds_load(dataset_dir, split, augment=augment)
+    return ds if unified_bins is None else UnifiedView(ds, unified_bins)
+
+
+def axis_to_unified(ids: torch.Tensor | np.ndarray, bins: int) -> Any:
+    """Axis-mode token ids (``4 + axis·bins + q``) → unified ids (``4 + q``), specials kept.
+
+    The one place an axis-mode dataset becomes the MeshXL-style unified vocabulary, so a
+    unified model trains on exactly the sequences (same triangles, same order) an axis model
+    sees; only the coordinate ids lose their axis offset."""
+    coord = ids >= N_SPECIAL
+    return ids * ~coord + (N_SPECIAL + (ids - N_SPECIAL) % bins) * coord
+
+
+class UnifiedView:
+    """A split of an axis-mode dataset whose samples carry unified token ids (on access, after
+    any augmentation, which decodes with the dataset's own axis tokenizer)."""
+
+    def __init__(self, ds: Any, bins: int) -> None:
+        self.ds, self.bins = ds, int(bins)
+        self.tokenizer = MeshTokenizer(self.bins, "unified")
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> Any:
+        s = self.ds[i]
+        return dataclasses.replace(s, tokens=axis_to_unified(s.tokens, self.bins))
 
 
 def read_manifest(dataset_dir: Path) -> tuple[dict[str, Any], str]:
@@ -142,10 +173,7 @@ def epoch_batches(keep: np.ndarray, lens: np.ndarray, batch: int, seed: int,
         part = perm[c:c + chunk]
         ordered.append(part[np.argsort(lens[part], kind="stable")])
     perm = np.concatenate(ordered)
-    n = len(perm) // batch
-    if n == 0:
-        raise InputError(f"training split has {len(keep)} usable samples, fewer than one batch "
-                         f"of {batch}")
+    n = len(perm) // batch  # at least 1: BatchStream refuses a batch larger than the split
     batches = [keep[perm[i * batch:(i + 1) * batch]] for i in range(n)]
     order = rng.permutation(n)
     return [batches[i] for i in order]
@@ -155,6 +183,9 @@ class BatchStream:
     """Micro-batch number k → sample indices, deterministic across runs and resumes."""
 
     def __init__(self, keep: np.ndarray, lens: np.ndarray, batch: int, seed: int) -> None:
+        if len(keep) < batch:  # an epoch would hold no batch (and divmod by 0 below)
+            raise InputError(f"--batch-size {batch} is larger than the {len(keep)} usable "
+                             f"training samples; use --batch-size {max(len(keep), 1)} or less")
         self.keep, self.lens, self.batch, self.seed = keep, lens, batch, seed
         self._cache: dict[int, list[np.ndarray]] = {}
         self.per_epoch = len(keep) // batch
@@ -329,13 +360,15 @@ class Trainer:
         self.resume_from = self._find_resume() if resume else None
         if self.resume_from is not None:
             self._check_resume_settings()
-        self.train_ds = load_split(self.dataset_dir, "train")
-        self.val_ds = load_split(self.dataset_dir, "val")
         self.cfg = self._model_config()
+        unified = self._unified_bins()
+        self.train_ds = load_split(self.dataset_dir, "train", unified_bins=unified)
+        self.val_ds = load_split(self.dataset_dir, "val", unified_bins=unified)
         self.train_idx, lens = usable_indices(self.train_ds, min(self.cfg.max_len,
                                                                  s.max_train_len or 1 << 30))
         if s.augment:  # lengths above come from the unrotated samples
-            self.train_ds = load_split(self.dataset_dir, "train", augment=True)
+            self.train_ds = load_split(self.dataset_dir, "train", augment=True,
+                                       unified_bins=unified)
         self.val_idx, _ = usable_indices(self.val_ds, self.cfg.max_len)
         if len(self.train_idx) == 0:
             raise InputError("no training sample fits the model's max_len", path=str(dataset_dir))
@@ -356,15 +389,27 @@ class Trainer:
 
     # -- setup helpers
     def _model_config(self) -> ModelConfig:
+        """The named config with the dataset's bins. The vocabulary is unified when the config
+        or the dataset says so (an axis dataset is then converted on load, see
+        :func:`axis_to_unified`), else the dataset's mode."""
         cfg = config_by_name(self.s.config)
         tok = self.manifest.get("tokenizer", {})
         cfg.bins = int(tok.get("bins", cfg.bins))
-        cfg.tokenizer_mode = str(tok.get("mode", cfg.tokenizer_mode))
+        if cfg.tokenizer_mode != "unified":
+            cfg.tokenizer_mode = str(tok.get("mode", cfg.tokenizer_mode))
         if self.s.image_encoder != "cnn":
             cfg.image_encoder = parse_encoder_option(self.s.image_encoder)
         for k, v in self.s.overrides.items():
             setattr(cfg, k, v)
         return cfg
+
+    def _dataset_mode(self) -> str:
+        return str(self.manifest.get("tokenizer", {}).get("mode", "axis"))
+
+    def _unified_bins(self) -> int | None:
+        """Bins to convert the dataset's axis ids with, or None when no conversion is due."""
+        convert = self.cfg.tokenizer_mode == "unified" and self._dataset_mode() == "axis"
+        return self.cfg.bins if convert else None
 
     def _total_steps(self) -> int:
         per_epoch = self.batches.per_epoch / (self.s.grad_accum * self.dist.world)
@@ -404,8 +449,12 @@ class Trainer:
                              path=str(self.run_dir))
 
     def _config_extra(self) -> dict[str, Any]:
-        return {"tokenizer": self.manifest.get("tokenizer", {"bins": self.cfg.bins,
-                                                             "mode": self.cfg.tokenizer_mode}),
+        tok = self.manifest.get("tokenizer", {"bins": self.cfg.bins,
+                                              "mode": self.cfg.tokenizer_mode})
+        if self._unified_bins() is not None:  # the model's vocabulary, not the shards'
+            tok = {**MeshTokenizer(self.cfg.bins, "unified").config(),
+                   "converted_from": self._dataset_mode()}
+        return {"tokenizer": tok,
                 "training": asdict(self.s), "step": self.step, "total_steps": self.total,
                 "dataset": {"path": str(self.dataset_dir), "manifest_sha256": self.manifest_hash}}
 
