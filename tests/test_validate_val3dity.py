@@ -14,7 +14,7 @@ import pytest
 from val3dity_io import solids
 
 from cityweaver.cityjson import read_cityjson
-from cityweaver.quality.checks import IMPLEMENTED, check_geometry
+from cityweaver.quality.checks import IMPLEMENTED, check_geometries, check_geometry
 
 # cases our reader cannot express as val3dity does, with the reason
 EXCLUDED = {
@@ -130,3 +130,29 @@ def test_val3dity_cityjson_valid_cases(corpus, name):
         for _, g in f.geometries():
             codes |= {e["code"] for e in check_geometry(g, f.vertices).errors}
     assert not codes
+
+
+def test_batched_checks_equal_one_by_one(corpus):
+    """check_geometries over every val3dity case at once (valid and invalid solids, rings with
+    every defect, shells sharing points) reports exactly what check_geometry reports for each
+    geometry alone: errors, order, values, normals and triangles."""
+    root = corpus / "invalid" / "val3dity"
+    meta = _metadata(root)
+    items = [vg for folder in ("test_geometry_generic", "test_valid")
+             for path in sorted((root / folder).glob("*"))
+             if path.suffix in (".poly", ".off", ".obj") and path.stem not in EXCLUDED
+             for vg in _geometries(root, path, meta)]
+    items += [(f.vertices, g) for path in sorted((root / "test_cityjson").glob("*.json"))
+              for f in read_cityjson(path) for _, g in f.geometries()]
+    assert len(items) > 60
+    batched = check_geometries([(g, v) for v, g in items])
+    codes = set()
+    for (v, g), b in zip(items, batched):
+        one = check_geometry(g, v)
+        assert b.errors == one.errors
+        codes |= {e["code"] for e in one.errors}
+        if one.normals is not None:
+            assert np.array_equal(b.normals, one.normals)
+            for k in ("vertices", "faces", "face_poly"):
+                assert np.array_equal(b.mesh_parts[k], one.mesh_parts[k])
+    assert len(codes) >= 12  # the batch mixes geometries with many different errors

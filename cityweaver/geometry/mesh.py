@@ -157,16 +157,30 @@ def _snap(vertices: np.ndarray, used: np.ndarray, snap: float) -> tuple[np.ndarr
     remap = np.full(len(vertices), -1, np.int64)
     if len(used) == 0:
         return np.zeros((0, 3)), remap
-    pts = vertices[used]
-    q = np.round((pts - pts.min(axis=0)) / (snap if snap > 0 else 1e-9)).astype(np.int64)
-    span = q.max(axis=0) + 1
-    if np.prod(span.astype(np.float64)) < 2.0 ** 62:  # one int64 key: 1-D unique is fast
-        key = (q[:, 0] * span[1] + q[:, 1]) * span[2] + q[:, 2]
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    else:
-        _, first, inverse = np.unique(q, axis=0, return_index=True, return_inverse=True)
-    remap[used] = inverse.reshape(-1)
-    return pts[first], remap
+    merged, remap[used] = snap_groups(vertices[used], np.zeros(len(used), np.int64), snap)
+    return merged, remap
+
+
+def snap_groups(pts: np.ndarray, group: np.ndarray, snap: float) -> tuple[np.ndarray, np.ndarray]:
+    """Merge points on a ``snap`` grid, group by group (points sorted by group; points of
+    different groups never merge): (merged points, index of each input point's merged point).
+
+    Each group's grid starts at its own minimum corner, and its merged points come in grid
+    order (x, then y, then z cell), each the first input point of its cell: what one call per
+    group gives, for many groups (the geometries of a validation batch) in a few numpy calls.
+    """
+    if len(pts) == 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
+    gid = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(pts)]))
+    lo = np.minimum.reduceat(pts, starts, axis=0)
+    q = np.round((pts - lo[gid]) / (snap if snap > 0 else 1e-9)).astype(np.int64)
+    order = np.lexsort((q[:, 2], q[:, 1], q[:, 0], gid))  # stable: first point of each cell
+    qs, gs = q[order], gid[order]
+    new = np.r_[True, (qs[1:] != qs[:-1]).any(axis=1) | (gs[1:] != gs[:-1])]
+    inverse = np.empty(len(pts), np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return pts[order[new]], inverse
 
 
 def clean_rings(ss: SurfaceSet, remap: np.ndarray) -> SurfaceSet:

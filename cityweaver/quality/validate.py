@@ -20,6 +20,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from itertools import islice
 from typing import Any
 
 import numpy as np
@@ -48,7 +49,7 @@ from cityweaver.quality.checks import (
     PLANARITY_D2P_TOL,
     PLANARITY_N_TOL,
     GeometryCheck,
-    check_geometry,
+    check_geometries,
 )
 
 LOD2_DESCRIPTIONS = {1001: "LOD2_FACADE_TILTED", 1002: "LOD2_OUTSIDE_FOOTPRINT",
@@ -200,12 +201,26 @@ def _combined_mesh(parts: list[dict[str, Any]]) -> Any:
 def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
                      min_lod: float = 2) -> FeatureReport | None:
     """Validate one building; None when it has no Building/BuildingPart geometry ≥ min_lod."""
-    geoms = validated_geometries(feature, min_lod)
-    if not geoms:
-        return None
+    return validate_features([feature], tilt_tol, protrusion_tol, min_lod)[0]
+
+
+def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
+                      min_lod: float = 2) -> list[FeatureReport | None]:
+    """:func:`validate_feature` of many buildings, the geometric checks of all their
+    geometries in one batch (:func:`check_geometries`: same results, a fraction of the cost)."""
+    geoms = [validated_geometries(f, min_lod) for f in features]
+    items = [(g, f.vertices) for f, gs in zip(features, geoms) for _, _, g in gs]
+    done = iter(check_geometries(items))
+    checks = [{(oid, gi): next(done) for oid, gi, _ in gs} for gs in geoms]
+    return [_feature_report(f, gs, chk, tilt_tol, protrusion_tol, min_lod) if gs else None
+            for f, gs, chk in zip(features, geoms, checks)]
+
+
+def _feature_report(feature: Any, geoms: list[tuple[str, int, dict]],
+                    checks: dict[tuple[str, int], GeometryCheck], tilt_tol: float,
+                    protrusion_tol: float, min_lod: float) -> FeatureReport:
+    """LoD2.0 findings and BMQI of one building whose geometries are checked already."""
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
-    cache: dict = {}  # geometries of this feature with the same rings share the polygon stage
-    checks = {(oid, gi): check_geometry(g, feature.vertices, cache=cache) for oid, gi, g in geoms}
     mesh = _building_mesh(feature, max(min_lod, 2), checks)
     fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
     rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
@@ -229,11 +244,15 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
     return rep
 
 
+BATCH = 256  # buildings validated together by validate_stream (check_geometries batch)
+
+
 def validate_stream(stream: Iterable[Any], tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
                     min_lod: float = 2) -> Iterator[tuple[Any, FeatureReport | None]]:
-    """(feature, report or None) for every feature of a stream, in order."""
-    for feature in stream:
-        yield feature, validate_feature(feature, tilt_tol, protrusion_tol, min_lod)
+    """(feature, report or None) for every feature of a stream, in order, ``BATCH`` at a time."""
+    it = iter(stream)
+    while chunk := list(islice(it, BATCH)):
+        yield from zip(chunk, validate_features(chunk, tilt_tol, protrusion_tol, min_lod))
 
 
 def parameters(tilt_tol: float, protrusion_tol: float, min_lod: float) -> dict[str, Any]:
@@ -363,6 +382,7 @@ __all__ = [
     "build_report",
     "parameters",
     "validate_feature",
+    "validate_features",
     "validate_stream",
     "validated_geometries",
 ]
