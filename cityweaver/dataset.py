@@ -62,6 +62,11 @@ SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint",
 VALIDATE_MODES = ("shell", "strict", "minimal")
 VOLUME_RATIO = (0.25, 1.5)  # minimal validity check: volume / (footprint area × height)
 WRONG_ORIENTATION = 405  # val3dity: the shell is oriented inward throughout
+SHELL_NOT_CLOSED = 302  # val3dity: the errors cityweaver.geometry.repair may mend
+# the context of the tiny and small model configs (ModelConfig.max_len): a sample is
+# BOS + 9 tokens a triangle + SEP + EOS, so at most (MAX_LEN - 3) // 9 = 227 triangles
+MAX_LEN = 2048
+SEQUENCE_OVERHEAD = 3
 
 
 # ----- inputs, sources, areas -------------------------------------------------------------
@@ -165,8 +170,16 @@ class Prepared:
     clipped: bool = False  # a vertex beyond the box margin (roof overhang): clamped
 
 
-def check_mesh(mesh: Any, max_faces: int) -> str | None:
-    """Why a LoD2 mesh cannot be a training sample, or None.
+def face_cap(max_faces: int | None, max_len: int = MAX_LEN) -> int:
+    """Most triangles a sample may keep: ``max_faces`` where given, never more than the
+    model's context ``max_len`` holds."""
+    fit = (max_len - SEQUENCE_OVERHEAD) // 9
+    return fit if max_faces is None else min(int(max_faces), fit)
+
+
+def check_mesh(mesh: Any) -> str | None:
+    """Why a LoD2 mesh cannot be a training sample, or None (the triangle count is checked
+    after tokenising, in :func:`prepare`, on the triangles the tokenizer keeps).
 
     ``invalid_geometry`` is a minimal check until ``cityweaver.quality`` validates meshes:
     finite coordinates, wall and roof faces present, and an enclosed volume between
@@ -176,8 +189,6 @@ def check_mesh(mesh: Any, max_faces: int) -> str | None:
     T-junctions but collapses for open or inconsistently oriented shells.
     """
     ft = np.asarray(mesh.face_type)
-    if len(mesh.faces) > max_faces:
-        return "too_many_faces"
     if not (ft == GROUND).any():
         return "no_footprint"
     if not np.isfinite(mesh.vertices).all() or not (ft == ROOF).any() or not (ft == WALL).any():
@@ -200,8 +211,9 @@ def volume_ratio(mesh: Any) -> float:
     return float(vol / max(area * height, 1e-9))
 
 
-def validation_codes(feature: Any) -> list[int] | None:
-    """Error codes ``cityweaver.quality.validate`` finds in the building (None: no validator)."""
+def validation_errors(feature: Any) -> list[dict[str, Any]] | None:
+    """The errors ``cityweaver.quality.validate`` finds in the building, each with its
+    ``code``, ``object`` and ``geometry`` (None: no validator installed)."""
     try:
         from cityweaver.quality.validate import validate_feature
     except ImportError:
@@ -209,7 +221,13 @@ def validation_codes(feature: Any) -> list[int] | None:
     # the validator gets its own vertex array, so nothing it does can change the sample
     copy = dataclasses.replace(feature, vertices=np.array(feature.vertices, copy=True))
     rep = validate_feature(copy)
-    return sorted({int(e["code"]) for e in rep.errors}) if rep is not None else []
+    return rep.errors if rep is not None else []
+
+
+def validation_codes(feature: Any) -> list[int] | None:
+    """Error codes ``cityweaver.quality.validate`` finds in the building (None: no validator)."""
+    errors = validation_errors(feature)
+    return None if errors is None else sorted({int(e["code"]) for e in errors})
 
 
 def fatal_codes(codes: list[int], mode: str) -> list[int]:
@@ -224,8 +242,10 @@ def fatal_codes(codes: list[int], mode: str) -> list[int]:
     return []
 
 
-def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
-    """Tokenise a checked mesh; a skip reason when quantisation leaves no floor or no body."""
+def prepare(mesh: Any, tok: MeshTokenizer, cap: int | None = None) -> Prepared | str:
+    """Tokenise a checked mesh; a skip reason when quantisation leaves no floor or no body,
+    or when more than ``cap`` triangles are left after the tokenizer's degenerate and
+    duplicate triangles are dropped (:func:`face_cap`; None: the model's context)."""
     from cityweaver.geometry import footprint
 
     reoriented = volume_ratio(mesh) < 0
@@ -234,6 +254,8 @@ def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
     enc = tok.encode_mesh(mesh)
     tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)]
     clipped = bool((np.abs(enc.box.normalise(tris)) > 1.0).any())
+    if int(enc.n_groups.sum()) > (face_cap(None) if cap is None else cap):
+        return "too_many_faces"
     nf = (enc.prompt_len - 2) // 9
     if nf == 0 or len(enc.ids) - enc.prompt_len - 1 == 0:
         return "invalid_geometry"
@@ -242,6 +264,16 @@ def prepare(mesh: Any, tok: MeshTokenizer) -> Prepared | str:
         return "no_footprint"
     return Prepared(enc.ids, enc.prompt_len, enc.box, enc.n_groups.astype(np.int32),
                     enc.dropped, fp, reoriented, clipped)
+
+
+REPAIR_RULE = (
+    "buildings skipped as invalid_geometry are repaired where possible "
+    "(cityweaver.geometry.repair): T-junctions split (a vertex lying within {tol} m of a "
+    "neighbour's unpaired edge is inserted into that edge; no coordinate changes), then each opening bounded by one loop of unpaired edges closed by "
+    "one polygon (the loop reversed: GroundSurface facing down at the base, WallSurface near "
+    "vertical, RoofSurface facing up, OuterFloorSurface facing down above the base); kept "
+    "only when the repaired building passes the minimal check and the validator finds no "
+    "skipping error in it and no polygon error in a repaired geometry")
 
 
 # ----- shards -------------------------------------------------------------------------------
@@ -290,7 +322,7 @@ class ShardWriter:
 class BuildOptions:
     images: str | None = None
     images_crs: str | None = None
-    max_faces: int = 200
+    max_faces: int | None = None  # None: as many as fit the model's context (face_cap)
     split: float = 0.9
     bins: int = 128
     mode: str = "axis"
@@ -325,6 +357,14 @@ class _Build:
         self.codes_fatal: Counter = Counter()
         self.validator_missing = False
         self.validator_note = ""
+        self.cap = face_cap(opts.max_faces)
+        self.repair_tried = 0
+        self.repair_failed: Counter = Counter()
+        self.repair_counts: Counter = Counter()
+        self.repair_holes: Counter = Counter()
+        self.repair_sources: Counter = Counter()
+        self.repair_codes: Counter = Counter()
+        self.repaired: list[dict[str, Any]] = []
 
     def skip(self, reason: str, fid: str, path: str) -> None:
         self.skipped[reason] += 1
@@ -365,10 +405,7 @@ class _Build:
             return self.skip("invalid_geometry", feature.id, path)
         if mesh is None or not len(mesh.faces):
             return self.skip("no_lod2", feature.id, path)
-        reason = check_mesh(mesh, self.opts.max_faces)
-        if reason is None and self.opts.validate != "minimal":
-            reason = self.validate(feature, volume_ratio(mesh) < 0)
-        prep = prepare(mesh, self.tok) if reason is None else reason
+        prep = self.sample(feature, mesh, src, path)
         if isinstance(prep, str):
             return self.skip(prep, feature.id, path)
         image, has_image = self.image(prep, epsg)
@@ -381,26 +418,95 @@ class _Build:
                                 area=area, n_faces=prep.n_faces)
         self.counts[split][src] += 1
 
-    def validate(self, feature: Any, inverted: bool) -> str | None:
-        """``invalid_geometry`` when the validator finds a fatal error (codes counted).
+    def sample(self, feature: Any, mesh: Any, src: str, path: str) -> Prepared | str:
+        """The building's sample, or why it is skipped: :func:`check_mesh`, tokens and the
+        triangle cap (:func:`prepare`), then the validator (unless ``--validate minimal``),
+        then, for a building it rejects, a repair (:meth:`repair`)."""
+        reason = check_mesh(mesh)
+        prep = prepare(mesh, self.tok, self.cap) if reason is None else reason
+        if isinstance(prep, str) or self.opts.validate == "minimal":
+            return prep
+        errors = self.validator_errors(feature)
+        if errors is None:
+            return prep
+        codes = sorted({int(e["code"]) for e in errors})
+        self.codes_seen.update(codes)
+        fatal = self.fatal(codes, mesh)
+        if not fatal:
+            return prep
+        fixed = self.repair(feature)
+        prep = prepare(fixed[1], self.tok, self.cap) if isinstance(fixed, tuple) else fixed
+        if isinstance(prep, str):
+            self.codes_fatal.update(fatal)
+            self.repair_failed[prep if isinstance(fixed, tuple) else fixed] += 1
+            return "invalid_geometry"
+        self.record_repair(fixed[0], fatal, src, path)
+        return prep
+
+    def record_repair(self, fix: Any, fatal: list[int], src: str, path: str) -> None:
+        """Count a repaired building that became a sample, and list it in the manifest."""
+        self.repair_counts["buildings"] += 1
+        self.repair_counts["t_junction_vertices"] += fix.t_junctions
+        self.repair_counts["repaired_holes"] += fix.n_holes
+        self.repair_holes.update(fix.holes)
+        self.repair_sources[src] += 1
+        self.repair_codes.update(fatal)
+        self.repaired.append({"id": fix.feature.id, "file": path, "codes": fatal,
+                              "t_junction_vertices": fix.t_junctions, "holes": fix.holes})
+
+    def fatal(self, codes: list[int], mesh: Any) -> list[int]:
+        """The codes that skip a building in this build's mode.
 
         A shell oriented inward throughout (negative volume) is wrongly oriented to the
         validator (405), but :func:`prepare` flips it, so 405 alone does not skip it.
         """
+        inverted = volume_ratio(mesh) < 0
+        return [c for c in fatal_codes(codes, self.opts.validate)
+                if not (inverted and c == WRONG_ORIENTATION)]
+
+    def validator_errors(self, feature: Any) -> list[dict[str, Any]] | None:
+        """The validator's errors; None (counted) when it is missing or crashes."""
         try:
-            codes = validation_codes(feature)
+            errors = validation_errors(feature)
         except Exception as e:  # noqa: BLE001 - a validator crash must not stop the build
             self.stats["validator_failures"] += 1
             self.validator_note = f"{type(e).__name__}: {e}"[:200]
             return None
-        if codes is None:
+        if errors is None:
             self.validator_missing = True
-            return None
-        self.codes_seen.update(codes)
-        fatal = [c for c in fatal_codes(codes, self.opts.validate)
-                 if not (inverted and c == WRONG_ORIENTATION)]
-        self.codes_fatal.update(fatal)
-        return "invalid_geometry" if fatal else None
+        return errors
+
+    def repair(self, feature: Any) -> str | tuple[Any, Any]:
+        """(the repair, its mesh) of a building the validator rejects, or why there is none.
+
+        :func:`cityweaver.geometry.repair.repair_feature` splits T-junctions and fills
+        openings bounded by one loop; the repaired building is kept only when it passes
+        :func:`check_mesh` and the validator finds no fatal error in it *and* no polygon error
+        (1xx-2xx) in a repaired geometry, whose shells would otherwise go unchecked.
+        """
+        from cityweaver.geometry import mesh_from_feature
+        from cityweaver.geometry.repair import repair_feature
+
+        self.repair_tried += 1
+        try:
+            fix = repair_feature(feature)
+            mesh = mesh_from_feature(fix.feature, min_lod=2) if fix.changed else None
+        except (ValueError, IndexError, KeyError, TypeError):
+            return "repair_error"
+        if mesh is None or not len(mesh.faces):
+            return "nothing_to_repair"
+        if check_mesh(mesh) is not None:
+            return "minimal_check"
+        errors = self.validator_errors(fix.feature)
+        if errors is None:
+            return "no_validator"
+        if self.fatal(sorted({int(e["code"]) for e in errors}), mesh):
+            return "still_invalid"
+        changed = set(fix.geometries)
+        if any(int(e["code"]) < 300 and (e.get("object"), e.get("geometry")) in changed
+               for e in errors):
+            return "polygon_errors"
+        return fix, mesh
 
     def image(self, prep: Prepared, epsg: int | None) -> tuple[np.ndarray, bool]:
         s = self.opts.image_size
@@ -471,7 +577,11 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
         "cityweaver_dataset_version": CITYWEAVER_DATASET_VERSION,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "tokenizer": b.tok.config(),
-        "max_faces": opts.max_faces,
+        "max_faces": b.cap,
+        "max_faces_rule": (f"at most {b.cap} triangles kept by the tokenizer (after its "
+                           "degenerate and duplicate triangles are dropped): --max-faces "
+                           f"{opts.max_faces}, never more than a context of {MAX_LEN} tokens "
+                           "holds (BOS + 9 a triangle + SEP + EOS)"),
         "split": {"train_share": opts.split, "by": "area (PLATEAU mesh code, else source file)",
                   "areas": b.splits},
         "image": {"size": opts.image_size, "channels": 3, "tiles": opts.images,
@@ -492,11 +602,26 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
                        "error_codes_skipped": _codes(b.codes_fatal),
                        "validator_failures": b.stats["validator_failures"],
                        "last_validator_failure": b.validator_note},
+        "repairs": _repairs(b),
         "sources": b.files,
         "failed_files": b.failed_files,
         "shards": {s: w.shards for s, w in b.writers.items()},
         "seconds": round(seconds, 1),
     }
+
+
+def _repairs(b: _Build) -> dict[str, Any]:
+    from cityweaver.geometry.repair import T_JUNCTION_TOL
+
+    return {"rule": REPAIR_RULE.format(tol=T_JUNCTION_TOL), "tried": b.repair_tried,
+            "buildings": b.repair_counts["buildings"],
+            "buildings_per_source": dict(sorted(b.repair_sources.items())),
+            "t_junction_vertices": b.repair_counts["t_junction_vertices"],
+            "repaired_holes": b.repair_counts["repaired_holes"],
+            "holes_by_type": dict(sorted(b.repair_holes.items())),
+            "error_codes_repaired": _codes(b.repair_codes),
+            "not_repaired": dict(sorted(b.repair_failed.items())),
+            "repaired": b.repaired}
 
 
 def _codes(c: Counter) -> dict[str, int]:

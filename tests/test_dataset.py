@@ -278,3 +278,42 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     extra = shell["skipped"]["invalid_geometry"] - minimal["skipped"]["invalid_geometry"]
     assert extra > 0 and n(minimal) - n(shell) == extra
     assert "validate" in shell["invalid_geometry_check"]
+
+
+def test_face_cap_follows_the_model_context(samples) -> None:
+    """The triangle cap is what the model's context holds (BOS + 9 a triangle + SEP + EOS),
+    counted on the triangles the tokenizer keeps; --max-faces can only lower it."""
+    from cityweaver.dataset import MAX_LEN, face_cap, prepare
+    from cityweaver.model.transformer import ModelConfig
+
+    assert MAX_LEN == ModelConfig().max_len
+    assert face_cap(None) == (MAX_LEN - 3) // 9 == 227
+    assert face_cap(200) == 200 and face_cap(10_000) == 227
+    tok = MeshTokenizer(128)
+    kept_of = lambda m: int(tok.encode_mesh(m).n_groups.sum())
+    mesh = max((m for m in _meshes_by_id(sorted(samples.glob("*.gml"))).values()
+                if kept_of(m) <= 227), key=lambda m: len(m.faces))
+    kept = kept_of(mesh)
+    prep = prepare(mesh, tok, kept)
+    assert not isinstance(prep, str) and len(prep.tokens) == 3 + 9 * kept <= MAX_LEN
+    assert prepare(mesh, tok, kept - 1) == "too_many_faces"
+
+
+def test_open_nrw_shells_are_repaired_into_samples(corpus, tmp_path) -> None:
+    """NRW solids with T-junctions (302) become samples once repaired; the manifest lists
+    every repaired building, and every building read is still a sample or a counted skip."""
+    from cityweaver.dataset import BuildOptions, build_dataset
+
+    src = [corpus / "citygml-de/nrw/LoD2_32_364_5650_1_NW.gml"]
+    m = build_dataset(src, tmp_path / "d", BuildOptions(progress=False))
+    r = m["repairs"]
+    assert r["buildings"] >= 30 and r["t_junction_vertices"] > r["buildings"]
+    assert r["buildings_per_source"] == {"NRW": r["buildings"]} == {"NRW": len(r["repaired"])}
+    assert r["tried"] == r["buildings"] + sum(r["not_repaired"].values())
+    assert sum(r["error_codes_repaired"].values()) >= r["buildings"]
+    n = m["counts"]["train"] + m["counts"]["val"]
+    assert m["counts"]["buildings_read"] == n + sum(m["skipped"].values())
+    assert m["skipped"]["invalid_geometry"] == sum(r["not_repaired"].values())
+    ids = {str(i) for sp in ("train", "val") for s in m["shards"][sp]
+           for i in read_shard(tmp_path / "d" / s["file"])["id"]}
+    assert {e["id"] for e in r["repaired"]} <= ids
