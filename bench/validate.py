@@ -4,7 +4,8 @@
                              [--dump OUT.json | --compare BASE.json]
 
 Buildings are read first (reading is not timed: the CityGML importer has its own bench), then
-``validate_features`` runs on one core. Prints buildings per CPU second (process time, so other
+``validate_features`` runs on one core, ``BATCH`` buildings at a time as in
+``cityweaver validate``. Prints buildings per CPU second (process time, so other
 jobs on a shared machine do not distort it) and per wall second, per source and overall, and
 the error counts per code. Target (issue 3): ≥ 1,000 LoD2 buildings/s on one core.
 
@@ -25,7 +26,7 @@ from pathlib import Path
 from typing import Any
 
 from cityweaver.quality.calibration import SOURCES, source_files
-from cityweaver.quality.validate import FeatureReport, validate_features
+from cityweaver.quality.validate import BATCH, FeatureReport, validate_features
 from cityweaver.sources import open_buildings
 
 TOL = 1e-9
@@ -75,7 +76,8 @@ def main() -> None:
                 feats = feats[:args.limit]
                 break
         t0, c0 = time.perf_counter(), time.process_time()
-        reps = [r for r in validate_features(feats) if r is not None]
+        reps = [r for i in range(0, len(feats), BATCH)
+                for r in validate_features(feats[i:i + BATCH]) if r is not None]
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         if not reps:
             continue

@@ -37,34 +37,56 @@ def projected_union(vertices: np.ndarray, faces: np.ndarray, grid: float = SNAP_
     return shapely.affinity.translate(merged, xoff=origin[0], yoff=origin[1])
 
 
-def ground_polygons(mesh: BuildingMesh) -> list[BaseGeometry]:
-    """The ground surfaces' rings projected on xy, one shapely polygon each (made valid)."""
-    ss = mesh.surfaces
-    ground = np.flatnonzero(mesh.poly_type == SURFACE_GROUND)
-    if len(ground) == 0 or len(ss.ring_len) == 0:
-        return []
-    start = ss.ring_start
-    xy = mesh.vertices[:, :2]
-    sel = np.flatnonzero(np.isin(ss.ring_poly, ground))
-    polys: dict[int, list[np.ndarray]] = {}
-    for r in sel.tolist():
-        polys.setdefault(int(ss.ring_poly[r]), []).append(
-            xy[ss.ring_verts[start[r]:start[r] + ss.ring_len[r]]])
-    out = [shapely.Polygon(rings[0], rings[1:]) for rings in polys.values()]
+def ground_polygons(meshes: list[BuildingMesh]) -> tuple[np.ndarray, np.ndarray]:
+    """The ground surfaces' rings projected on xy, one shapely polygon each (made valid), of
+    every mesh at once: (polygons, index of the mesh each belongs to), in polygon order."""
+    sss = [m.surfaces for m in meshes]
+    nr = np.array([len(s.ring_len) for s in sss])
+    if nr.sum() == 0:
+        return np.zeros(0, object), np.zeros(0, np.int64)
+    v_off = np.cumsum([0] + [len(m.vertices) for m in meshes])[:-1]
+    p_off = np.cumsum([0] + [len(m.poly_type) for m in meshes])[:-1]
+    ring_poly = np.concatenate([s.ring_poly + o for s, o in zip(sss, p_off)])
+    ring_len = np.concatenate([s.ring_len for s in sss])
+    ground = np.concatenate([m.poly_type for m in meshes]) == SURFACE_GROUND
+    sel = ground[ring_poly]
+    if not sel.any():
+        return np.zeros(0, object), np.zeros(0, np.int64)
+    rv = np.concatenate([s.ring_verts + o for s, o in zip(sss, v_off)])
+    xy = np.concatenate([m.vertices[:, :2] for m in meshes])[rv[np.repeat(sel, ring_len)]]
+    ring_id = np.repeat(np.arange(sel.sum()), ring_len[sel])
+    polys, poly_of_ring = np.unique(ring_poly[sel], return_inverse=True)
+    out = shapely.polygons(shapely.linearrings(xy, indices=ring_id), indices=poly_of_ring)
     valid = shapely.is_valid(out)
-    return [p if ok else shapely.make_valid(p) for p, ok in zip(out, valid)]
+    if not valid.all():
+        out[~valid] = shapely.make_valid(out[~valid])
+    mesh_of_poly = np.searchsorted(p_off, polys, side="right") - 1
+    return out, mesh_of_poly
 
 
 def footprint(mesh: BuildingMesh, grid: float = SNAP_TOLERANCE) -> BaseGeometry:
     """The xy footprint: ground surfaces, else the outline of the whole horizontal projection."""
-    parts = [p for p in ground_polygons(mesh) if p.area > 0]
-    fp = None
-    if len(parts) == 1:
-        fp = parts[0]
-    elif parts:
-        fp = shapely.union_all(parts, grid_size=grid)
-    if fp is None or fp.is_empty:
-        fp = projected_union(mesh.vertices, mesh.faces, grid)
-        if not fp.is_empty:  # the outline: holes of a projection are courtyards, keep them
-            fp = shapely.make_valid(fp)
-    return fp
+    return footprints([mesh], grid)[0]
+
+
+def footprints(meshes: list[BuildingMesh], grid: float = SNAP_TOLERANCE) -> list[BaseGeometry]:
+    """:func:`footprint` of many meshes; the ground polygons of all are made in one batch
+    (building shapely polygons one by one was most of the cost of a footprint)."""
+    polys, mesh_of = ground_polygons(meshes)
+    keep = shapely.area(polys) > 0 if len(polys) else np.zeros(0, bool)
+    polys, mesh_of = polys[keep], mesh_of[keep]
+    bounds = np.searchsorted(mesh_of, np.arange(len(meshes) + 1))
+    out = []
+    for k, mesh in enumerate(meshes):
+        parts = polys[bounds[k]:bounds[k + 1]]
+        fp = None
+        if len(parts) == 1:
+            fp = parts[0]
+        elif len(parts):
+            fp = shapely.union_all(list(parts), grid_size=grid)
+        if fp is None or fp.is_empty:
+            fp = projected_union(mesh.vertices, mesh.faces, grid)
+            if not fp.is_empty:  # the outline: holes of a projection are courtyards, keep them
+                fp = shapely.make_valid(fp)
+        out.append(fp)
+    return out

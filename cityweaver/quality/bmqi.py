@@ -33,6 +33,7 @@ faces. Calibration: ``bench/bmqi_calibration.py``.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -40,8 +41,10 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from cityweaver.geometry import CLASSIFY, SNAP_TOLERANCE, BuildingMesh
-from cityweaver.geometry import footprint as _footprint
+from cityweaver.geometry.footprint import footprints as _footprints
+from cityweaver.geometry.mesh import vertex_components
 from cityweaver.geometry.surfaces import SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.triangulate import cross
 
 CONSTANTS: dict[str, Any] = {
     "combination": "geometric mean of r_aa, r_fv, r_oe",
@@ -82,50 +85,113 @@ class BMQIResult:
         return asdict(self)
 
 
-def _gmean(values: list[float]) -> float:
-    v = np.clip(np.asarray(values, dtype=np.float64), CONSTANTS["factor_floor"], 1.0)
-    return float(np.prod(v) ** (1.0 / len(v)))
+@dataclass
+class _Meshes:
+    """Several meshes as one: vertices and faces concatenated (index spaces kept apart), so
+    every term is a few segmented numpy calls for the whole batch (``mesh_of_*`` = batch index).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    face_type: np.ndarray
+    mesh_of_face: np.ndarray
+    mesh_of_vertex: np.ndarray
+    n: int
+
+    @classmethod
+    def of(cls, meshes: list[BuildingMesh]) -> _Meshes:
+        v_off = np.cumsum([0] + [len(m.vertices) for m in meshes])
+        nf = [len(m.faces) for m in meshes]
+        return cls(np.concatenate([m.vertices for m in meshes]).reshape(-1, 3),
+                   np.concatenate([m.faces + o for m, o in zip(meshes, v_off)]).reshape(-1, 3),
+                   np.concatenate([m.face_type for m in meshes]),
+                   np.repeat(np.arange(len(meshes)), nf),
+                   np.repeat(np.arange(len(meshes)), np.diff(v_off)), len(meshes))
+
+    @cached_property
+    def face_areas(self) -> np.ndarray:
+        return 0.5 * np.linalg.norm(self._cross, axis=1)
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        n = np.linalg.norm(self._cross, axis=1, keepdims=True)
+        return np.divide(self._cross, n, out=np.zeros_like(self._cross), where=n > 0)
+
+    @cached_property
+    def _cross(self) -> np.ndarray:
+        v, f = self.vertices, self.faces
+        return cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+    @cached_property
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Unique undirected edges (k, 2) and the number of faces of each."""
+        e = np.sort(self.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+        key = e[:, 0] * (len(self.vertices) + 1) + e[:, 1]
+        _, first, counts = np.unique(key, return_index=True, return_counts=True)
+        return e[first], counts
+
+    def per_mesh(self, mesh_of: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+        return np.bincount(mesh_of, weights, self.n)
 
 
-def _split_open_edges(mesh: BuildingMesh, tol: float) -> tuple[int, int]:
-    """(edges with exactly two faces, number of edges) after splitting at T-junctions."""
-    counts = mesh.edge_face_count
-    total, good = len(counts), int(np.sum(counts == 2))
-    open_e = mesh.edges[counts == 1]
+def _split_open_edges(m: _Meshes, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per mesh (edges with exactly two faces, number of edges) after splitting open edges
+    where another vertex of the same mesh lies on them (T-junctions)."""
+    edges, counts = m.edges
+    mesh_of_edge = m.mesh_of_vertex[edges[:, 0]]
+    total = m.per_mesh(mesh_of_edge)
+    good = m.per_mesh(mesh_of_edge, (counts == 2).astype(np.float64))
+    open_e = edges[counts == 1]
     if len(open_e) == 0:
         return good, total
-    v = mesh.vertices
+    v = m.vertices
+    mo = mesh_of_edge[counts == 1]
     cand = np.unique(open_e)
-    a, b, p = v[open_e[:, 0]][:, None], v[open_e[:, 1]][:, None], v[cand][None]
+    n_cand = m.per_mesh(m.mesh_of_vertex[cand]).astype(np.int64)
+    c_start = np.concatenate([[0], np.cumsum(n_cand)])
+    # every (open edge, candidate vertex of the same mesh) pair
+    k = n_cand[mo]
+    pe = np.repeat(np.arange(len(open_e)), k)
+    pc = cand[np.repeat(c_start[mo] - np.cumsum(k) + k, k) + np.arange(k.sum())]
+    a, b, p = v[open_e[pe, 0]], v[open_e[pe, 1]], v[pc]
     ab = b - a
-    ll = np.maximum(np.einsum("ijk,ijk->ij", ab, ab), 1e-300)
-    t = np.einsum("ijk,ijk->ij", p - a, ab) / ll
-    d2 = np.einsum("ijk,ijk->ij", a + t[..., None] * ab - p, a + t[..., None] * ab - p)
+    ll = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
+    t = np.einsum("ij,ij->i", p - a, ab) / ll
+    foot = a + t[:, None] * ab - p
+    d2 = np.einsum("ij,ij->i", foot, foot)
     length = np.sqrt(ll)
     on = (d2 <= tol * tol) & (t * length > tol) & ((1 - t) * length > tol)
-    segs = []
-    for i in np.flatnonzero(on.any(axis=1)).tolist() if on.any() else []:
-        pts = cand[on[i]][np.argsort(t[i][on[i]])]
-        chain = np.concatenate([[open_e[i, 0]], pts, [open_e[i, 1]]])
-        segs.append(np.stack([chain[:-1], chain[1:]], axis=1))
-    unsplit = open_e[~on.any(axis=1)]
-    allseg = np.sort(np.concatenate([unsplit, *segs]) if segs else unsplit, axis=1)
-    # one int64 key per segment: 1-D unique is several times cheaper than unique(axis=0)
-    _, c = np.unique(allseg[:, 0] * (len(v) + 1) + allseg[:, 1], return_counts=True)
-    return good + int(np.sum(c == 2)), total - len(open_e) + len(c)
+    hit_e, hit_v, hit_t = pe[on], pc[on], t[on]
+    segs = open_e
+    if len(hit_e):  # each split edge becomes the chain a, its vertices by t, b
+        order = np.lexsort((hit_t, hit_e))
+        hit_e, hit_v = hit_e[order], hit_v[order]
+        first = np.r_[True, hit_e[1:] != hit_e[:-1]]
+        last = np.r_[hit_e[1:] != hit_e[:-1], True]
+        prev = np.where(first, open_e[hit_e, 0], np.r_[0, hit_v[:-1]])
+        split = np.zeros(len(open_e), bool)
+        split[hit_e] = True
+        segs = np.concatenate([open_e[~split], np.stack([prev, hit_v], axis=1),
+                               np.stack([hit_v[last], open_e[hit_e[last], 1]], axis=1)])
+    segs = np.sort(segs, axis=1)
+    key, c = np.unique(segs[:, 0] * (len(v) + 1) + segs[:, 1], return_counts=True)
+    ms = m.mesh_of_vertex[key // (len(v) + 1)]
+    n_open = m.per_mesh(mo)
+    return good + m.per_mesh(ms, (c == 2).astype(np.float64)), total - n_open + m.per_mesh(ms)
 
 
-def s_adj(mesh: BuildingMesh, tol: float | None = None) -> float:
-    good, total = _split_open_edges(mesh, CONSTANTS["tjunction_tol_m"] if tol is None else tol)
-    return good / total if total else 0.0
+def _s_adj(m: _Meshes) -> np.ndarray:
+    good, total = _split_open_edges(m, CONSTANTS["tjunction_tol_m"])
+    return np.where(total > 0, good / np.maximum(total, 1), 0.0)
 
 
-def s_smo(mesh: BuildingMesh, eps: float | None = None) -> float:
-    eps = CONSTANTS["epsilon"] if eps is None else eps
-    area = mesh.face_areas[mesh.face_type == SURFACE_ROOF]
-    if len(area) == 0 or area.sum() <= 0:
-        return 0.0
-    return 1.0 - float(np.mean(area <= eps * area.mean()))
+def _s_smo(m: _Meshes) -> np.ndarray:
+    roof = m.face_type == SURFACE_ROOF
+    area, mo = m.face_areas[roof], m.mesh_of_face[roof]
+    n, total = m.per_mesh(mo), m.per_mesh(mo, area)
+    mean = total / np.maximum(n, 1)
+    small = m.per_mesh(mo, (area <= CONSTANTS["epsilon"] * mean[mo]).astype(np.float64))
+    return np.where((n > 0) & (total > 0), 1.0 - small / np.maximum(n, 1), 0.0)
 
 
 def _normal_bins(normals: np.ndarray) -> np.ndarray:
@@ -139,26 +205,28 @@ def _normal_bins(normals: np.ndarray) -> np.ndarray:
     return ie * nb["azimuth"] + ia
 
 
-def _weights(mesh: BuildingMesh, term: str) -> np.ndarray:
+def _weights(m: _Meshes, term: str) -> np.ndarray:
     """Per-face weight of a share: 1 (the paper's face counts) or the face area."""
     if CONSTANTS["weighting"][term] == "area":
-        return mesh.face_areas
-    return (mesh.face_areas > 0).astype(np.float64)
+        return m.face_areas
+    return (m.face_areas > 0).astype(np.float64)
 
 
-def s_geom(mesh: BuildingMesh) -> float:
-    area = _weights(mesh, "s_geom")
-    total = area.sum()
-    if total <= 0:
-        return 0.0
+def _s_geom(m: _Meshes) -> np.ndarray:
+    w = _weights(m, "s_geom")
+    total = m.per_mesh(m.mesh_of_face, w)
     nb = CONSTANTS["normal_bins"]
     n_bins = nb["azimuth"] * nb["elevation"]
-    p = np.bincount(_normal_bins(mesh.face_normals), weights=area, minlength=n_bins) / total
-    p = p[p > 0]
-    entropy = float(-(p * np.log(p)).sum() / np.log(n_bins))
+    hist = np.bincount(m.mesh_of_face * n_bins + _normal_bins(m.face_normals), w,
+                       m.n * n_bins).reshape(m.n, n_bins)
+    p = hist / np.where(total > 0, total, 1.0)[:, None]
+    plogp = np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0)
+    entropy = -plogp.sum(axis=1) / np.log(n_bins)
     cos_par = np.cos(np.radians(CONSTANTS["parallel_tol_deg"]))
-    parallel = float(area[np.abs(mesh.face_normals[:, 2]) >= cos_par].sum() / total)
-    return CONSTANTS["alpha"] * entropy + CONSTANTS["beta"] * (1.0 - parallel)
+    flat = np.abs(m.face_normals[:, 2]) >= cos_par
+    parallel = m.per_mesh(m.mesh_of_face[flat], w[flat]) / np.where(total > 0, total, 1.0)
+    out = CONSTANTS["alpha"] * entropy + CONSTANTS["beta"] * (1.0 - parallel)
+    return np.where(total > 0, out, 0.0)
 
 
 def facade_tilt_deg(normals: np.ndarray) -> np.ndarray:
@@ -166,42 +234,52 @@ def facade_tilt_deg(normals: np.ndarray) -> np.ndarray:
     return np.degrees(np.arcsin(np.clip(np.abs(normals[:, 2]), 0.0, 1.0)))
 
 
-def r_fv(mesh: BuildingMesh, tol_deg: float | None = None) -> float:
-    tol = CONSTANTS["fv_tol_deg"] if tol_deg is None else tol_deg
-    wall = mesh.face_type == SURFACE_WALL
-    area = _weights(mesh, "r_fv")[wall]
-    if area.sum() <= 0:
-        return 1.0
-    ok = facade_tilt_deg(mesh.face_normals[wall]) <= tol
-    return float(area[ok].sum() / area.sum())
+def _r_fv(m: _Meshes) -> np.ndarray:
+    wall = m.face_type == SURFACE_WALL
+    area, mo = _weights(m, "r_fv")[wall], m.mesh_of_face[wall]
+    total = m.per_mesh(mo, area)
+    ok = facade_tilt_deg(m.face_normals[wall]) <= CONSTANTS["fv_tol_deg"]
+    return np.where(total > 0, m.per_mesh(mo[ok], area[ok]) / np.where(total > 0, total, 1), 1.0)
 
 
 def outside_distance(xy: np.ndarray, fp: BaseGeometry) -> np.ndarray:
     """Horizontal distance of each point outside ``fp`` (0 inside or on its boundary)."""
+    return outside_distances(xy, np.zeros(len(xy), np.int64), [fp])
+
+
+def outside_distances(xy: np.ndarray, which: np.ndarray, fps: list[BaseGeometry | None]
+                      ) -> np.ndarray:
+    """Horizontal distance of each point outside its footprint ``fps[which]`` (0 inside, on the
+    boundary, or where that footprint is None or empty), for many footprints at once."""
     out = np.zeros(len(xy))
-    if fp is None or fp.is_empty or len(xy) == 0:
+    if len(xy) == 0 or not fps:
         return out
-    shapely.prepare(fp)
-    inside = shapely.intersects_xy(fp, xy[:, 0], xy[:, 1])
-    if not inside.all():
-        out[~inside] = shapely.distance(fp, shapely.points(xy[~inside]))
+    geoms = np.array([fp if fp is not None else shapely.Polygon() for fp in fps] + [None],
+                     dtype=object)[:-1]
+    usable = ~shapely.is_empty(geoms)
+    sel = np.flatnonzero(usable[which])
+    if len(sel) == 0:
+        return out
+    shapely.prepare(geoms[usable])
+    g = geoms[which[sel]]
+    inside = shapely.intersects_xy(g, xy[sel, 0], xy[sel, 1])
+    far = sel[~inside]
+    if len(far):
+        out[far] = shapely.distance(g[~inside], shapely.points(xy[far]))
     return out
 
 
-def r_oe(mesh: BuildingMesh, fp: BaseGeometry | None = None, tol: float | None = None) -> float:
-    tol = CONSTANTS["oe_tol_m"] if tol is None else tol
-    n = mesh.n_components
-    if n == 0:
-        return 0.0
-    fp = _footprint(mesh) if fp is None else fp
-    dist = outside_distance(mesh.vertices[:, :2], fp)
-    comp_of_vertex = np.full(len(mesh.vertices), -1, np.int64)
-    comp_of_vertex[mesh.faces.reshape(-1)] = np.repeat(mesh.components, 3)
-    used = comp_of_vertex >= 0
-    worst = np.zeros(n)
-    np.maximum.at(worst, comp_of_vertex[used], dist[used])
+def _r_oe(m: _Meshes, fps: list[BaseGeometry | None]) -> np.ndarray:
+    edges, _ = m.edges
+    labels = vertex_components(len(m.vertices), edges)
+    comp_roots, comp_of_face = np.unique(labels[m.faces[:, 0]], return_inverse=True)
+    n = m.per_mesh(m.mesh_of_vertex[comp_roots])
+    dist = outside_distances(m.vertices[:, :2], m.mesh_of_vertex, fps)
+    worst = np.zeros(len(comp_roots))
+    np.maximum.at(worst, np.repeat(comp_of_face.reshape(-1), 3), dist[m.faces.reshape(-1)])
+    inside = m.per_mesh(m.mesh_of_vertex[comp_roots[worst <= CONSTANTS["oe_tol_m"]]])
     delta = CONSTANTS["oe_smoothing"]
-    return float((np.sum(worst <= tol) + delta) / (n + delta))
+    return np.where(n > 0, (inside + delta) / (n + delta), 0.0)
 
 
 def score(mesh: BuildingMesh | None, footprint: BaseGeometry | None = None) -> BMQIResult:
@@ -209,13 +287,41 @@ def score(mesh: BuildingMesh | None, footprint: BaseGeometry | None = None) -> B
 
     An empty or missing mesh scores 0 everywhere.
     """
-    if mesh is None or len(mesh.faces) == 0:
-        return BMQIResult(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
-    adj, smo, geom = s_adj(mesh), s_smo(mesh), s_geom(mesh)
-    aa = _gmean([adj, smo, geom])
-    fv = r_fv(mesh)
-    oe = r_oe(mesh, footprint)
-    return BMQIResult(_gmean([aa, fv, oe]), aa, fv, oe, adj, smo, geom)
+    return score_many([mesh], [footprint])[0]
+
+
+def score_many(meshes: list[BuildingMesh | None], footprints: list[BaseGeometry | None]
+               ) -> list[BMQIResult]:
+    """:func:`score` of many meshes (a footprint None = the mesh's own), in one batch.
+
+    Every term is a few numpy calls over all the meshes' faces, edges and vertices together:
+    per building they would cost a few hundred numpy calls, most of BMQI's time.
+    """
+    zero = BMQIResult(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    live = [k for k, mesh in enumerate(meshes) if mesh is not None and len(mesh.faces)]
+    out = [zero] * len(meshes)
+    if not live:
+        return out
+    ms = [meshes[k] for k in live]
+    fps = [footprints[k] for k in live]
+    own = [k for k, fp in enumerate(fps) if fp is None]
+    for k, fp in zip(own, _footprints([ms[k] for k in own])):
+        fps[k] = fp
+    m = _Meshes.of(ms)
+    terms = np.stack([_s_adj(m), _s_smo(m), _s_geom(m)], axis=1)
+    aa = _gmeans(terms)
+    top = np.stack([aa, _r_fv(m), _r_oe(m, fps)], axis=1)
+    bm = _gmeans(top)
+    for i, k in enumerate(live):
+        out[k] = BMQIResult(float(bm[i]), float(aa[i]), float(top[i, 1]), float(top[i, 2]),
+                            float(terms[i, 0]), float(terms[i, 1]), float(terms[i, 2]))
+    return out
+
+
+def _gmeans(values: np.ndarray) -> np.ndarray:
+    """Row-wise :func:`_gmean`."""
+    v = np.clip(values, CONSTANTS["factor_floor"], 1.0)
+    return np.prod(v, axis=1) ** (1.0 / v.shape[1])
 
 
 def definition() -> dict[str, Any]:

@@ -15,6 +15,7 @@ NOT_IMPLEMENTED.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -141,6 +142,10 @@ class _Batch:
     xy: np.ndarray | None = None  # in-plane coordinates of every ring point, once computed
     has_xy: np.ndarray | None = None  # per geometry: it had 104 candidates (see _cdt_deviation)
     mesh_parts: dict[str, Any] | None = None  # faces, face → polygon, cleaned rings (batch)
+
+    @cached_property
+    def ring_start(self) -> np.ndarray:
+        return self.ss.ring_start
 
     def geom_of(self, p: int) -> int:
         return int(np.searchsorted(self.poly_start, p, side="right")) - 1
@@ -479,8 +484,8 @@ def _cdt_deviation(b: _Batch, p: int) -> float:
     """
     ss = b.ss
     xy = b.xy if b.has_xy is not None and b.has_xy[b.geom_of(p)] else None
-    rings = np.flatnonzero(ss.ring_poly == p)
-    start = ss.ring_start
+    rings = range(*np.searchsorted(ss.ring_poly, [p, p + 1]).tolist())
+    start = b.ring_start
     rv = ss.ring_verts
     idx = [rv[start[r]:start[r] + ss.ring_len[r]] for r in rings]
     if xy is None:

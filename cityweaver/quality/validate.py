@@ -29,11 +29,11 @@ from cityweaver.geometry import (
     SURFACE_GROUND,
     SURFACE_ROOF,
     SURFACE_WALL,
-    footprint,
     lod_value,
     mesh_from_feature,
     mesh_from_geometry,
 )
+from cityweaver.geometry.footprint import footprints
 from cityweaver.geometry.mesh import (
     BUILDING_TYPES,
     SNAP_TOLERANCE,
@@ -206,26 +206,41 @@ def validate_feature(feature: Any, tilt_tol: float = 1.0, protrusion_tol: float 
 
 def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
                       min_lod: float = 2) -> list[FeatureReport | None]:
-    """:func:`validate_feature` of many buildings, the geometric checks of all their
-    geometries in one batch (:func:`check_geometries`: same results, a fraction of the cost)."""
+    """:func:`validate_feature` of many buildings at once, with the same results: the checks of
+    all their geometries (:func:`check_geometries`), their footprints, BMQI and the distances
+    of their points to the footprints are each computed in one batch, which is what makes
+    validation fast (per building, each would cost a few hundred small numpy calls)."""
     geoms = [validated_geometries(f, min_lod) for f in features]
     items = [(g, f.vertices) for f, gs in zip(features, geoms) for _, _, g in gs]
     done = iter(check_geometries(items))
     checks = [{(oid, gi): next(done) for oid, gi, _ in gs} for gs in geoms]
-    return [_feature_report(f, gs, chk, tilt_tol, protrusion_tol, min_lod) if gs else None
-            for f, gs, chk in zip(features, geoms, checks)]
+    todo = [k for k, gs in enumerate(geoms) if gs]
+    meshes = [_building_mesh(features[k], max(min_lod, 2), checks[k]) for k in todo]
+    has = [m is not None and len(m.faces) > 0 for m in meshes]
+    fps: list[Any] = [None] * len(todo)
+    for k, fp in zip([k for k, h in enumerate(has) if h],
+                     footprints([m for m, h in zip(meshes, has) if h])):
+        fps[k] = fp
+    scores = bmqi.score_many(meshes, fps)
+    xy = [features[k].vertices[:, :2] for k in todo]
+    outside = bmqi.outside_distances(np.concatenate(xy) if xy else np.zeros((0, 2)),
+                                     np.repeat(np.arange(len(todo)), [len(x) for x in xy]), fps)
+    bounds = np.cumsum([0] + [len(x) for x in xy])
+    out: list[FeatureReport | None] = [None] * len(features)
+    for i, k in enumerate(todo):
+        out[k] = _feature_report(features[k], geoms[k], checks[k], meshes[i],
+                                 scores[i] if meshes[i] is not None else None,
+                                 outside[bounds[i]:bounds[i + 1]], tilt_tol, protrusion_tol)
+    return out
 
 
 def _feature_report(feature: Any, geoms: list[tuple[str, int, dict]],
-                    checks: dict[tuple[str, int], GeometryCheck], tilt_tol: float,
-                    protrusion_tol: float, min_lod: float) -> FeatureReport:
-    """LoD2.0 findings and BMQI of one building whose geometries are checked already."""
+                    checks: dict[tuple[str, int], GeometryCheck], mesh: Any,
+                    score: bmqi.BMQIResult | None, outside_v: np.ndarray, tilt_tol: float,
+                    protrusion_tol: float) -> FeatureReport:
+    """One building's report from its checked geometries, mesh, BMQI and point distances."""
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
-    mesh = _building_mesh(feature, max(min_lod, 2), checks)
-    fp = footprint(mesh) if mesh is not None and len(mesh.faces) else None
-    rep.bmqi = bmqi.score(mesh, fp) if mesh is not None else None
-    outside_v = bmqi.outside_distance(feature.vertices[:, :2], fp) if fp is not None \
-        else np.zeros(len(feature.vertices))
+    rep.bmqi = score
     for oid, gi, g in geoms:
         chk = checks[(oid, gi)]
         gtype = g.get("type", "")
