@@ -434,7 +434,7 @@ class _Build:
         fatal = self.fatal(codes, mesh)
         if not fatal:
             return prep
-        fixed = self.repair(feature)
+        fixed = self.repair(feature, errors)
         prep = prepare(fixed[1], self.tok, self.cap) if isinstance(fixed, tuple) else fixed
         if isinstance(prep, str):
             self.codes_fatal.update(fatal)
@@ -476,11 +476,13 @@ class _Build:
             self.validator_missing = True
         return errors
 
-    def repair(self, feature: Any) -> str | tuple[Any, Any]:
+    def repair(self, feature: Any, errors: list[dict[str, Any]]) -> str | tuple[Any, Any]:
         """(the repair, its mesh) of a building the validator rejects, or why there is none.
 
         :func:`cityweaver.geometry.repair.repair_feature` splits T-junctions and fills
-        openings bounded by one loop; the repaired building is kept only when it passes
+        openings bounded by one loop in the geometries the validator found open (302: only
+        shells whose polygons are all valid are tested, so no other geometry can be known to
+        be mended by it); the repaired building is kept only when it passes
         :func:`check_mesh` and the validator finds no fatal error in it *and* no polygon error
         (1xx-2xx) in a repaired geometry, whose shells would otherwise go unchecked.
         """
@@ -489,7 +491,8 @@ class _Build:
 
         self.repair_tried += 1
         try:
-            fix = repair_feature(feature)
+            fix = repair_feature(feature, {(e.get("object"), e.get("geometry"))
+                                           for e in errors if e["code"] == SHELL_NOT_CLOSED})
             mesh = mesh_from_feature(fix.feature, min_lod=2) if fix.changed else None
         except (ValueError, IndexError, KeyError, TypeError):
             return "repair_error"

@@ -35,7 +35,10 @@ from cityweaver.geometry.mesh import BUILDING_TYPES, CLASSIFY, SNAP_TOLERANCE, _
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.geometry.triangulate import newell_normals
 
-T_JUNCTION_TOL = 0.01  # m: a vertex this close to an unpaired edge's interior lies on it
+# m: a vertex this close to an unpaired edge, and at least this far from its ends, lies on it.
+# val3dity's snap tolerance: inserting such a vertex moves the polygon by no more than the
+# snapping of vertices does; a vertex farther off leaves a sliver opening, which is filled.
+T_JUNCTION_TOL = SNAP_TOLERANCE
 Polygon = list[np.ndarray]  # exterior ring first, then holes; vertex ids, no closing repeat
 
 
@@ -85,7 +88,7 @@ def t_junction_splits(points: np.ndarray, edges: np.ndarray, tol: float = T_JUNC
     rel = points[cand][None, :, :] - a[:, None, :]                     # (k, c, 3)
     t = np.einsum("kcj,kj->kc", rel, ab) / ln2[:, None]
     dist = np.linalg.norm(rel - t[..., None] * ab[:, None, :], axis=2)
-    inner = tol / np.sqrt(ln2)[:, None]                                # keep clear of the ends
+    inner = tol / np.sqrt(ln2)[:, None]  # closer to an end it would have been snapped to it
     on = (dist <= tol) & (t > inner) & (t < 1 - inner)
     on &= (cand[None, :] != open_e[:, :1]) & (cand[None, :] != open_e[:, 1:])
     out: dict[tuple[int, int], np.ndarray] = {}
@@ -96,11 +99,15 @@ def t_junction_splits(points: np.ndarray, edges: np.ndarray, tol: float = T_JUNC
 
 
 def _insert(ring: np.ndarray, splits: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
+    """The ring with the split vertices inserted; none the ring has already (it would touch
+    itself there)."""
+    have = set(ring.tolist())
     parts = []
     for a, b in zip(ring.tolist(), np.roll(ring, -1).tolist()):
         parts.append([a])
-        if (a, b) in splits:
-            parts.append(splits[(a, b)].tolist())
+        new = [v for v in splits.get((a, b), ()) if v not in have]
+        parts.append(new)
+        have.update(new)
     return np.array([v for p in parts for v in p], np.int64)
 
 
@@ -114,8 +121,12 @@ def split_t_junctions(points: np.ndarray, polygons: list[Polygon], tol: float = 
         splits = t_junction_splits(points, ring_edges(polygons), tol)
         if not splits:
             break
+        before = sum(len(r) for p in polygons for r in p)
         polygons = [[_insert(r, splits) for r in p] for p in polygons]
-        inserted += sum(len(v) for v in splits.values())
+        added = sum(len(r) for p in polygons for r in p) - before
+        if added == 0:
+            break
+        inserted += added
     return polygons, inserted
 
 
@@ -272,10 +283,12 @@ def _drop_repeats(ring: np.ndarray) -> np.ndarray:
     return ring[ring != np.roll(ring, -1)]
 
 
-def repair_feature(feature: Any, min_lod: float = 2, snap: float = SNAP_TOLERANCE,
-                   tol: float = T_JUNCTION_TOL) -> FeatureRepair:
+def repair_feature(feature: Any, only: set[tuple[str, int]] | None = None, min_lod: float = 2,
+                   snap: float = SNAP_TOLERANCE, tol: float = T_JUNCTION_TOL) -> FeatureRepair:
     """A copy of the building with every solid LoD≥``min_lod`` geometry of its Building /
-    BuildingPart objects repaired (geometries that need nothing are kept as they are)."""
+    BuildingPart objects repaired, or only the (object id, geometry index) pairs in ``only``
+    (e.g. those the validator found open); geometries that need nothing are kept as they
+    are."""
     objects = dict(feature.city_objects)
     out = FeatureRepair(feature)
     for oid, obj in feature.city_objects.items():
@@ -284,7 +297,8 @@ def repair_feature(feature: Any, min_lod: float = 2, snap: float = SNAP_TOLERANC
         geoms = list(obj.get("geometry") or [])
         for gi, geom in enumerate(geoms):
             if geom.get("type") not in SOLID_TYPES + MULTISOLID_TYPES + ("CompositeSurface",) \
-                    or lod_value(geom.get("lod")) < min_lod:
+                    or lod_value(geom.get("lod")) < min_lod \
+                    or (only is not None and (oid, gi) not in only):
                 continue
             new, inserted, added = repair_geometry(geom, feature.vertices, snap, tol)
             if not (inserted or added):
