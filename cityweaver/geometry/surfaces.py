@@ -55,31 +55,76 @@ class SurfaceSet:
 
 
 class _Builder:
-    """Accumulates rings and polygons while the nested boundaries are walked."""
+    """Accumulates rings and polygons while the nested boundaries are walked.
+
+    Surfaces are added a list at a time (a MultiSurface, or one shell), with list
+    comprehensions and list repetition instead of a method call per surface; numpy arrays are
+    made once for all geometries, in :meth:`arrays`.
+    """
 
     def __init__(self) -> None:
         self.verts: list[int] = []
         self.ring_len: list[int] = []
-        self.ring_poly: list[int] = []
-        self.polys: list[tuple[int, int, int, int, int, int]] = []
+        self.ring_poly: list[int] = []  # polygon of each ring, counted within its geometry
+        self.solid: list[int] = []
+        self.shell: list[int] = []
+        self.face: list[int] = []
+        self.sem: list[int] = []
+        self.stype: list[int] = []
+        self.geom: list[int] = []
+        self.n_local = 0                # polygons of the current geometry so far
+        self.bounds: list[tuple[int, int, int]] = [(0, 0, 0)]  # (verts, rings, polys) ends
 
-    def add_surface(self, surface: list, solid: int, shell: int, face: int, sem: int,
-                    stype: int, geom: int) -> None:
-        pid = len(self.polys)
-        self.polys.append((solid, shell, face, sem, stype, geom))
-        for ring in surface:
-            self.verts.extend(ring)
-            self.ring_len.append(len(ring))
-            self.ring_poly.append(pid)
+    def add_surfaces(self, surfaces: list, solid: int, shell: int, values: Any,
+                     types: list[int], geom: int) -> None:
+        """Surfaces ``0..k-1`` of one shell / MultiSurface; ``values`` their semantic indices
+        (a list; anything else = none)."""
+        k = len(surfaces)
+        base = self.n_local
+        self.n_local += k
+        self.ring_poly += [base + j for j, surf in enumerate(surfaces) for _ in surf]
+        self.ring_len += [len(ring) for surf in surfaces for ring in surf]
+        self.verts += [v for surf in surfaces for ring in surf for v in ring]
+        vals = values[:k] if isinstance(values, list) else []
+        sem = [v if isinstance(v, int) else -1 for v in vals] + [-1] * (k - len(vals))
+        nt = len(types)
+        self.sem += sem
+        self.stype += [types[v] if 0 <= v < nt else -1 for v in sem]
+        self.solid += [solid] * k
+        self.shell += [shell] * k
+        self.face += range(k)
+        self.geom += [geom] * k
+
+    def end_geometry(self) -> None:
+        self.bounds.append((len(self.verts), len(self.ring_len), len(self.face)))
+        self.n_local = 0
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        i64 = lambda x: np.asarray(x, dtype=np.int64)
+        return {"ring_verts": i64(self.verts), "ring_len": i64(self.ring_len),
+                "ring_poly": i64(self.ring_poly), "poly_solid": i64(self.solid),
+                "poly_shell": i64(self.shell), "poly_face": i64(self.face),
+                "poly_sem": i64(self.sem), "poly_type": np.asarray(self.stype, dtype=np.int8),
+                "poly_geom": i64(self.geom)}
 
     def build(self) -> SurfaceSet:
-        p = np.asarray(self.polys, dtype=np.int64).reshape(-1, 6)
-        return SurfaceSet(
-            ring_verts=np.asarray(self.verts, dtype=np.int64),
-            ring_len=np.asarray(self.ring_len, dtype=np.int64),
-            ring_poly=np.asarray(self.ring_poly, dtype=np.int64),
-            poly_solid=p[:, 0].copy(), poly_shell=p[:, 1].copy(), poly_face=p[:, 2].copy(),
-            poly_sem=p[:, 3].copy(), poly_type=p[:, 4].astype(np.int8), poly_geom=p[:, 5].copy())
+        """All geometries as one SurfaceSet (ring_poly counted over all of them)."""
+        a = self.arrays()
+        b = np.asarray(self.bounds)
+        a["ring_poly"] = a["ring_poly"] + np.repeat(b[:-1, 2], np.diff(b[:, 1]))
+        return SurfaceSet(**a)
+
+    def build_each(self) -> list[SurfaceSet]:
+        """One SurfaceSet per geometry (views of shared arrays; poly_geom 0 in each)."""
+        a = self.arrays()
+        zeros = np.zeros(len(self.face), np.int64)
+        out = []
+        for (v0, r0, p0), (v1, r1, p1) in zip(self.bounds[:-1], self.bounds[1:]):
+            out.append(SurfaceSet(a["ring_verts"][v0:v1], a["ring_len"][r0:r1],
+                                  a["ring_poly"][r0:r1], a["poly_solid"][p0:p1],
+                                  a["poly_shell"][p0:p1], a["poly_face"][p0:p1],
+                                  a["poly_sem"][p0:p1], a["poly_type"][p0:p1], zeros[p0:p1]))
+        return out
 
 
 def _semantic_types(geometry: dict[str, Any]) -> list[int]:
@@ -88,14 +133,9 @@ def _semantic_types(geometry: dict[str, Any]) -> list[int]:
             else SURFACE_OTHER for s in surfaces]
 
 
-def _sem_index(values: Any, *path: int) -> int:
-    """``values[path...]`` or -1 where semantics are absent / null at that place."""
-    v = values
-    for i in path:
-        if not isinstance(v, list) or i >= len(v):
-            return -1
-        v = v[i]
-    return v if isinstance(v, int) else -1
+def _sub(values: Any, i: int) -> Any:
+    """``values[i]`` where it exists, else None (semantics absent at that level)."""
+    return values[i] if isinstance(values, list) and i < len(values) else None
 
 
 def _add_geometry(b: _Builder, geometry: dict[str, Any], geom: int) -> None:
@@ -103,25 +143,15 @@ def _add_geometry(b: _Builder, geometry: dict[str, Any], geom: int) -> None:
     bnd = geometry.get("boundaries") or []
     types = _semantic_types(geometry)
     values = (geometry.get("semantics") or {}).get("values")
-
-    def code(s: int) -> int:
-        return types[s] if 0 <= s < len(types) else -1
-
     if gtype in SURFACE_TYPES:
-        for f, surf in enumerate(bnd):
-            s = _sem_index(values, f)
-            b.add_surface(surf, 0, 0, f, s, code(s), geom)
+        b.add_surfaces(bnd, 0, 0, values, types, geom)
     elif gtype in SOLID_TYPES:
         for sh, shell in enumerate(bnd):
-            for f, surf in enumerate(shell):
-                s = _sem_index(values, sh, f)
-                b.add_surface(surf, 0, sh, f, s, code(s), geom)
+            b.add_surfaces(shell, 0, sh, _sub(values, sh), types, geom)
     elif gtype in MULTISOLID_TYPES:
         for so, solid in enumerate(bnd):
             for sh, shell in enumerate(solid):
-                for f, surf in enumerate(shell):
-                    s = _sem_index(values, so, sh, f)
-                    b.add_surface(surf, so, sh, f, s, code(s), geom)
+                b.add_surfaces(shell, so, sh, _sub(_sub(values, so), sh), types, geom)
 
 
 def flatten_geometries(geometries: list[dict[str, Any]]) -> SurfaceSet:
@@ -129,7 +159,19 @@ def flatten_geometries(geometries: list[dict[str, Any]]) -> SurfaceSet:
     b = _Builder()
     for gi, g in enumerate(geometries):
         _add_geometry(b, g, gi)
+        b.end_geometry()
     return b.build()
+
+
+def flatten_each(geometries: list[dict[str, Any]]) -> list[SurfaceSet]:
+    """:func:`flatten_geometry` of every geometry, with one set of numpy conversions for all
+    (the validator flattens every geometry of a batch: per geometry they cost more than the
+    walk)."""
+    b = _Builder()
+    for g in geometries:
+        _add_geometry(b, g, 0)
+        b.end_geometry()
+    return b.build_each()
 
 
 def flatten_geometry(geometry: dict[str, Any]) -> SurfaceSet:

@@ -146,13 +146,7 @@ def _split_open_edges(m: _Meshes, tol: float) -> tuple[np.ndarray, np.ndarray]:
         return good, total
     v = m.vertices
     mo = mesh_of_edge[counts == 1]
-    cand = np.unique(open_e)
-    n_cand = m.per_mesh(m.mesh_of_vertex[cand]).astype(np.int64)
-    c_start = np.concatenate([[0], np.cumsum(n_cand)])
-    # every (open edge, candidate vertex of the same mesh) pair
-    k = n_cand[mo]
-    pe = np.repeat(np.arange(len(open_e)), k)
-    pc = cand[np.repeat(c_start[mo] - np.cumsum(k) + k, k) + np.arange(k.sum())]
+    pe, pc = _near_pairs(v, open_e, mo, np.unique(open_e), m.mesh_of_vertex, tol)
     a, b, p = v[open_e[pe, 0]], v[open_e[pe, 1]], v[pc]
     ab = b - a
     ll = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
@@ -178,6 +172,25 @@ def _split_open_edges(m: _Meshes, tol: float) -> tuple[np.ndarray, np.ndarray]:
     ms = m.mesh_of_vertex[key // (len(v) + 1)]
     n_open = m.per_mesh(mo)
     return good + m.per_mesh(ms, (c == 2).astype(np.float64)), total - n_open + m.per_mesh(ms)
+
+
+def _near_pairs(v: np.ndarray, edges: np.ndarray, mesh_of_edge: np.ndarray, cand: np.ndarray,
+                mesh_of_vertex: np.ndarray, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """(edge, candidate vertex) pairs of the same mesh whose x lies within 2 tol of the edge's
+    x range: a superset of the vertices within tol of the edge's interior, found by binary
+    search in the candidates sorted by (mesh, x) instead of testing every pair of a mesh."""
+    x0 = float(v[:, 0].min())
+    span = float(v[:, 0].max()) - x0 + 1.0
+    mc = mesh_of_vertex[cand]
+    cand = cand[np.lexsort((v[cand, 0], mc))]
+    key = mesh_of_vertex[cand] * span + (v[cand, 0] - x0)
+    xa, xb = v[edges[:, 0], 0], v[edges[:, 1], 0]
+    base = mesh_of_edge * span - x0
+    lo = np.searchsorted(key, base + np.minimum(xa, xb) - 2 * tol, side="left")
+    hi = np.searchsorted(key, base + np.maximum(xa, xb) + 2 * tol, side="right")
+    k = hi - lo
+    pe = np.repeat(np.arange(len(edges)), k)
+    return pe, cand[np.repeat(lo - np.cumsum(k) + k, k) + np.arange(k.sum())]
 
 
 def _s_adj(m: _Meshes) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 import shapely
 
 from cityweaver.geometry.mesh import SNAP_TOLERANCE, snap_groups, vertex_components
-from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet, flatten_geometry
+from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet, flatten_each
 from cityweaver.geometry.triangulate import cross, plane_frames, triangulate_rings
 
 PLANARITY_D2P_TOL = 0.01
@@ -171,8 +171,7 @@ def check_geometries(items: list[tuple[dict[str, Any], np.ndarray]],
     primary: list[int] = []
     dups: list[tuple[int, int]] = []
     seen: dict[tuple, int] = {}
-    for i, (geometry, vertices) in enumerate(items):
-        ss = flatten_geometry(geometry)
+    for i, ((_, vertices), ss) in enumerate(zip(items, flatten_each([g for g, _ in items]))):
         outs[i].surfaces = ss
         if ss.n_polys == 0 or len(ss.ring_verts) == 0:
             outs[i].add(902, "", "geometry has no surface")
