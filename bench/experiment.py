@@ -17,15 +17,25 @@ A method that cannot run here (no checkpoint, missing module) is a "not availabl
 the reason; nothing is substituted for it. Buildings where the model fell back to the
 procedural baseline are counted in the table's "fallback" column.
 
+Time: generation of all methods together gets ``--budget`` seconds (wall clock, default 3000,
+so that preparation, evaluation and figures keep the whole run within an hour). Methods run
+cheapest first and each gets the time left divided by the methods left, so what the baselines
+leave unused goes to the model rows. Each area's stripped input is cut into pieces of
+``--chunk`` buildings (one `cityweaver generate` call each, ``--jobs`` at a time), taken
+round-robin over the areas; a method that runs out of time keeps the pieces it finished — the
+first buildings of every area, the same ones for every method — and its row says "k of n"
+buildings within budget, is measured on those k and counts the rest as missing.
+
 Held-out areas: the validation areas of the dataset manifest given with ``--dataset``, else of
 the dataset the model was trained on (its ``config.json`` records the path and manifest
 sha256) when that dataset is here and unchanged; otherwise the split ``cityweaver dataset``
 makes by default (``cityweaver.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
 code or source file) over the corpus's LoD2 folders. From those, every PLATEAU area and the
 first area of each other source are used (conformance fixtures excluded), ``--max-buildings``
-buildings with LoD2 per area (file order), so that the run stays within an hour on CPU.
+buildings with LoD2 per area (file order).
 
     python bench/experiment.py -o bench/out/experiment            # everything available
+    python bench/experiment.py --unified-model RUN_DIR --jobs 2 -o /tmp/exp   # 2 free cores
     python bench/experiment.py --methods procedural,lod1 --max-buildings 10 -o /tmp/exp
 
 Writes OUT/experiment.md (the table, with date, command, model hash and the paper's numbers
@@ -40,7 +50,7 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +72,9 @@ BUILDING_TYPES = ("Building", "BuildingPart")
 
 METHODS = ("model (full)", "model, unified vocabulary", "model, no image", "model, one round",
            "procedural", "lod1")
+# cheap methods first, so the time they leave passes on to the model rows
+RUN_ORDER = ("lod1", "procedural", "model, one round", "model (full)", "model, no image",
+             "model, unified vocabulary")
 SHORT = {"full": "model (full)", "unified": "model, unified vocabulary",
          "noimage": "model, no image", "oneround": "model, one round",
          "procedural": "procedural", "lod1": "lod1"}
@@ -211,6 +224,18 @@ def strip_feature(feature: Feature) -> Feature | None:
 
 
 @dataclass
+class Piece:
+    """Up to ``--chunk`` stripped buildings of one area in their own input file: the unit a
+    method generates in one `cityweaver generate` call, so that a method short of time still
+    delivers the pieces it finished."""
+
+    area: str
+    index: int
+    input: Path
+    buildings: int
+
+
+@dataclass
 class Area:
     name: str
     source: str
@@ -219,6 +244,7 @@ class Area:
     stripped: list[Feature]
     epsg: int | None
     refs: dict[str, ev.Reference]
+    pieces: list[Piece]
 
 
 def _string_lods(feature: Feature) -> None:
@@ -229,8 +255,23 @@ def _string_lods(feature: Feature) -> None:
                 g["lod"] = format(g["lod"], "g")
 
 
-def prepare_area(path: str, out: Path, max_buildings: int) -> Area | None:
-    """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy, on disk."""
+def write_pieces(name: str, stripped: list[Feature], epsg: int | None, out: Path,
+                 chunk: int) -> list[Piece]:
+    """The stripped input in files of ``chunk`` buildings (file order), under OUT/input/pieces."""
+    folder = out / "input" / "pieces"
+    folder.mkdir(parents=True, exist_ok=True)
+    pieces = []
+    for k, start in enumerate(range(0, len(stripped), chunk)):
+        part = copy.deepcopy(stripped[start:start + chunk])
+        path = folder / f"{name}-{k:03d}.city.json"
+        write_stream(ListStream(part, epsg=epsg), str(path))
+        pieces.append(Piece(name, k, path, len(part)))
+    return pieces
+
+
+def prepare_area(path: str, out: Path, max_buildings: int, chunk: int = 8) -> Area | None:
+    """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy, on disk
+    (whole, and in pieces of ``chunk`` buildings for generation)."""
     from cityweaver.sources import open_buildings
 
     name = ev.area_name(path)
@@ -256,7 +297,8 @@ def prepare_area(path: str, out: Path, max_buildings: int) -> Area | None:
     ipath = out / "input" / f"{name}.city.json"
     write_stream(ListStream(copy.deepcopy(stripped), epsg=stream.epsg), str(ipath))
     refs, _ = ev.load_references([tpath])
-    return Area(name, path, tpath, ipath, stripped, stream.epsg, refs)
+    pieces = write_pieces(name, stripped, stream.epsg, out, chunk)
+    return Area(name, path, tpath, ipath, stripped, stream.epsg, refs, pieces)
 
 
 def render_tiles(areas: list[Area], out: Path) -> tuple[Path | None, str]:
@@ -279,13 +321,26 @@ def render_tiles(areas: list[Area], out: Path) -> tuple[Path | None, str]:
 
 @dataclass
 class Run:
-    """What one method produced over all areas: evaluation or reason, and generation facts."""
+    """What one method produced over all areas: evaluation or reason, and generation facts.
+
+    ``done`` / ``total``: buildings generated within the method's time budget / attempted, per
+    area (a row that ran out of time is measured on the ``done`` ones and says so)."""
 
     evaluation: ev.Evaluation | str
     seconds: float = 0.0
     fallbacks: int = 0
     generated: int = 0
     model: dict[str, str] | None = None
+    cpu_seconds: float = 0.0
+    done: dict[str, int] = field(default_factory=dict)
+    total: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    def coverage(self, area: str | None = None) -> str:
+        """"all" or "k of n" buildings generated within the budget (an area's, or overall)."""
+        k = self.done.get(area, 0) if area else sum(self.done.values())
+        n = self.total.get(area, 0) if area else sum(self.total.values())
+        return "all" if k == n else f"{k} of {n}"
 
 
 def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
@@ -312,12 +367,16 @@ def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
 
 
 class MethodFailed(Exception):
-    """A method could not produce output for an area (reason in the message)."""
+    """A method could not produce output for a piece (reason in the message)."""
 
 
-def generate_cmd(area: Area, settings: dict[str, Any], target: Path) -> list[str]:
-    """The `cityweaver generate` command line of one method on one area's stripped input."""
-    cmd = [sys.executable, "-m", "cityweaver", "generate", str(area.input), "-o", str(target),
+class OutOfBudget(MethodFailed):
+    """The method's time budget ran out before or while a piece was generated."""
+
+
+def generate_cmd(piece: Piece, settings: dict[str, Any], target: Path) -> list[str]:
+    """The `cityweaver generate` command line of one method on one piece's stripped input."""
+    cmd = [sys.executable, "-m", "cityweaver", "generate", str(piece.input), "-o", str(target),
            "--method", settings["method"], "-q"]
     if settings.get("model"):
         cmd += ["--model", str(settings["model"])]
@@ -329,55 +388,115 @@ def generate_cmd(area: Area, settings: dict[str, Any], target: Path) -> list[str
     return cmd
 
 
-def generate_area(area: Area, settings: dict[str, Any], target: Path, budget: float
-                  ) -> tuple[list[Feature], int, dict | None]:
-    """Run `cityweaver generate` on the area (a subprocess, so a method that is too slow for
-    the time budget is stopped and reported instead of stalling the experiment); return the
-    generated features, how many fell back to the procedural baseline, and the model id."""
+@dataclass
+class PieceResult:
+    piece: Piece
+    features: list[Feature] | None = None
+    fallbacks: int = 0
+    model: dict | None = None
+    error: MethodFailed | None = None
+
+
+def generate_piece(piece: Piece, settings: dict[str, Any], target: Path, deadline: float
+                   ) -> PieceResult:
+    """Run `cityweaver generate` on one piece (a subprocess, stopped at ``deadline`` so a
+    method too slow for its budget is cut off instead of stalling the experiment); the
+    generated features, how many objects fell back to the procedural baseline, the model id."""
     import subprocess
 
     from cityweaver.cityjson.reader import CityJSONStream
 
-    cmd = generate_cmd(area, settings, target)
+    left = deadline - time.perf_counter()
+    if left <= 0:
+        return PieceResult(piece, error=OutOfBudget("not started"))
     try:
-        res = subprocess.run(cmd, capture_output=True, text=True, timeout=max(budget, 1.0),
-                             cwd=ROOT, check=False)
+        res = subprocess.run(generate_cmd(piece, settings, target), capture_output=True,
+                             text=True, timeout=left, cwd=ROOT, check=False)
     except subprocess.TimeoutExpired:
-        raise MethodFailed(f"did not finish {area.name} within the {budget:.0f} s left of its "
-                           "time budget (--method-budget)") from None
+        return PieceResult(piece, error=OutOfBudget("stopped at the deadline"))
     if res.returncode not in (0, 1) or not target.is_file():
         last = (res.stderr.strip().splitlines() or ["no output"])[-1]
-        raise MethodFailed(f"generate exited {res.returncode}: {last}")
+        return PieceResult(piece, error=MethodFailed(f"generate exited {res.returncode}: {last}"))
     stream = CityJSONStream(target)
     feats = list(stream)
     fallbacks = sum(bool(o.get("attributes", {}).get("cw_fallback"))
                     for f in feats for o in f.city_objects.values())
-    return feats, fallbacks, stream.metadata.get("cw_model")
+    return PieceResult(piece, feats, fallbacks, stream.metadata.get("cw_model"))
+
+
+def round_robin(areas: list[Area]) -> list[Piece]:
+    """Piece 0 of every area, then piece 1 of every area, …: whatever a budget allows is
+    spread over all areas, and it is the same buildings for every method."""
+    depth = max((len(a.pieces) for a in areas), default=0)
+    return [a.pieces[k] for k in range(depth) for a in areas if k < len(a.pieces)]
+
+
+def children_cpu() -> float:
+    """CPU seconds (user + system) of the finished child processes so far."""
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def run_pieces(pieces: list[Piece], settings: dict[str, Any], folder: Path, prefix: str,
+               deadline: float, jobs: int) -> list[PieceResult]:
+    """Generate the pieces in order, ``jobs`` at a time, none started or kept past
+    ``deadline``."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def one(p: Piece) -> PieceResult:
+        return generate_piece(p, settings, folder / f"{prefix}-{p.area}-{p.index:03d}.city.json",
+                              deadline)
+
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        return list(pool.map(one, pieces))
 
 
 def run_method(name: str, areas: list[Area], settings: dict[str, Any] | str, samples: int,
-               out: Path, budget: float) -> Run:
-    """Generate every area with one method (within ``budget`` seconds in all), then evaluate."""
+               out: Path, budget: float, jobs: int = 1) -> Run:
+    """Generate every area with one method (within ``budget`` seconds in all), then evaluate
+    what was generated in time; the rest is counted as missing, not dropped."""
     if isinstance(settings, str):
         return Run(settings)
-    t0 = time.perf_counter()
-    pairs, fallbacks, model = [], 0, None
-    (out / "generated").mkdir(parents=True, exist_ok=True)
-    try:
-        for area in areas:
-            target = out / "generated" / f"{_slug(name)}-{area.name}.city.json"
-            feats, fb, model = generate_area(area, settings, target,
-                                             budget - (time.perf_counter() - t0))
-            fallbacks += fb
-            pairs += [(area.name, f) for f in feats]
-    except MethodFailed as e:
-        return Run(str(e), time.perf_counter() - t0)
-    seconds = time.perf_counter() - t0
+    t0, cpu0 = time.perf_counter(), children_cpu()
+    results = run_pieces(round_robin(areas), settings, out / "generated", _slug(name),
+                         t0 + budget, jobs)
+    run = Run("", time.perf_counter() - t0, cpu_seconds=children_cpu() - cpu0)
+    pairs = []
+    for r in results:
+        run.total[r.piece.area] = run.total.get(r.piece.area, 0) + r.piece.buildings
+        if r.features is None:
+            continue
+        run.done[r.piece.area] = run.done.get(r.piece.area, 0) + r.piece.buildings
+        run.fallbacks += r.fallbacks
+        run.model = r.model or run.model
+        pairs += [(r.piece.area, f) for f in r.features]
+    run.problems = _problems(results, budget)
+    if not pairs:
+        run.evaluation = "; ".join(run.problems) or "nothing generated"
+        return run
     refs = {k: r for a in areas for k, r in a.refs.items()}
     evaluation = ev.evaluate_features(pairs, refs, name, samples)
     evaluation.generated = [str(out / "generated")]
     evaluation.ground_truth = [str(a.truth) for a in areas]
-    return Run(evaluation, seconds, fallbacks, len(pairs), model)
+    run.evaluation, run.generated = evaluation, len(pairs)
+    return run
+
+
+def _problems(results: list[PieceResult], budget: float) -> list[str]:
+    """Why some buildings are missing: out of time (how many), or the pieces' own errors."""
+    out = []
+    if any(isinstance(r.error, OutOfBudget) for r in results):
+        done = sum(r.piece.buildings for r in results if r.features is not None)
+        total = sum(r.piece.buildings for r in results)
+        out.append(f"{done} of {total} buildings generated within the {budget:.0f} s "
+                   "time budget")
+    errors = sorted({str(r.error) for r in results
+                     if r.error is not None and not isinstance(r.error, OutOfBudget)})
+    return out + errors
 
 
 def _rel(path: str | Path) -> str:
@@ -403,12 +522,12 @@ def _cell(stat: dict | None, fmt: str = "{:.3f}") -> str:
 def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
     """Method x area: RMSE and BMQI (mean / median), like Table 1, plus what else matters."""
     head = ["method", "area", "pairs / GT", "RMSE (m)", "BMQI", "BMQI GT", "valid",
-            "fallback (objects)", "gen. s"]
+            "fallback (objects)", "gen. s", "within budget"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, run in runs.items():
         if isinstance(run.evaluation, str):
             lines.append(f"| {name} | all | – | not available | – | – | – | – | "
-                         f"{run.evaluation} |")
+                         f"{run.evaluation} | – |")
             continue
         summary = run.evaluation.summary()
         for key in [a.name for a in areas] + ["overall"]:
@@ -421,36 +540,40 @@ def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
                 _cell(s.get("rmse")), _cell(s.get("bmqi_generated")),
                 _cell(s.get("bmqi_ground_truth")), _cell(s.get("valid_generated"), "{:.0%}"),
                 (f"{run.fallbacks}" if last else ""),
-                (f"{run.seconds:.0f}" if last else "")]) + " |")
+                (f"{run.seconds:.0f}" if last else ""),
+                run.coverage(None if last else key)]) + " |")
     return "\n".join(lines)
 
 
 def overall_table(runs: dict[str, Run]) -> str:
     """One row per method over all areas: the table to quote (README), like Table 1's rows."""
     head = ["method", "buildings", "RMSE (m) mean / median", "BMQI mean / median", "valid",
-            "model fallbacks (objects)", "generation s"]
+            "model fallbacks (objects)", "generation s", "generation CPU s", "within budget"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, run in runs.items():
         if isinstance(run.evaluation, str):
-            lines.append(f"| {name} | – | not available: {run.evaluation} | – | – | – | – |")
+            lines.append(f"| {name} | – | not available: {run.evaluation} | – | – | – | "
+                         f"{run.seconds:.0f} | {run.cpu_seconds:.0f} | – |")
             continue
         s = run.evaluation.summary()["overall"]
         lines.append("| " + " | ".join([
             name, f"{s['pairs']} / {s['ground_truth_lod2']}", _cell(s.get("rmse")),
             _cell(s.get("bmqi_generated")), _cell(s.get("valid_generated"), "{:.0%}"),
-            str(run.fallbacks), f"{run.seconds:.0f}"]) + " |")
+            str(run.fallbacks), f"{run.seconds:.0f}", f"{run.cpu_seconds:.0f}",
+            run.coverage()]) + " |")
     gt = next((r.evaluation.summary()["overall"] for r in runs.values()
                if not isinstance(r.evaluation, str)), None)
     if gt is not None:
         lines.append(f"| (ground truth itself) | {gt['ground_truth_lod2']} | 0 | "
                      f"{_cell(gt.get('bmqi_ground_truth'))} | "
-                     f"{_cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – |")
+                     f"{_cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – | – | – |")
     return "\n".join(lines)
 
 
 def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list[str],
                  figures: list[str], command: str, seconds: float) -> None:
-    model = next((r.model for r in runs.values() if r.model), None)
+    models = {n: r.model for n, r in runs.items() if r.model}
+    model = next(iter(models.values()), None)
     text = "\n".join([
         "# cityweaver experiment: generated LoD2 against held-out ground truth",
         "",
@@ -459,6 +582,8 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
         f"- command: `{command}`",
         f"- model: {model['name']} sha256 {model['sha256']}" if model else
         "- model: none available",
+        *[f"- {n}: model {m['name']} sha256 {m['sha256']}" for n, m in models.items()
+          if m != model],
         f"- areas: {', '.join(f'{a.name} ({len(a.refs)} buildings, {_rel(a.source)})' for a in areas)}",
         *[f"- {n}" for n in notes],
         ("- cells: mean / median per building; RMSE over area-uniform surface samples in both "
@@ -484,10 +609,12 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
     ev.write_text(out / "experiment.md", text)
     data = {"areas": [{"name": a.name, "source": a.source, "buildings": len(a.refs)}
                       for a in areas],
-            "notes": notes, "command": command, "model": model,
+            "notes": notes, "command": command, "model": model, "models": models,
             "methods": {n: (r.evaluation if isinstance(r.evaluation, str) else
                             {"summary": r.evaluation.summary(), "seconds": r.seconds,
-                             "fallbacks": r.fallbacks})
+                             "cpu_seconds": r.cpu_seconds, "fallbacks": r.fallbacks,
+                             "within_budget": {"done": r.done, "total": r.total},
+                             "problems": r.problems})
                         for n, r in runs.items()}}
     ev.write_text(out / "experiment.json",
                   json.dumps(ev._jsonable(data), indent=1, ensure_ascii=False) + "\n")
@@ -514,9 +641,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--unified-model", type=Path, default=None)
     p.add_argument("--methods", default="all",
                    help="comma list of full,unified,noimage,oneround,procedural,lod1")
-    p.add_argument("--method-budget", type=float, default=600.0,
-                   help="seconds of generation allowed per method (all areas); a method that "
-                        "needs more is reported as not finished")
+    p.add_argument("--budget", type=float, default=3000.0,
+                   help="seconds of generation for all methods together (wall clock), shared "
+                        "as they run: cheapest first, each gets what is left over the methods "
+                        "left; a method out of time reports the buildings it finished")
+    p.add_argument("--method-budget", type=float, default=None,
+                   help="at most this many seconds of generation per method")
+    p.add_argument("--chunk", type=int, default=8,
+                   help="buildings per `cityweaver generate` call (the unit kept when time "
+                        "runs out; larger batches sample faster)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="generate calls run in parallel (one CPU thread each)")
     p.add_argument("--no-render", action="store_true", help="skip the ortho tiles")
     p.add_argument("--no-figures", action="store_true")
     return p.parse_args(argv)
@@ -545,6 +680,36 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
              f"over {_rel(args.corpus)}{why}"))
 
 
+def budget_note(args: argparse.Namespace) -> str:
+    cap = "" if args.method_budget is None else f", at most {args.method_budget:.0f} s each"
+    return (f"time: {args.budget:.0f} s of generation shared by the methods{cap} (cheapest "
+            f"first, time a method leaves unused passes on to the next); {args.chunk} buildings "
+            f"per generate call, {args.jobs} at a time, taken round-robin over the areas, so a "
+            "method out of time has the first buildings of every area, the same buildings for "
+            "every method; its row says 'k of n' under 'within budget' and is measured on those")
+
+
+def run_methods(wanted: list[str], areas: list[Area], args: argparse.Namespace,
+                tiles: Path | None, out: Path) -> dict[str, Run]:
+    """Run the methods cheapest first (RUN_ORDER), sharing ``--budget``; table order kept."""
+    order = sorted(wanted, key=RUN_ORDER.index)
+    runs: dict[str, Run] = {}
+    left = args.budget
+    for i, name in enumerate(order):
+        share = left / (len(order) - i)
+        if args.method_budget is not None:
+            share = min(share, args.method_budget)
+        r = run_method(name, areas, method_settings(name, args, tiles), args.samples, out,
+                       share, args.jobs)
+        left = max(0.0, left - r.seconds)
+        runs[name] = r
+        log(f"{name}: " + (r.evaluation if isinstance(r.evaluation, str) else
+                           f"{r.generated} generated in {r.seconds:.0f} s "
+                           f"({r.cpu_seconds:.0f} CPU s), {r.coverage()} buildings within "
+                           f"its {share:.0f} s"))
+    return {n: runs[n] for n in wanted}
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     t0 = time.perf_counter()
@@ -558,7 +723,7 @@ def main(argv: list[str] | None = None) -> int:
     areas = []
     for f in files:
         try:
-            a = prepare_area(f, out, args.max_buildings)
+            a = prepare_area(f, out, args.max_buildings, args.chunk)
         except InputError as e:
             log(f"{f}: unreadable, skipped ({e})")
             notes.append(f"skipped {f}: {e}")
@@ -575,13 +740,8 @@ def main(argv: list[str] | None = None) -> int:
     log(note)
     wanted = METHODS if args.methods == "all" else [SHORT[m.strip()]
                                                      for m in args.methods.split(",")]
-    runs: dict[str, Run] = {}
-    for name in wanted:
-        runs[name] = run_method(name, areas, method_settings(name, args, tiles), args.samples,
-                                out, args.method_budget)
-        r = runs[name]
-        log(f"{name}: " + (r.evaluation if isinstance(r.evaluation, str) else
-                           f"{r.generated} generated in {r.seconds:.0f} s"))
+    notes.append(budget_note(args))
+    runs = run_methods(wanted, areas, args, tiles, out)
     figures: list[str] = []
     done = {n: r.evaluation for n, r in runs.items() if not isinstance(r.evaluation, str)}
     if done and not args.no_figures:

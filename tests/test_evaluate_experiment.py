@@ -70,3 +70,32 @@ def test_held_out_areas_come_from_the_dataset_split(samples: Path, tmp_path: Pat
     chosen, how = exp.held_out(args)
     assert [str(Path(c).resolve()) for c in chosen] == [str(Path(v).resolve()) for v in val]
     assert "validation areas of" in how
+
+
+def test_pieces_round_robin_and_partial_rows(corpus: Path, tmp_path: Path) -> None:
+    """Areas are split into pieces of --chunk buildings, taken round-robin; a method that
+    lacks some pieces (here: one piece's input made unreadable; out of time works the same)
+    is measured on the rest and says 'k of n', and a zero budget starts nothing."""
+    exp = load_experiment()
+    files = [corpus / "cityjson" / "3dbag" / "tile_901_trimmed.jsonl",
+             corpus / "cityjson" / "denhaag" / "denhaag_random_5.city.jsonl"]
+    areas = [exp.prepare_area(str(f), tmp_path, 5, chunk=2) for f in files]
+    assert [len(a.pieces) for a in areas] == [3, 3]
+    order = exp.round_robin(areas)
+    assert [(p.area, p.index) for p in order] == [(a.name, k) for k in range(3) for a in areas]
+    for a in areas:
+        assert [p.buildings for p in a.pieces] == [2, 2, 1]
+    broken = areas[1].pieces[2]
+    broken.input.write_text("not json")
+    run = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 600.0)
+    assert run.coverage() == "9 of 10" and run.coverage(areas[0].name) == "all"
+    assert run.coverage(areas[1].name) == "4 of 5"
+    assert any("generate exited 2" in p for p in run.problems)
+    s = run.evaluation.summary()["overall"]
+    assert s["pairs"] == 9 and s["ground_truth_lod2"] == 10 and s["status"]["missing_generated"] == 1
+    table = exp.overall_table({"procedural": run})
+    assert table.splitlines()[2].startswith("| procedural | 9 / 10 |")
+    assert table.splitlines()[2].endswith("| 9 of 10 |")
+    late = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 0.0)
+    assert late.evaluation == "0 of 10 buildings generated within the 0 s time budget"
+    assert late.coverage() == "0 of 10"
