@@ -53,6 +53,33 @@ def test_kv_cache_matches_full_forward(positions):
     assert cache.layers[0].cross_k.shape[2] == mem.shape[1]
 
 
+@pytest.mark.parametrize("positions", ["learned", "rope"])
+def test_decode_step_matches_cached_hidden(positions):
+    """The sampler's functional one-token step gives the logits of the module path (the cached
+    ``hidden`` one token at a time) to fp32 rounding, and the full forward pass's to 1e-4."""
+    torch.manual_seed(1)
+    m = MeshGenerator(small_cfg(positions=positions)).eval()
+    toks = torch.randint(4, m.cfg.vocab_size, (3, 24))
+    img = torch.randint(0, 255, (3, 16, 16, 3), dtype=torch.uint8)
+    with torch.no_grad():
+        full, _, mem = m(toks, img, torch.tensor([True, False, True]))
+        sl = token_slots(toks)
+        ref, fast = m.decoder.new_cache(32), m.decoder.new_cache(32)
+        m.decoder(toks[:, :5], mem, cache=ref, slots=sl[:, :5])
+        m.decoder(toks[:, :5], mem, cache=fast, slots=sl[:, :5])
+        rope = m.decoder.rope_table(32)
+        for i in range(5, 24):
+            a = m.decoder(toks[:, i:i + 1], mem, cache=ref, slots=sl[:, i:i + 1])[:, 0]
+            pos = torch.full((3,), i)
+            b = m.decoder.decode_step(toks[:, i], int(sl[0, i]), pos, fast, rope=rope)
+            assert torch.allclose(a, b, atol=1e-5, rtol=0), (i, (a - b).abs().max())
+            assert torch.allclose(full[:, i], b, atol=1e-4)
+    assert fast.length == 24
+    with pytest.raises(ValueError, match="exceeds max_len"):
+        for _ in range(9):
+            m.decoder.decode_step(toks[:, 0], 0, torch.full((3,), 0), fast)
+
+
 def test_token_slots():
     """Slots follow the x/y/z rhythm of triangles across the SEP, specials get slot 9."""
     floor = list(range(4, 13))

@@ -117,7 +117,7 @@ def _images_tensor(images: Sequence[np.ndarray | None] | None, n: int,
     return torch.from_numpy(out).to(device), torch.from_numpy(has).to(device)
 
 
-@torch.no_grad()
+@torch.inference_mode()
 def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
            images: Sequence[np.ndarray | None] | None = None, n_candidates: int = 1,
            top_p: float = 0.95, temperature: float = 1.0, max_faces: int = 200,
@@ -176,33 +176,32 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
     active = torch.arange(b, device=device)
     results: list[np.ndarray | None] = [None] * b
     cache = dec.new_cache(total) if use_cache else None
+    rope = dec.rope_table(total) if cache is not None and dec.pos is None else None
+    gen_toks = torch.zeros((b, cap + 1), dtype=torch.long, device=device)  # filled column-wise
     logits = _forward(dec, seq, memory, pad, valid, padded, cache, 0)
     for k in range(cap + 1):
-        allowed = rules.allowed(k, cap, gen_toks)
+        allowed = rules.allowed(k, cap, gen_toks[:, :k])
         nxt = _top_p(logits.float().masked_fill(~allowed, float("-inf")), top_p, temperature,
                      gen)
-        gen_toks = torch.cat([gen_toks, nxt[:, None]], 1)
+        gen_toks[:, k] = nxt
         done = nxt == EOS
         if bool(done.any()):
             for r in torch.nonzero(done).flatten().tolist():
                 row = int(active[r])
-                results[row] = np.concatenate([prompts[row],
-                                               gen_toks[r].cpu().numpy().astype(np.int64)])
+                results[row] = np.concatenate([prompts[row], gen_toks[r, :k + 1].cpu().numpy()])
             keep = torch.nonzero(~done).flatten()
             if len(keep) == 0:
                 break
             active, gen_toks, memory = active[keep], gen_toks[keep], memory[keep]
-            pad, valid, seq = pad[keep], valid[keep], seq[keep]
-            nxt = nxt[keep]
+            pad, valid, seq, nxt = pad[keep], valid[keep], seq[keep], nxt[keep]
             if cache is not None:
                 cache.reorder(keep)
-        seq = torch.cat([seq, nxt[:, None]], 1)
         if cache is not None:
             # generated token k sits in the body (part 1) at triangle slot k % 9
-            slot = torch.full_like(nxt[:, None], N_SLOTS + k % 9)
-            logits = _forward(dec, nxt[:, None], memory, pad, valid, padded, cache,
-                              p_max + k, slot)
+            mask = valid[:, None, None, :p_max + k + 1] if padded else None
+            logits = dec.decode_step(nxt, N_SLOTS + k % 9, p_max + k - pad, cache, mask, rope)
         else:
+            seq = torch.cat([seq, nxt[:, None]], 1)
             logits = _forward(dec, seq, memory, pad, valid, padded, None, 0)
     return [r if r is not None else np.zeros(0, np.int64) for r in results]
 

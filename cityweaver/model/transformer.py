@@ -5,14 +5,18 @@ Every block is pre-norm: causal self-attention, cross-attention to the image tok
 attention goes through ``F.scaled_dot_product_attention`` so PyTorch picks the fused kernel.
 Incremental decoding keeps a :class:`KVCache`: the self-attention keys/values grow by one
 position per step into preallocated buffers; the cross-attention keys/values of the image tokens
-are computed once per sequence and reused at every step.
+are computed once per sequence and reused at every step. :meth:`MeshDecoder.decode_step` is
+the one-token step the sampler runs: the same arithmetic as :meth:`MeshDecoder.hidden`, but
+written with plain functional calls on tensors gathered once per cache (at batch 1 the per-step
+cost of ``nn.Module`` dispatch, dropout no-ops and per-call position tables is as large as the
+matrix-vector products themselves).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -98,6 +102,39 @@ class LayerCache:
         self.cross_v: torch.Tensor | None = None
 
 
+class BlockTensors(NamedTuple):
+    """One block's parameters as plain tensor references (no copies: training updates show)."""
+
+    ln1_w: torch.Tensor
+    ln1_b: torch.Tensor
+    qkv_w: torch.Tensor
+    qkv_b: torch.Tensor
+    out_w: torch.Tensor
+    out_b: torch.Tensor
+    ln2_w: torch.Tensor
+    ln2_b: torch.Tensor
+    cq_w: torch.Tensor
+    cq_b: torch.Tensor
+    cout_w: torch.Tensor
+    cout_b: torch.Tensor
+    ln3_w: torch.Tensor
+    ln3_b: torch.Tensor
+    fc1_w: torch.Tensor
+    fc1_b: torch.Tensor
+    fc2_w: torch.Tensor
+    fc2_b: torch.Tensor
+    eps: float
+
+
+def block_tensors(blk: Block) -> BlockTensors:
+    """Gather a block's tensors once, so that a decode step skips ``nn.Module.__getattr__``."""
+    a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
+    return BlockTensors(blk.ln1.weight, blk.ln1.bias, a.qkv.weight, a.qkv.bias, a.out.weight,
+                        a.out.bias, blk.ln2.weight, blk.ln2.bias, c.q.weight, c.q.bias,
+                        c.out.weight, c.out.bias, blk.ln3.weight, blk.ln3.bias, fc1.weight,
+                        fc1.bias, fc2.weight, fc2.bias, blk.ln1.eps)
+
+
 class KVCache:
     """Per-layer caches plus the shared fill length (all rows advance together)."""
 
@@ -105,6 +142,7 @@ class KVCache:
         self.layers = [LayerCache() for _ in range(n_layers)]
         self.max_len = max_len
         self.length = 0
+        self.blocks: list[BlockTensors] = []  # filled by MeshDecoder.new_cache for decode_step
 
     def reorder(self, index: torch.Tensor) -> None:
         """Keep only the rows in ``index`` (drop finished sequences from the batch)."""
@@ -216,7 +254,42 @@ class MeshDecoder(nn.Module):
 
     def new_cache(self, length: int | None = None) -> KVCache:
         """An empty cache for sequences of at most ``length`` tokens (default max_len)."""
-        return KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len))
+        cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len))
+        cache.blocks = [block_tensors(blk) for blk in self.blocks]
+        return cache
+
+    def rope_table(self, length: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """cos/sin (length, head_dim/2) for positions 0..length-1, the values of
+        :func:`rope_tables` (same product and rounding), looked up by :meth:`decode_step`."""
+        ang = torch.arange(length, device=self.inv_freq.device).float()[:, None] * self.inv_freq
+        return ang.cos(), ang.sin()
+
+    def decode_step(self, tokens: torch.Tensor, slot: int, positions: torch.Tensor,
+                    cache: KVCache, mask: torch.Tensor | None = None,
+                    rope: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """Logits (B, V) of one new token per row, appended to a prefilled ``cache``.
+
+        ``tokens`` (B,) sit at structural ``slot`` (see :func:`token_slots`, same for all rows)
+        and at ``positions`` (B,); ``mask`` (B, 1, 1, L) bool as in :meth:`hidden`; ``rope`` is
+        :meth:`rope_table` of at least ``cache.max_len`` (built here when not given). Equal to
+        ``head(hidden(tokens[:, None], …, cache=cache))[:, 0]`` up to fp32 rounding, in eval
+        mode (no dropout).
+        """
+        start = cache.length
+        if start + 1 > cache.max_len:
+            raise ValueError(f"sequence of {start + 1} tokens exceeds max_len {cache.max_len}")
+        x = F.embedding(tokens, self.tok.weight) + self.slot.weight[slot]
+        cos_sin = None
+        if self.pos is not None:
+            x = x + F.embedding(positions, self.pos.weight)
+        else:
+            cos, sin = rope if rope is not None else self.rope_table(cache.max_len)
+            cos_sin = (cos[positions][:, None, None, None], sin[positions][:, None, None, None])
+        for p, lc in zip(cache.blocks, cache.layers, strict=True):
+            x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
+        cache.length = start + 1
+        x = F.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
+        return F.linear(x, self.head.weight)
 
     def hidden(self, tokens: torch.Tensor, memory: torch.Tensor | None,
                positions: torch.Tensor | None = None, mask: torch.Tensor | None = None,
@@ -253,6 +326,35 @@ class MeshDecoder(nn.Module):
     def forward(self, tokens, memory, positions=None, mask=None, cache=None,
                 slots=None) -> torch.Tensor:
         return self.head(self.hidden(tokens, memory, positions, mask, cache, slots))
+
+
+def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
+                cos_sin: tuple[torch.Tensor, torch.Tensor] | None, mask: torch.Tensor | None,
+                n_heads: int) -> torch.Tensor:
+    """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode."""
+    b, d = x.shape
+    hd = d // n_heads
+    h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
+    qkv = F.linear(h, p.qkv_w, p.qkv_b).view(b, 3, n_heads, 1, hd)
+    if cos_sin is not None:  # q and k rotated together: apply_rope's arithmetic
+        pairs = qkv[:, :2].unflatten(-1, (hd // 2, 2))
+        x1, x2 = pairs[..., 0], pairs[..., 1]
+        cos, sin = cos_sin
+        qk = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1).flatten(-2)
+        q, k = qk.unbind(1)
+    else:
+        q, k = qkv[:, 0], qkv[:, 1]
+    lc.k[:, :, start:start + 1] = k
+    lc.v[:, :, start:start + 1] = qkv[:, 2]
+    y = F.scaled_dot_product_attention(q, lc.k[:, :, :start + 1], lc.v[:, :, :start + 1],
+                                       attn_mask=mask)
+    x = x + F.linear(y.reshape(b, d), p.out_w, p.out_b)
+    h = F.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps)
+    q = F.linear(h, p.cq_w, p.cq_b).view(b, n_heads, 1, hd)
+    y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
+    x = x + F.linear(y.reshape(b, d), p.cout_w, p.cout_b)
+    h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps)
+    return x + F.linear(F.gelu(F.linear(h, p.fc1_w, p.fc1_b)), p.fc2_w, p.fc2_b)
 
 
 def _init_weights(m: nn.Module) -> None:
