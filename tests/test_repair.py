@@ -170,3 +170,28 @@ def test_nrw_buildings_with_t_junctions_are_repaired(corpus) -> None:
         assert volume_ratio(now) == pytest.approx(volume_ratio(before), rel=1e-3)
         assert rep.t_junctions > 0
     assert tried >= 40 and fixed >= 30, (fixed, tried)  # 32 of 46 when written
+
+
+def test_nrw_sliver_openings_are_filled(corpus) -> None:
+    """DENW37AL1000sf1M (NRW 364_5646): two parts each have a sliver opening along a roof
+    edge (a vertex 1 mm+ off its neighbour's edge) besides T-junctions; each is closed by one
+    wall polygon, after which the validator finds no error and the volume stays."""
+    from cityweaver.dataset import validation_errors, volume_ratio
+    from cityweaver.geometry import mesh_from_feature
+    from cityweaver.sources import open_buildings
+
+    f = next(b for b in open_buildings([corpus / "citygml-de/nrw/LoD2_32_364_5646_1_NW.gml"])
+             if b.id == "DENW37AL1000sf1M")
+    errors = validation_errors(f)
+    assert {e["code"] for e in errors} >= {302}
+    rep = repair_feature(f, {(e["object"], e["geometry"]) for e in errors if e["code"] == 302})
+    assert rep.holes == {"WallSurface": 2} and rep.t_junctions > 0
+    assert validation_errors(rep.feature) == []
+    before, after = mesh_from_feature(f, 2), mesh_from_feature(rep.feature, 2)
+    assert volume_ratio(after) == pytest.approx(volume_ratio(before), rel=1e-4)
+    for oid, gi in rep.geometries:  # the additions are semantic wall surfaces
+        g = rep.feature.city_objects[oid]["geometry"][gi]
+        n0 = len(f.city_objects[oid]["geometry"][gi]["boundaries"][0])
+        added = g["semantics"]["values"][0][n0:]
+        assert added and all(g["semantics"]["surfaces"][i]["type"] == "WallSurface"
+                             for i in added)
