@@ -8,15 +8,17 @@ is exactly the lower envelope of the planes that rise from each footprint edge a
 (z = eave + tan(pitch) * distance to the edge's line), so each roof face is the footprint
 clipped by half-planes: exact, robust, no event queue. A gable roof is the same envelope
 without the planes of the two short edges of a (near-)rectangle, whose walls then rise to the
-ridge. Non-convex footprints (where the envelope would dip below the eaves), very large or
-very complex ones, and ones with courtyards get flat roofs, as LoD2 city models mostly do for
-such buildings.
+ridge. For a non-convex footprint (L, T, U shapes) the envelope would dip below the eaves, so
+the roof comes from CGAL's straight skeleton (``compas_cgal``, with its event queue) instead;
+where that is not installed or fails, the roof is flat. Very large or very complex footprints
+and ones with courtyards get flat roofs, as LoD2 city models mostly do for such buildings.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import shapely
@@ -191,9 +193,10 @@ def choose_shape(footprint: Polygon, params: RoofParams) -> str:
     if params.shape == "flat":
         return "flat"
     ring = _ring(footprint.exterior.coords)
-    if (footprint.interiors or footprint.area > params.max_area or len(ring) > params.max_corners
-            or not is_convex(ring)):
+    if footprint.interiors or footprint.area > params.max_area or len(ring) > params.max_corners:
         return "flat"
+    if not is_convex(ring):
+        return "hip" if skeleton_available() else "flat"
     if params.shape in ("hip", "gable"):
         return "gable" if params.shape == "gable" and len(ring) == 4 else "hip"
     if len(ring) == 4:
@@ -205,8 +208,10 @@ def choose_shape(footprint: Polygon, params: RoofParams) -> str:
 
 def pitched_roof(footprint: Polygon, ground_z: float, height: float, shape: str,
                  params: RoofParams) -> Shell | None:
-    """Hip or gable roof on a convex footprint, ridge at ``ground_z + height``; None if too flat."""
+    """Hip or gable roof, ridge at ``ground_z + height``; None if too flat (or no skeleton)."""
     ring = _ring(footprint.exterior.coords)
+    if not is_convex(ring):
+        return skeleton_roof(ring, ground_z, height, params)
     active = np.ones(len(ring), dtype=bool)
     if shape == "gable":
         sides = np.linalg.norm(np.roll(ring, -1, axis=0) - ring, axis=1)
@@ -215,11 +220,10 @@ def pitched_roof(footprint: Polygon, ground_z: float, height: float, shape: str,
     faces = _envelope_faces(ring, active)
     n, c = _edge_planes(ring)
     depth = max(float((reg @ n[k] - c[k]).max()) for k, reg in faces)
-    min_eave = max(params.min_eave, params.min_eave_share * height)
-    slope = min(math.tan(math.radians(params.pitch_deg)), (height - min_eave) / max(depth, 1e-9))
-    if slope < math.tan(math.radians(params.min_pitch_deg)):
+    se = _slope_and_eave(depth, ground_z, height, params)
+    if se is None:
         return None
-    eave = ground_z + height - slope * depth
+    slope, eave = se
     return _assemble_pitched(ring, faces, n, c, ground_z, eave, slope)
 
 
@@ -244,6 +248,128 @@ def _assemble_pitched(ring: np.ndarray, faces: list[tuple[int, np.ndarray]], n: 
     for ids in roof_ids:
         shell.add([ids], SURFACE_ROOF)
     return fix_t_junctions(compact(shell))
+
+
+def _slope_and_eave(depth: float, ground_z: float, height: float,
+                    params: RoofParams) -> tuple[float, float] | None:
+    """Roof slope and eave height for a roof ``depth`` m deep; None if it would be too flat."""
+    min_eave = max(params.min_eave, params.min_eave_share * height)
+    slope = min(math.tan(math.radians(params.pitch_deg)), (height - min_eave) / max(depth, 1e-9))
+    if slope < math.tan(math.radians(params.min_pitch_deg)):
+        return None
+    return slope, ground_z + height - slope * depth
+
+
+def skeleton_available() -> bool:
+    """Whether CGAL's straight skeleton (``compas_cgal``) can be imported."""
+    return _skeleton_extruder() is not None
+
+
+def _skeleton_extruder() -> Any:
+    """CGAL's skeleton extrusion (polygon faces, not compas's re-triangulated mesh), or None.
+
+    compas_cgal's public ``extrude`` ear-clips the faces again and fails on some real
+    footprints, so the compiled function it wraps is called directly (pinned to 0.10.x).
+    """
+    try:
+        from compas_cgal import _straight_skeleton_2, _types_std  # noqa: F401
+    except ImportError:
+        return None
+    return getattr(_straight_skeleton_2, "extrude_straight_skeleton", None)
+
+
+def skeleton_faces(ring: np.ndarray) -> tuple[np.ndarray, list[list[int]]] | None:
+    """The straight-skeleton roof of a counter-clockwise ring at unit slope.
+
+    Vertices (x, y, d), d the distance the wavefront travelled (the height at 45°; the ring's
+    own corners at d = 0, in CGAL's copy), and the roof faces as vertex-id lists; None when
+    CGAL is missing or fails on the ring.
+    """
+    run = _skeleton_extruder()
+    if run is None:
+        return None
+    pts = np.ascontiguousarray(np.c_[ring, np.zeros(len(ring))], dtype=np.float64)
+    try:
+        v, faces = run(pts, [], [[1.0] * len(ring)], False, -1.0)
+    except Exception:  # noqa: BLE001 - CGAL refusing a ring just means a flat roof
+        return None
+    v = np.asarray(v, dtype=np.float64)
+    roof = [list(f) for f in faces if v[list(f), 2].max() > 1e-9]  # the base lies at d = 0
+    if not roof or not np.isfinite(v).all():
+        return None
+    return v, roof
+
+
+def _skeleton_ring(ring: np.ndarray, v: np.ndarray) -> np.ndarray | None:
+    """The corners CGAL kept, in ring order; None if dropping the others moves the outline.
+
+    CGAL merges nearly collinear edges (a corner a centimetre off the line); the walls and
+    floor then follow the merged outline, which stays within ``MIN_EDGE`` of the footprint.
+    """
+    base = v[v[:, 2] <= 1e-9, :2]
+    d = np.abs(ring[:, None, :] - base[None, :, :]).max(axis=2).min(axis=1)
+    kept = ring[d < 1e-9]
+    if len(kept) == len(ring):
+        return ring
+    if len(kept) < 3 or Polygon(kept).hausdorff_distance(Polygon(ring)) > MIN_EDGE:
+        return None
+    return kept
+
+
+def _upward(v: np.ndarray, face: list[int]) -> list[int]:
+    """The face's vertex ids ordered so that its normal points up (no roof face is vertical)."""
+    xy = v[face, :2]
+    area2 = float(np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1]))
+    return face if area2 > 0 else face[::-1]
+
+
+def skeleton_roof(ring: np.ndarray, ground_z: float, height: float,
+                  params: RoofParams) -> Shell | None:
+    """Hip roof on any simple footprint (non-convex too) from the straight skeleton.
+
+    All eaves are at one height, so each wall is a rectangle; CGAL's planar faces are the
+    roof polygons (a face may span two collinear edges), welded onto the walls' tops.
+    """
+    sk = skeleton_faces(ring)
+    if sk is None:
+        return None
+    v, roof_faces = sk
+    ring = _skeleton_ring(ring, v)
+    se = None if ring is None else _slope_and_eave(float(v[:, 2].max()), ground_z, height, params)
+    if se is None:
+        return None
+    slope, eave = se
+    k = len(ring)
+    shell = Shell(np.vstack([np.c_[ring, np.full(k, ground_z)], np.c_[ring, np.full(k, eave)],
+                             np.c_[v[:, :2], eave + slope * v[:, 2]]]))
+    shell.add([list(reversed(range(k)))], SURFACE_GROUND)
+    _walls(shell, list(range(k)), [[k + i, k + (i + 1) % k] for i in range(k)])
+    for face in roof_faces:
+        shell.add([[i + 2 * k for i in _upward(v, face)]], SURFACE_ROOF)
+    shell = fix_t_junctions(compact(shell))
+    return shell if _roof_faces_ok(shell) else None
+
+
+PLANARITY_TOL = 0.005  # metres: half val3dity's 0.01 m, so the millimetre grid cannot tip it over
+
+
+def _roof_faces_ok(shell: Shell) -> bool:
+    """Every roof polygon simple in plan and planar within ``PLANARITY_TOL``.
+
+    CGAL merges the faces of (nearly) collinear edges into one, which can leave a face a
+    centimetre out of plane or touching itself; such a roof is rebuilt flat instead.
+    """
+    for rings, t in zip(shell.polygons, shell.types):
+        if t != SURFACE_ROOF:
+            continue
+        p = shell.vertices[rings[0]]
+        if len(set(rings[0])) != len(rings[0]) or not Polygon(p[:, :2]).is_valid:
+            return False
+        q = p - p.mean(axis=0)
+        normal = np.linalg.svd(q)[2][-1]  # of the best-fit plane
+        if np.abs(q @ normal).max() > PLANARITY_TOL:
+            return False
+    return True
 
 
 def _top_of_edge(roof_pts: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> np.ndarray:

@@ -118,15 +118,107 @@ def test_low_building_keeps_its_eave_by_lowering_the_pitch_or_going_flat():
 
 
 def test_complex_and_large_footprints_get_flat_roofs():
-    ell = Polygon([(0, 0), (10, 0), (10, 4), (4, 4), (4, 10), (0, 10)])
     courtyard = box(0, 0, 15, 15).difference(box(5, 5, 10, 10))
-    assert choose_shape(orient(ell), RoofParams()) == "flat"
     assert choose_shape(orient(courtyard), RoofParams()) == "flat"
     assert choose_shape(box(0, 0, 40, 30), RoofParams()) == "flat"
     shell, shape = procedural_shell(courtyard, 0.0, 10.0)
     assert shape == "flat"
     _check_shell(shell, courtyard, 0.0, 10.0)
     assert any(len(rings) == 2 for rings in shell.polygons)  # floor and roof keep the hole
+
+
+@st.composite
+def orthogonal_non_convex_footprints(draw) -> Polygon:
+    """L, T and U shapes: a 6-24 m block with one or two notches cut from its sides."""
+    w, d = draw(st.floats(6, 24)), draw(st.floats(6, 24))
+    poly = box(0, 0, w, d)
+    for _ in range(draw(st.integers(1, 2))):
+        side = draw(st.sampled_from(["n", "e", "s", "w", "ne", "sw"]))
+        a, b = draw(st.floats(0.15, 0.45)), draw(st.floats(0.2, 0.45))
+        cut = {"n": box(w * a, d * (1 - b), w * (a + 0.4), d + 1),
+               "s": box(w * a, -1, w * (a + 0.4), d * b),
+               "e": box(w * (1 - b), d * a, w + 1, d * (a + 0.4)),
+               "w": box(-1, d * a, w * b, d * (a + 0.4)),
+               "ne": box(w * (1 - a), d * (1 - b), w + 1, d + 1),
+               "sw": box(-1, -1, w * a, d * b)}[side]
+        poly = poly.difference(cut)
+    if not isinstance(poly, Polygon) or poly.interiors:
+        poly = Polygon([(0, 0), (10, 0), (10, 4), (4, 4), (4, 10), (0, 10)])
+    return orient(poly, 1.0)
+
+
+def _validator_codes(shell, oid: str = "b") -> list[int]:
+    from cityweaver.quality.validate import validate_feature
+
+    geom = solid_geometry(shell)
+    report = validate_feature(Feature(oid, {oid: {"type": "Building", "geometry": [geom]}},
+                                      shell.vertices))
+    return sorted({int(e["code"]) for e in report.errors})
+
+
+@settings(max_examples=40, deadline=None)
+@given(fp=orthogonal_non_convex_footprints(), height=st.floats(5, 25), pitch=st.floats(15, 45))
+def test_non_convex_footprints_get_valid_straight_skeleton_hip_roofs(fp, height, pitch):
+    params = RoofParams(pitch_deg=pitch, max_area=10_000, max_corners=16)
+    shell, shape = procedural_shell(fp, 3.0, height, params)
+    assert shape == "hip"  # exact right angles: CGAL keeps every corner, faces are planar
+    _check_shell(shell, clean_footprint(fp), 3.0, height)
+    roofs = [r for r, t in zip(shell.polygons, shell.types) if t == SURFACE_ROOF]
+    assert len(roofs) >= len(clean_footprint(fp).exterior.coords) - 1 - 2  # collinear merges
+    assert all(_poly_area_3d(shell.vertices, r[0])[2] > 0 for r in roofs)  # facing up
+    assert _validator_codes(shell) == []
+
+
+def test_an_l_shape_gets_the_textbook_skeleton_roof():
+    ell = orient(Polygon([(0, 0), (10, 0), (10, 6), (4, 6), (4, 12), (0, 12)]), 1.0)
+    assert choose_shape(ell, RoofParams()) == "hip"
+    shell, shape = procedural_shell(ell, 0.0, 9.0, RoofParams(pitch_deg=45))
+    assert shape == "hip" and shell.types.count(SURFACE_ROOF) == 6
+    v = shell.vertices
+    eave = 9.0 - 3.0  # the widest arm is 6 m: ridge 3 m in from the eaves at 45 degrees
+    assert v[:, 2][v[:, 2] > 0].min() == pytest.approx(eave)
+    def at(z: float) -> set[tuple[float, float]]:
+        return {tuple(p) for p in np.round(v[np.abs(v[:, 2] - z) < 1e-6][:, :2], 6).tolist()}
+
+    assert at(9.0) == {(3.0, 3.0), (7.0, 3.0)}  # ridge of the 6 m arm
+    assert at(8.0) == {(2.0, 4.0), (2.0, 10.0)}  # ridge of the 4 m arm, 1 m lower
+
+
+def _non_convex_roofs(paths: list[str]) -> list[str]:
+    """Roof shapes the non-convex, courtyard-free footprints of real files get; each solid
+    is checked with the validator on the way."""
+    from cityweaver.generate_inputs import building_input, generation_targets
+    from cityweaver.procedural import _ring, is_convex
+    from cityweaver.sources import open_buildings
+
+    params, shapes = RoofParams(), []
+    for f in open_buildings(paths):
+        for oid in generation_targets(f):
+            b = building_input(f, oid)
+            if b.problem:
+                continue
+            poly = clean_footprint(b.footprint)
+            ring = _ring(poly.exterior.coords)
+            if (is_convex(ring) or poly.interiors or poly.area > params.max_area
+                    or len(ring) > params.max_corners):
+                continue
+            shell, shape = procedural_shell(b.footprint, b.ground_z, b.height, params)
+            assert _validator_codes(shell, oid) == [], oid
+            shapes.append(shape)
+    return shapes
+
+
+def test_real_non_convex_sample_footprints_get_valid_hip_roofs(samples):
+    shapes = _non_convex_roofs(sorted(str(p) for p in samples.glob("*.gml")))
+    assert shapes.count("hip") >= 3
+
+
+def test_real_non_convex_corpus_footprints_get_valid_hip_roofs(corpus):
+    """All PLATEAU corpus files: L/T/U footprints within the size limits get a skeleton hip
+    roof (flat only where CGAL refuses or the pitch would be too low), all validator-clean."""
+    shapes = _non_convex_roofs(sorted(str(p) for p in (corpus / "plateau").glob("*/*.gml")))
+    print(f"non-convex PLATEAU footprints: {len(shapes)}, hip {shapes.count('hip')}")
+    assert len(shapes) >= 100 and shapes.count("hip") >= 0.9 * len(shapes)
 
 
 def test_bad_footprints_and_heights_are_clear_errors():
