@@ -171,13 +171,25 @@ def snap_groups(pts: np.ndarray, group: np.ndarray, snap: float) -> tuple[np.nda
     """
     if len(pts) == 0:
         return np.zeros((0, 3)), np.zeros(0, np.int64)
-    starts = np.flatnonzero(np.r_[True, group[1:] != group[:-1]])
-    gid = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(pts)]))
-    lo = np.minimum.reduceat(pts, starts, axis=0)
+    change = np.empty(len(pts), bool)
+    change[0] = True
+    np.not_equal(group[1:], group[:-1], out=change[1:])
+    gid = np.cumsum(change) - 1
+    lo = np.minimum.reduceat(pts, np.flatnonzero(change), axis=0)
     q = np.round((pts - lo[gid]) / (snap if snap > 0 else 1e-9)).astype(np.int64)
-    order = np.lexsort((q[:, 2], q[:, 1], q[:, 0], gid))  # stable: first point of each cell
-    qs, gs = q[order], gid[order]
-    new = np.r_[True, (qs[1:] != qs[:-1]).any(axis=1) | (gs[1:] != gs[:-1])]
+    span = q.max(axis=0) + 1
+    if float(gid[-1] + 1) * np.prod(span.astype(np.float64)) < 2.0 ** 62:
+        # one int64 key in (group, x, y, z) order: a 1-D stable sort is cheaper than lexsort
+        key = ((gid * span[0] + q[:, 0]) * span[1] + q[:, 1]) * span[2] + q[:, 2]
+        order = np.argsort(key, kind="stable")
+        ks = key[order]
+        new = np.empty(len(pts), bool)
+        new[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=new[1:])
+    else:
+        order = np.lexsort((q[:, 2], q[:, 1], q[:, 0], gid))  # stable: first point of a cell
+        qs, gs = q[order], gid[order]
+        new = np.concatenate([[True], (qs[1:] != qs[:-1]).any(axis=1) | (gs[1:] != gs[:-1])])
     inverse = np.empty(len(pts), np.int64)
     inverse[order] = np.cumsum(new) - 1
     return pts[order[new]], inverse

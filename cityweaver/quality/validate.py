@@ -39,6 +39,7 @@ from cityweaver.geometry.mesh import (
     SNAP_TOLERANCE,
     feature_geometries,
     mesh_from_triangles,
+    snap_groups,
 )
 from cityweaver.geometry.surfaces import MESH_TYPES, MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.quality import bmqi
@@ -157,32 +158,50 @@ def _lod2_findings(chk: GeometryCheck, gtype: str, ptype: np.ndarray, outside_v:
     return {"tilt_deg": np.where(facade, tilt, np.nan), "outside_m": outside}
 
 
-def _building_mesh(feature: Any, min_lod: float, checks: dict[tuple[str, int], GeometryCheck]
-                   ) -> Any:
-    """The BMQI mesh of the building's picked geometries, built from the validator's snapped
+def _building_meshes(features: list[Any], min_lod: float,
+                     checks: list[dict[tuple[str, int], GeometryCheck]]) -> list[Any]:
+    """The BMQI mesh of each building's picked geometries, built from the validator's snapped
     vertices and triangles (no second triangulation); parts are re-snapped together so that
-    touching BuildingParts share vertices, as in :func:`mesh_from_feature`."""
-    picked = feature_geometries(feature, min_lod)
-    parts = [checks[k].mesh_parts if k in checks else None for k in picked]
-    if not picked or any(p is None for p in parts):
-        return mesh_from_feature(feature, min_lod)
-    if len(parts) == 1:
+    touching BuildingParts share vertices, as in :func:`mesh_from_feature` (the re-snapping of
+    every multi-part building of the batch in one :func:`snap_groups` call)."""
+    out: list[Any] = [None] * len(features)
+    multi: list[tuple[int, list[dict[str, Any]]]] = []
+    for k, (feature, chk) in enumerate(zip(features, checks)):
+        picked = feature_geometries(feature, min_lod)
+        parts = [chk[g].mesh_parts if g in chk else None for g in picked]
+        if not picked or any(p is None for p in parts):
+            out[k] = mesh_from_feature(feature, min_lod)
+            continue
+        if len(parts) > 1:
+            multi.append((k, parts))
+            continue
         mp = parts[0]
-        mesh = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], mp["rings"])
-    else:
-        mesh = _combined_mesh(parts)
-    mesh.objects, mesh.geometries = [k[0] for k in picked], [k[1] for k in picked]
-    return mesh
+        out[k] = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], mp["rings"])
+        out[k].objects, out[k].geometries = [g[0] for g in picked], [g[1] for g in picked]
+    if not multi:
+        return out
+    n_v = [sum(len(p["vertices"]) for p in parts) for _, parts in multi]
+    group = np.repeat(np.arange(len(multi)), n_v)
+    merged, remap = snap_groups(np.concatenate([p["vertices"] for _, parts in multi
+                                                for p in parts]), group, SNAP_TOLERANCE)
+    merged_group = np.empty(len(merged), np.int64)
+    merged_group[remap] = group
+    m_off = np.searchsorted(merged_group, np.arange(len(multi) + 1))
+    v_off = np.cumsum([0] + n_v)
+    for j, (k, parts) in enumerate(multi):
+        out[k] = _combined_mesh(parts, merged[m_off[j]:m_off[j + 1]],
+                                remap[v_off[j]:v_off[j + 1]] - m_off[j])
+        picked = feature_geometries(features[k], min_lod)
+        out[k].objects, out[k].geometries = [g[0] for g in picked], [g[1] for g in picked]
+    return out
 
 
-def _combined_mesh(parts: list[dict[str, Any]]) -> Any:
-    from cityweaver.geometry.mesh import _snap
+def _combined_mesh(parts: list[dict[str, Any]], merged: np.ndarray, remap: np.ndarray) -> Any:
+    """One mesh of several parts' triangles, their vertices ``remap``-ped onto ``merged``."""
     from cityweaver.geometry.surfaces import SurfaceSet
 
     v_off = np.cumsum([0] + [len(p["vertices"]) for p in parts])
     p_off = np.cumsum([0] + [p["rings"].n_polys for p in parts])
-    verts = np.concatenate([p["vertices"] for p in parts])
-    merged, remap = _snap(verts, np.arange(len(verts)), SNAP_TOLERANCE)
     faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off)])]
     fpoly = np.concatenate([p["face_poly"] + o for p, o in zip(parts, p_off)])
     rs = [p["rings"] for p in parts]
@@ -215,7 +234,8 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     done = iter(check_geometries(items))
     checks = [{(oid, gi): next(done) for oid, gi, _ in gs} for gs in geoms]
     todo = [k for k, gs in enumerate(geoms) if gs]
-    meshes = [_building_mesh(features[k], max(min_lod, 2), checks[k]) for k in todo]
+    meshes = _building_meshes([features[k] for k in todo], max(min_lod, 2),
+                              [checks[k] for k in todo])
     has = [m is not None and len(m.faces) > 0 for m in meshes]
     fps: list[Any] = [None] * len(todo)
     for k, fp in zip([k for k, h in enumerate(has) if h],
