@@ -103,36 +103,29 @@ class LayerCache:
 
 
 class BlockTensors(NamedTuple):
-    """One block's parameters as plain tensor references (no copies: training updates show)."""
+    """One block's parameters for :meth:`MeshDecoder.decode_step`: norms and biases are the
+    parameters themselves, weights ``*_wt`` contiguous (in, out) copies (see
+    :meth:`MeshDecoder.transposed`)."""
 
     ln1_w: torch.Tensor
     ln1_b: torch.Tensor
-    qkv_w: torch.Tensor
+    qkv_wt: torch.Tensor
     qkv_b: torch.Tensor
-    out_w: torch.Tensor
+    out_wt: torch.Tensor
     out_b: torch.Tensor
     ln2_w: torch.Tensor
     ln2_b: torch.Tensor
-    cq_w: torch.Tensor
+    cq_wt: torch.Tensor
     cq_b: torch.Tensor
-    cout_w: torch.Tensor
+    cout_wt: torch.Tensor
     cout_b: torch.Tensor
     ln3_w: torch.Tensor
     ln3_b: torch.Tensor
-    fc1_w: torch.Tensor
+    fc1_wt: torch.Tensor
     fc1_b: torch.Tensor
-    fc2_w: torch.Tensor
+    fc2_wt: torch.Tensor
     fc2_b: torch.Tensor
     eps: float
-
-
-def block_tensors(blk: Block) -> BlockTensors:
-    """Gather a block's tensors once, so that a decode step skips ``nn.Module.__getattr__``."""
-    a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
-    return BlockTensors(blk.ln1.weight, blk.ln1.bias, a.qkv.weight, a.qkv.bias, a.out.weight,
-                        a.out.bias, blk.ln2.weight, blk.ln2.bias, c.q.weight, c.q.bias,
-                        c.out.weight, c.out.bias, blk.ln3.weight, blk.ln3.bias, fc1.weight,
-                        fc1.bias, fc2.weight, fc2.bias, blk.ln1.eps)
 
 
 class KVCache:
@@ -145,9 +138,21 @@ class KVCache:
         self.blocks: list[BlockTensors] = []  # filled by MeshDecoder.new_cache for decode_step
 
     def reorder(self, index: torch.Tensor) -> None:
-        """Keep only the rows in ``index`` (drop finished sequences from the batch)."""
+        """Keep only the rows in ``index`` (drop finished sequences from the batch).
+
+        Only the filled ``length`` positions of the self-attention buffers are copied (the
+        buffers are allocated uninitialised for the longest possible sequence, and the filled
+        part is what attention reads).
+        """
+        n = self.length
         for lc in self.layers:
-            for name in ("k", "v", "cross_k", "cross_v"):
+            for name in ("k", "v"):
+                t = getattr(lc, name)
+                if t is not None:
+                    kept = t.new_empty((len(index),) + t.shape[1:])
+                    kept[:, :, :n] = t[:, :, :n].index_select(0, index)
+                    setattr(lc, name, kept)
+            for name in ("cross_k", "cross_v"):
                 t = getattr(lc, name)
                 if t is not None:
                     setattr(lc, name, t.index_select(0, index))
@@ -169,9 +174,10 @@ class SelfAttention(nn.Module):
         causal = mask is None and cache is None
         if cache is not None:
             if cache.k is None:
+                # uninitialised: attention only ever reads the filled positions [0, start + t)
                 shape = (b, self.n_heads, max_len, d // self.n_heads)
-                cache.k = k.new_zeros(shape)
-                cache.v = v.new_zeros(shape)
+                cache.k = k.new_empty(shape)
+                cache.v = v.new_empty(shape)
             cache.k[:, :, start:start + t] = k
             cache.v[:, :, start:start + t] = v
             k, v = cache.k[:, :, :start + t], cache.v[:, :, :start + t]
@@ -247,6 +253,7 @@ class MeshDecoder(nn.Module):
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.vocab_size, bias=False)
         self.head.weight = self.tok.weight
+        self._transposed: dict[int, tuple[tuple, torch.Tensor]] = {}  # see transposed()
         self.apply(_init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
             if name.endswith(("out.weight", "mlp.2.weight")):
@@ -255,8 +262,34 @@ class MeshDecoder(nn.Module):
     def new_cache(self, length: int | None = None) -> KVCache:
         """An empty cache for sequences of at most ``length`` tokens (default max_len)."""
         cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len))
-        cache.blocks = [block_tensors(blk) for blk in self.blocks]
+        cache.blocks = [self._block_tensors(blk) for blk in self.blocks]
         return cache
+
+    def transposed(self, w: torch.Tensor) -> torch.Tensor:
+        """``w.t()`` as a contiguous copy, kept until ``w`` changes (in place or moved).
+
+        At one token per row a linear layer is a matrix-vector product bound by reading the
+        weights; MKL reads an (in, out) matrix about 15 % faster than nn.Linear's (out, in).
+        The copy is refreshed when the parameter's version counter or storage changes, so
+        sampling between optimiser steps sees the current weights.
+        """
+        key = (w._version, w.data_ptr(), w.device)
+        hit = self._transposed.get(id(w))
+        if hit is None or hit[0] != key:
+            with torch.inference_mode(False), torch.no_grad():
+                hit = (key, w.detach().t().contiguous())
+            self._transposed[id(w)] = hit
+        return hit[1]
+
+    def _block_tensors(self, blk: Block) -> BlockTensors:
+        """Gather a block's tensors once per cache, so a step skips ``nn.Module`` lookups."""
+        a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
+        t = self.transposed
+        return BlockTensors(blk.ln1.weight, blk.ln1.bias, t(a.qkv.weight), a.qkv.bias,
+                            t(a.out.weight), a.out.bias, blk.ln2.weight, blk.ln2.bias,
+                            t(c.q.weight), c.q.bias, t(c.out.weight), c.out.bias, blk.ln3.weight,
+                            blk.ln3.bias, t(fc1.weight), fc1.bias, t(fc2.weight), fc2.bias,
+                            blk.ln1.eps)
 
     def rope_table(self, length: int) -> tuple[torch.Tensor, torch.Tensor]:
         """cos/sin (length, head_dim/2) for positions 0..length-1, the values of
@@ -335,7 +368,7 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     b, d = x.shape
     hd = d // n_heads
     h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
-    qkv = F.linear(h, p.qkv_w, p.qkv_b).view(b, 3, n_heads, 1, hd)
+    qkv = torch.addmm(p.qkv_b, h, p.qkv_wt).view(b, 3, n_heads, 1, hd)
     if cos_sin is not None:  # q and k rotated together: apply_rope's arithmetic
         pairs = qkv[:, :2].unflatten(-1, (hd // 2, 2))
         x1, x2 = pairs[..., 0], pairs[..., 1]
@@ -348,13 +381,13 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     lc.v[:, :, start:start + 1] = qkv[:, 2]
     y = F.scaled_dot_product_attention(q, lc.k[:, :, :start + 1], lc.v[:, :, :start + 1],
                                        attn_mask=mask)
-    x = x + F.linear(y.reshape(b, d), p.out_w, p.out_b)
+    x = x + torch.addmm(p.out_b, y.reshape(b, d), p.out_wt)
     h = F.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps)
-    q = F.linear(h, p.cq_w, p.cq_b).view(b, n_heads, 1, hd)
+    q = torch.addmm(p.cq_b, h, p.cq_wt).view(b, n_heads, 1, hd)
     y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
-    x = x + F.linear(y.reshape(b, d), p.cout_w, p.cout_b)
+    x = x + torch.addmm(p.cout_b, y.reshape(b, d), p.cout_wt)
     h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps)
-    return x + F.linear(F.gelu(F.linear(h, p.fc1_w, p.fc1_b)), p.fc2_w, p.fc2_b)
+    return x + torch.addmm(p.fc2_b, F.gelu(torch.addmm(p.fc1_b, h, p.fc1_wt)), p.fc2_wt)
 
 
 def _init_weights(m: nn.Module) -> None:
