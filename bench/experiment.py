@@ -683,8 +683,8 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
 def budget_note(args: argparse.Namespace) -> str:
     cap = "" if args.method_budget is None else f", at most {args.method_budget:.0f} s each"
     return (f"time: {args.budget:.0f} s of generation shared by the methods{cap} (cheapest "
-            f"first, time a method leaves unused passes on to the next); {args.chunk} buildings "
-            f"per generate call, {args.jobs} at a time, taken round-robin over the areas, so a "
+            f"first, time a method leaves unused passes on to the next); generate calls of up "
+            f"to {args.chunk} buildings, {args.jobs} at a time, taken round-robin over the areas, so a "
             "method out of time has the first buildings of every area, the same buildings for "
             "every method; its row says 'k of n' under 'within budget' and is measured on those")
 
