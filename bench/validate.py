@@ -1,7 +1,7 @@
 """Throughput of `cityweaver validate` (val3dity checks + LoD2.0 findings + BMQI) on the corpus.
 
     python bench/validate.py [--corpus ../shared/corpus] [--sources plateau,3dbag,...] [--limit N]
-                             [--dump OUT.json | --compare BASE.json]
+                             [--repeat N] [--dump OUT.json | --compare BASE.json]
 
 Buildings are read first (reading is not timed: the CityGML importer has its own bench), then
 ``validate_features`` runs on one core, ``BATCH`` buildings at a time as in
@@ -62,6 +62,7 @@ def main() -> None:
                                              / "shared" / "corpus"))
     ap.add_argument("--sources", default=",".join(SOURCES))
     ap.add_argument("--limit", type=int, default=None, help="buildings per source")
+    ap.add_argument("--repeat", type=int, default=1, help="best CPU time of N runs per source")
     ap.add_argument("--dump", help="write every building's report to this JSON file")
     ap.add_argument("--compare", help="compare every building's report with this dump")
     args = ap.parse_args()
@@ -75,10 +76,13 @@ def main() -> None:
             if args.limit and len(feats) >= args.limit:
                 feats = feats[:args.limit]
                 break
-        t0, c0 = time.perf_counter(), time.process_time()
-        reps = [r for i in range(0, len(feats), BATCH)
-                for r in validate_features(feats[i:i + BATCH]) if r is not None]
-        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        cpu, dt = float("inf"), float("inf")
+        for _ in range(args.repeat):  # best of N: other jobs on a shared machine only add time
+            t0, c0 = time.perf_counter(), time.process_time()
+            reps = [r for i in range(0, len(feats), BATCH)
+                    for r in validate_features(feats[i:i + BATCH]) if r is not None]
+            dt = min(dt, time.perf_counter() - t0)
+            cpu = min(cpu, time.process_time() - c0)
         if not reps:
             continue
         invalid = sum(not r.validity for r in reps)

@@ -123,16 +123,6 @@ def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
     return ptype
 
 
-def _poly_max(values: np.ndarray, chk: GeometryCheck) -> np.ndarray:
-    """Per polygon, the maximum of a per-vertex quantity over its ring points."""
-    ss = chk.surfaces
-    out = np.zeros(ss.n_polys)
-    if len(ss.ring_verts):
-        ring_of = np.repeat(np.arange(len(ss.ring_len)), ss.ring_len)
-        np.maximum.at(out, ss.ring_poly[ring_of], values[ss.ring_verts])
-    return out
-
-
 def _finding(chk: GeometryCheck, code: int, p: int, gtype: str, info: str, value: float
              ) -> None:
     from cityweaver.quality.checks import _where
@@ -142,20 +132,47 @@ def _finding(chk: GeometryCheck, code: int, p: int, gtype: str, info: str, value
                        "info": info, "surface": path, "value": round(float(value), 4)})
 
 
-def _lod2_findings(chk: GeometryCheck, gtype: str, ptype: np.ndarray, outside_v: np.ndarray,
-                   tilt_tol: float, protrusion_tol: float) -> dict[str, np.ndarray]:
-    n = chk.normals if chk.normals is not None else np.zeros((chk.surfaces.n_polys, 3))
-    tilt = np.degrees(np.arcsin(np.clip(np.abs(n[:, 2]), 0.0, 1.0)))
-    outside = _poly_max(outside_v, chk)
+def _lod2_findings(entries: list[tuple[GeometryCheck, str, np.ndarray, int]],
+                   outside_v: np.ndarray, tilt_tol: float, protrusion_tol: float
+                   ) -> list[dict[str, np.ndarray]]:
+    """1001/1002 of every (check, geometry type, polygon types, offset of its feature's
+    vertices in ``outside_v``) entry of a batch, appended to each check's errors, and the
+    per-polygon measures; computed for all the batch's polygons at once."""
+    if not entries:
+        return []
+    sss = [chk.surfaces for chk, *_ in entries]
+    n_p = np.array([ss.n_polys for ss in sss])
+    p_off = np.concatenate([[0], np.cumsum(n_p)])
+    normals = np.concatenate([chk.normals for chk, *_ in entries])
+    tilt = np.degrees(np.arcsin(np.clip(np.abs(normals[:, 2]), 0.0, 1.0)))
+    rv = np.concatenate([ss.ring_verts + off for ss, (*_, off) in zip(sss, entries)])
+    rp = np.concatenate([ss.ring_poly + o for ss, o in zip(sss, p_off)])
+    n_pts = np.bincount(rp, np.concatenate([ss.ring_len for ss in sss]), p_off[-1])
+    outside = np.zeros(p_off[-1])
+    has = np.flatnonzero(n_pts > 0)
+    if len(has):  # ring points are contiguous per polygon: a segmented max
+        starts = np.concatenate([[0], np.cumsum(n_pts[has])[:-1]]).astype(np.int64)
+        outside[has] = np.maximum.reduceat(outside_v[rv], starts)
+    ptype = np.concatenate([e[2] for e in entries])
     facade = ptype == SURFACE_WALL
-    for p in np.flatnonzero(facade & (tilt > tilt_tol)).tolist():
-        _finding(chk, 1001, p, gtype, f"facade tilted {tilt[p]:.3f}° from vertical > "
-                 f"{tilt_tol}°", tilt[p])
+    tilted = facade & (tilt > tilt_tol)
     beyond = (ptype != SURFACE_GROUND) & (outside > protrusion_tol)
-    for p in np.flatnonzero(beyond).tolist():
-        _finding(chk, 1002, p, gtype, f"reaches {outside[p]:.3f} m beyond the footprint > "
-                 f"{protrusion_tol} m", outside[p])
-    return {"tilt_deg": np.where(facade, tilt, np.nan), "outside_m": outside}
+    flagged = np.bincount(np.repeat(np.arange(len(entries)), n_p)[tilted | beyond],
+                          minlength=len(entries)) > 0
+    tilt_m = np.where(facade, tilt, np.nan)
+    out = []
+    for i, (chk, gtype, _, _) in enumerate(entries):
+        p0, p1 = int(p_off[i]), int(p_off[i + 1])
+        if flagged[i]:
+            t, o = tilt[p0:p1], outside[p0:p1]
+            for p in np.flatnonzero(tilted[p0:p1]).tolist():
+                _finding(chk, 1001, p, gtype, f"facade tilted {t[p]:.3f}° from vertical > "
+                         f"{tilt_tol}°", t[p])
+            for p in np.flatnonzero(beyond[p0:p1]).tolist():
+                _finding(chk, 1002, p, gtype, f"reaches {o[p]:.3f} m beyond the footprint > "
+                         f"{protrusion_tol} m", o[p])
+        out.append({"tilt_deg": tilt_m[p0:p1], "outside_m": outside[p0:p1]})
+    return out
 
 
 def _building_meshes(features: list[Any], min_lod: float,
@@ -246,32 +263,36 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     outside = bmqi.outside_distances(np.concatenate(xy) if xy else np.zeros((0, 2)),
                                      np.repeat(np.arange(len(todo)), [len(x) for x in xy]), fps)
     bounds = np.cumsum([0] + [len(x) for x in xy])
+    lod2 = [(i, oid, gi, g) for i, k in enumerate(todo) for oid, gi, g in geoms[k]
+            if checks[k][(oid, gi)].normals is not None and lod_value(g.get("lod")) >= 2]
+    measures = _lod2_findings(
+        [(checks[todo[i]][(oid, gi)], g.get("type", ""),
+          _poly_types(features[todo[i]], oid, gi, g, checks[todo[i]][(oid, gi)], meshes[i]),
+          int(bounds[i])) for i, oid, gi, g in lod2], outside, tilt_tol, protrusion_tol)
     out: list[FeatureReport | None] = [None] * len(features)
+    reports = [_feature_report(features[k], geoms[k], checks[k], meshes[i],
+                               scores[i] if meshes[i] is not None else None) for i, k in
+               enumerate(todo)]
+    for (i, oid, gi, _), meas in zip(lod2, measures):
+        reports[i].measures[(oid, gi)] = meas
     for i, k in enumerate(todo):
-        out[k] = _feature_report(features[k], geoms[k], checks[k], meshes[i],
-                                 scores[i] if meshes[i] is not None else None,
-                                 outside[bounds[i]:bounds[i + 1]], tilt_tol, protrusion_tol)
+        out[k] = reports[i]
     return out
 
 
 def _feature_report(feature: Any, geoms: list[tuple[str, int, dict]],
                     checks: dict[tuple[str, int], GeometryCheck], mesh: Any,
-                    score: bmqi.BMQIResult | None, outside_v: np.ndarray, tilt_tol: float,
-                    protrusion_tol: float) -> FeatureReport:
-    """One building's report from its checked geometries, mesh, BMQI and point distances."""
+                    score: bmqi.BMQIResult | None) -> FeatureReport:
+    """One building's report from its checked geometries (LoD2 findings included), mesh and
+    BMQI."""
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
     rep.bmqi = score
     for oid, gi, g in geoms:
         chk = checks[(oid, gi)]
-        gtype = g.get("type", "")
-        if chk.normals is not None and lod_value(g.get("lod")) >= 2:
-            ptype = _poly_types(feature, oid, gi, g, chk, mesh)
-            rep.measures[(oid, gi)] = _lod2_findings(chk, gtype, ptype, outside_v, tilt_tol,
-                                                     protrusion_tol)
         for e in chk.errors:
             e["object"], e["geometry"] = oid, gi
         rep.errors += chk.errors
-        rep.primitives.append({"object": oid, "geometry": gi, "type": gtype,
+        rep.primitives.append({"object": oid, "geometry": gi, "type": g.get("type", ""),
                                "lod": str(g.get("lod")), "validity": not chk.errors})
     if mesh is not None and len(mesh.faces) and not (mesh.face_type == SURFACE_ROOF).any():
         rep.warnings.append({"code": 1003, "description": LOD2_DESCRIPTIONS[1003], "id": "",
