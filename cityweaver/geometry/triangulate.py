@@ -166,20 +166,19 @@ def _earcut_polys(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarr
     d = pts - centre[poly_of_v]
     xy = np.stack([np.einsum("ij,ij->i", d, u[poly_of_v]),
                    np.einsum("ij,ij->i", d, v[poly_of_v])], axis=1)
-    bounds = np.r_[vstart[first], len(idx)]
-    rend = np.cumsum(rl)
-    rbounds = np.r_[first, len(rings)]
-    out_f, out_p = [], []
-    for k, p in enumerate(polys_in.tolist()):
-        a, b = int(bounds[k]), int(bounds[k + 1])
-        ends = (rend[rbounds[k]:rbounds[k + 1]] - a).astype(np.uint32)
-        t = mapbox_earcut.triangulate_float64(xy[a:b], ends)
-        if len(t):
-            out_f.append(idx[a:b][np.asarray(t, dtype=np.int64).reshape(-1, 3)])
-            out_p.append(np.full(len(t) // 3, p, np.int64))
-    if not out_f:
+    bounds = np.concatenate([vstart[first], [len(idx)]])
+    # ring ends relative to their polygon's first point, made once for all polygons
+    ends = (np.cumsum(rl) - np.repeat(bounds[:-1], np.diff(np.append(first, len(rings))))
+            ).astype(np.uint32)
+    rb = np.append(first, len(rings)).tolist()
+    vb = bounds.tolist()
+    tris = [mapbox_earcut.triangulate_float64(xy[vb[k]:vb[k + 1]], ends[rb[k]:rb[k + 1]])
+            for k in range(len(first))]
+    n_idx = np.array([len(t) for t in tris], dtype=np.int64)
+    if n_idx.sum() == 0:
         return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
-    return np.concatenate(out_f), np.concatenate(out_p)
+    local = np.concatenate(tris).astype(np.int64) + np.repeat(bounds[:-1], n_idx)
+    return idx[local].reshape(-1, 3), np.repeat(polys_in, n_idx // 3)
 
 
 def _ring_points(start: np.ndarray, length: np.ndarray) -> np.ndarray:
