@@ -18,10 +18,14 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from cityweaver.errors import InputError
+
+if TYPE_CHECKING:
+    from pyproj import Transformer
 
 # German AdV CRS URNs (AdV-CRS-Registry) → (horizontal EPSG, vertical EPSG or None, name).
 # The height system is kept for the metadata: EPSG has no compound code for UTM + DHHN2016.
@@ -204,6 +208,34 @@ def zone_epsg(zone: int) -> int:
     return compound or horizontal
 
 
+def _zone_pipeline(target_epsg: int) -> str | None:
+    """The PROJ pipeline from JGD2011 lat, lon (+ height) to the JGD2011 zone ``target_epsg``
+    (as :func:`zone_epsg` gives it), None for any other code. Origins with 15 significant
+    digits, as PROJ's EPSG database holds them (132°10' is 132.166666666667 there)."""
+    zone = next((z for z in JGD2011_ZONES if zone_epsg(z) == target_epsg), None)
+    if zone is None:
+        return None
+    lat, lon = JGD2011_ZONES[zone][:2]
+    return ("+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step +proj=tmerc "
+            f"+lat_0={lat:.15g} +lon_0={lon:.15g} +k=0.9999 +x_0=0 +y_0=0 +ellps=GRS80")
+
+
+def _transformer(source_epsg: int, target_epsg: int) -> Transformer:
+    """An always_xy pyproj Transformer from ``source_epsg`` to ``target_epsg``.
+
+    PLATEAU's JGD2011 (EPSG:6697) → plane-rectangular zone is built from its pipeline: the one
+    ``from_crs`` picks, minus PROJ's search of its operation database (~5 ms per input file,
+    a few per cent of reading a 4 MB PLATEAU file). Tests check that both give bit-identical
+    coordinates in all 19 zones; every other pair goes through ``from_crs``.
+    """
+    from pyproj import Transformer
+
+    pipeline = _zone_pipeline(target_epsg) if source_epsg == 6697 else None
+    if pipeline is not None:
+        return Transformer.from_pipeline(pipeline)
+    return Transformer.from_crs(source_epsg, target_epsg, always_xy=True)
+
+
 class Reprojector:
     """Transforms (n, 3) arrays from the source CRS to the output CRS with x = east, y = north.
 
@@ -212,15 +244,12 @@ class Reprojector:
     """
 
     def __init__(self, source: SourceCRS, target_epsg: int):
-        from pyproj import Transformer
-
         self.source_epsg = source.epsg
         self.target_epsg = target_epsg
         self.swap_input = source.geographic  # GML lists lat, lon for EPSG geographic CRSs
         self.identity = source.epsg == target_epsg
         self.swap_output = self.identity and source.geographic
-        self._tr = None if self.identity else Transformer.from_crs(
-            source.epsg, target_epsg, always_xy=True)
+        self._tr = None if self.identity else _transformer(source.epsg, target_epsg)
 
     def __call__(self, pts: np.ndarray) -> np.ndarray:
         if len(pts) == 0:

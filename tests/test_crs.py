@@ -121,3 +121,19 @@ def test_reprojection_is_east_north_and_keeps_heights(lat: float, lon: float, h:
 def test_keep_gives_lon_lat() -> None:
     rep = Reprojector(parse_srs_name("EPSG:6697"), 6697)
     assert rep(np.array([[35.0, 139.0, 5.0]])).tolist() == [[139.0, 35.0, 5.0]]
+
+
+@pytest.mark.parametrize("zone", range(1, 20))
+def test_zone_pipeline_is_bit_identical_to_pyproj_from_crs(zone: int) -> None:
+    """The prebuilt JGD2011 → zone pipeline gives exactly what pyproj's own choice gives."""
+    from cityweaver.crs import JGD2011_ZONES, SourceCRS
+
+    lat0, lon0 = JGD2011_ZONES[zone][:2]
+    rng = np.random.default_rng(zone)
+    lat = lat0 + rng.uniform(-2, 2, 2000)
+    lon = lon0 + rng.uniform(-1.5, 1.5, 2000)
+    h = rng.uniform(-10, 3000, 2000)
+    got = Reprojector(SourceCRS("EPSG:6697", 6697, 6697), zone_epsg(zone))(
+        np.column_stack([lat, lon, h]))
+    want = Transformer.from_crs(6697, zone_epsg(zone), always_xy=True).transform(lon, lat, h)
+    assert np.array_equal(got, np.column_stack(want))

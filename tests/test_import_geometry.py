@@ -133,3 +133,24 @@ def test_shell_checker_batches_count_like_one_by_one(corpus: Path) -> None:
         counts.append((stream.stats["open_shells"], stream.stats["duplicate_points"]))
     assert counts[0] == counts[1]
     assert counts[0][0] > 0  # this tile has shells with T-junctions (edges used once)
+
+
+@settings(max_examples=25, deadline=None)
+@given(face=st.integers(0, 5), at=st.integers(0, 14),
+       bad=st.sampled_from(["x", "1,5", "3e", "--1", "0x1", "1.2.3", "nan x", "inf x"]))
+def test_a_bad_number_in_any_ring_is_an_error(tmp_path_factory, face: int, at: int,
+                                              bad: str) -> None:
+    """Whichever ring and position holds it, a bad token is the one-line error, never a
+    shorter ring: all of a solid's rings are parsed by one call, checked afterwards."""
+    import pytest
+
+    from cityweaver.errors import InputError
+
+    text = cube_gml()
+    rings = text.split("<gml:posList>")
+    nums = rings[face + 1].split("</gml:posList>", 1)
+    tokens = nums[0].split()
+    tokens[at] = bad
+    rings[face + 1] = " ".join(tokens) + "</gml:posList>" + nums[1]
+    with pytest.raises(InputError, match="bad number in <posList>|not finite"):
+        read(tmp_path_factory.mktemp("bad"), "<gml:posList>".join(rings))

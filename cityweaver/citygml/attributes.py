@@ -31,7 +31,8 @@ NO_VALUE = -9999
 # PLATEAU's product specification codes "unknown" as 9999 storeys and year 0001.
 UNKNOWN = {"storeysAboveGround": 9999, "storeysBelowGround": 9999, "yearOfConstruction": 1,
            "yearOfDemolition": 1}
-_URO_KEYS: dict[str, str] = {}  # uro property name → output key
+_URO_KEYS: dict[str, str] = {}  # uro property tag → output key
+ELEMENTS = etree.Element  # as an iterchildren() tag filter: elements only
 _NUM = re.compile(r"^[+-]?(\d+(\.\d*)?|\.\d+)([eE][+-]?\d+)?$")
 _INT = re.compile(r"[+-]?\d+")  # compiled once: re.fullmatch(str) pays a cache lookup per call
 
@@ -48,6 +49,12 @@ def _local(tag: str) -> str:
 
 def _ns(tag: str) -> str:
     return tag[1:].split("}", 1)[0] if tag.startswith("{") else ""
+
+
+def _uro_key(tag: str) -> str:
+    """``{...uro...}buildingDetails`` → ``uro:buildingDetailAttribute`` (cached per tag)."""
+    name = _local(tag)
+    return _URO_KEYS.setdefault(tag, "uro:" + URO_ALIASES.get(name, name))
 
 
 def is_uro(ns: str) -> bool:
@@ -76,7 +83,9 @@ class AttributeReader:
                 return
             _put(out, key, text)
             return
-        _put(out, key, _typed(text, kind, el.get("uom") is not None))
+        hint = el.get("uom") is not None
+        value = _TYPED.get((text, kind, hint), _MISS)  # the memo hit inlined (hot)
+        _put(out, key, _typed(text, kind, hint) if value is _MISS else value)
 
     # generic attributes -----------------------------------------------------------------
     def generic(self, el: etree._Element, out: dict[str, Any]) -> None:
@@ -101,20 +110,21 @@ class AttributeReader:
     # uro ---------------------------------------------------------------------------------
     def uro(self, prop: etree._Element, out: dict[str, Any]) -> None:
         """A uro property: scalar, or the object it holds as a dict (recursively)."""
-        name = _local(prop.tag)
-        key = _URO_KEYS.get(name) or _URO_KEYS.setdefault(
-            name, "uro:" + URO_ALIASES.get(name, name))
+        tag = prop.tag
+        key = _URO_KEYS.get(tag) or _uro_key(tag)
         if len(prop) == 0:
             self.scalar(prop, key, out)
             return
-        children = [c for c in prop if isinstance(c.tag, str)]
+        # elements only, filtered in C (no tag string per child just to skip comments)
+        children = list(prop.iterchildren(ELEMENTS))
         value: dict[str, Any] = {}
-        if len(children) == 1 and _local(children[0].tag)[:1].isupper():
-            obj = children[0]
-            cls = _local(obj.tag)
-            if cls.lower() != name.lower() and name not in URO_ALIASES:
-                value["type"] = "uro:" + cls
-            children = [c for c in obj if isinstance(c.tag, str)]
+        if len(children) == 1:
+            cls = _local(children[0].tag)
+            if cls[:1].isupper():
+                name = _local(tag)
+                if cls.lower() != name.lower() and name not in URO_ALIASES:
+                    value["type"] = "uro:" + cls
+                children = list(children[0].iterchildren(ELEMENTS))
         for c in children:
             self.uro(c, value)
         _put(out, key, value)
@@ -146,8 +156,31 @@ class AttributeReader:
         return True
 
 
+_TYPED: dict[tuple[str, type | None, bool], Any] = {}  # (text, kind, hint) → value
+_TYPED_MAX = 1 << 16
+_MISS = object()
+
+
 def _typed(text: str, kind: type | None, numeric_hint: bool = False) -> Any:
-    """Text → int/float/str; PLATEAU's -9999 → None."""
+    """Text → int/float/str; PLATEAU's -9999 → None.
+
+    Memoised: attribute texts repeat all file long (codes, ranks, "-9999", years), and a
+    dict hit is several times cheaper than the regex checks. Values are immutable, so
+    sharing them between buildings is safe; the table is emptied when it gets large.
+    """
+    key = (text, kind, numeric_hint)
+    try:
+        return _TYPED[key]
+    except KeyError:
+        pass
+    if len(_TYPED) >= _TYPED_MAX:
+        _TYPED.clear()
+    value = _TYPED[key] = _convert(text, kind, numeric_hint)
+    return value
+
+
+def _convert(text: str, kind: type | None, numeric_hint: bool) -> Any:
+    """The uncached conversion of :func:`_typed`."""
     if kind is None:
         if not _NUM.match(text) or (len(text) > 1 and text.lstrip("+-")[:1] == "0"
                                     and text.lstrip("+-")[1:2] != "."):

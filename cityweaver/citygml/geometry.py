@@ -10,7 +10,6 @@ gets their coordinates and their semantics.
 
 from __future__ import annotations
 
-import contextlib
 import warnings
 from collections.abc import Iterator
 from typing import Any
@@ -55,6 +54,7 @@ T_TEXTURED = "TexturedSurface"  # CityGML 1.0/2.0 tex:TexturedSurface (local nam
 # Elements an xlink may point at when it stands for a surface.
 T_TEXTURED_TAGS = tuple(f"{{http://www.opengis.net/citygml/texturedsurface/{v}}}TexturedSurface"
                         for v in ("1.0", "2.0"))
+ORIENTED_TAGS = (T_ORIENTABLE, *T_TEXTURED_TAGS)  # surfaces whose orientation may flip
 SURFACE_TAGS = (T_POLYGON, T_COMPOSITE_SURFACE, T_ORIENTABLE, T_MULTI_SURFACE, T_SURFACE,
                 T_TRIANGULATED, *T_TEXTURED_TAGS)
 
@@ -64,26 +64,19 @@ Rings = list[list[int]]  # one surface: exterior ring then interiors (vertex ind
 def _floats(text: str | None, el: etree._Element, path: str | None) -> np.ndarray:
     """Whitespace-separated numbers → float64, parsed in C (``np.fromstring`` text mode).
 
-    fromstring stops at the first bad token with a DeprecationWarning, which the reader turns
-    into an exception for the whole member (:func:`strict_numbers`); we report it as a
-    one-line error naming the element's line.
-    """
-    try:
-        return np.fromstring(text or "", dtype=np.float64, sep=" ")
-    except (ValueError, DeprecationWarning):
-        raise InputError(f"bad number in <{etree.QName(el).localname}>", path,
-                         el.sourceline) from None
-
-
-@contextlib.contextmanager
-def strict_numbers() -> Iterator[None]:
-    """Context in which a bad number in a coordinate list raises instead of warning.
-
-    Entered once per building, not per ring: catch_warnings costs more than parsing a ring.
+    At a bad token recent NumPy raises ValueError, older NumPy (we allow >= 1.26) stops with
+    a DeprecationWarning, made an error here; either way a one-line error naming the
+    element's line. The warnings context costs about as much as parsing a ring, so the hot
+    path (:func:`_parse_all`) checks its result instead and only comes here when that check
+    fails or cannot be made.
     """
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)
-        yield
+        try:
+            return fromstring(text or "", dtype=float64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            raise InputError(f"bad number in <{etree.QName(el).localname}>", path,
+                             el.sourceline) from None
 
 
 def ring_coordinates(ring: etree._Element, path: str | None = None) -> np.ndarray:
@@ -114,7 +107,8 @@ def ring_coordinates(ring: etree._Element, path: str | None = None) -> np.ndarra
 class GeometryBuilder:
     """Vertex store and GML → CityJSON boundary conversion for one cityObjectMember."""
 
-    def __init__(self, member: etree._Element, path: str | None, stats: dict[str, Any]):
+    def __init__(self, member: etree._Element, path: str | None, stats: dict[str, Any],
+                 oriented: bool | None = None):
         self.path = path
         self.stats = stats
         self.chunks: list[np.ndarray] = []
@@ -123,8 +117,11 @@ class GeometryBuilder:
         self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
         self.member = member
         self._index: dict[str, etree._Element] | None = None
-        # any OrientableSurface / TexturedSurface: take the slow, orientation-aware walk
-        self.oriented = next(member.iter(T_ORIENTABLE, *T_TEXTURED_TAGS), None) is not None
+        # any OrientableSurface / TexturedSurface: take the slow, orientation-aware walk.
+        # The streaming reader already knows (it sees their end events), sparing a walk
+        if oriented is None:
+            oriented = next(member.iter(*ORIENTED_TAGS), None) is not None
+        self.oriented = oriented
 
     @property
     def index(self) -> dict[str, etree._Element]:
@@ -159,11 +156,8 @@ class GeometryBuilder:
 
     # surfaces ---------------------------------------------------------------------------
     def _poslist_ring(self, pl: etree._Element) -> list[int] | None:
-        """Ring indices straight from a posList (the common, fast case)."""
-        try:
-            vals = np.fromstring(pl.text or "", dtype=np.float64, sep=" ")
-        except (ValueError, DeprecationWarning):
-            vals = _floats(pl.text, pl, self.path)  # raises the one-line error
+        """Ring indices from a posList that is not a plain list of 3D points."""
+        vals = _floats(pl.text, pl, self.path)
         dim = int(pl.get("srsDimension") or 3)
         if dim != 3 or len(vals) % 3:
             return self._ring(pl.getparent())  # unusual: the general path decides / raises
@@ -175,7 +169,9 @@ class GeometryBuilder:
         GML puts the exterior before the interiors, so when every ring is a posList the
         rings are simply the polygon's posLists in document order.
         """
-        return self._polygon(poly, list(poly.iter(T_POSLIST)), None, reverse)
+        lists = list(poly.iter(T_POSLIST))
+        parsed = _parse_all([lists])
+        return self._polygon(poly, lists, parsed[0] if parsed is not None else None, reverse)
 
     def _polygon(self, poly: etree._Element, lists: list[etree._Element],
                  parsed: list[np.ndarray] | None, reverse: bool = False) -> Rings | None:
@@ -185,13 +181,8 @@ class GeometryBuilder:
             first = True
             for k, pl in enumerate(lists):
                 # _poslist_ring + _add inlined for the common 3D posList ring (hot loop)
-                if parsed is not None:
-                    vals = parsed[k]
-                else:
-                    try:
-                        vals = fromstring(pl.text or "", dtype=float64, sep=" ")
-                    except (ValueError, DeprecationWarning):
-                        vals = _floats(pl.text, pl, self.path)  # raises the one-line error
+                # not parsed: a text _parse_all could not vouch for (strict, raises)
+                vals = parsed[k] if parsed is not None else _floats(pl.text, pl, self.path)
                 n = len(vals)
                 if n % 3 or (pl.get("srsDimension") or "3") != "3":
                     idx = self._poslist_ring(pl)  # unusual: the general path decides / raises
@@ -351,25 +342,31 @@ class GeometryBuilder:
 
 
 def _parse_all(lists: list[list[etree._Element]]) -> list[list[np.ndarray]] | None:
-    """Every posList text of many polygons parsed by one ``np.fromstring`` call, split back
-    per posList (views); None when that cannot be done exactly, and each ring is then parsed
-    on its own (which also raises the one-line error for a bad number).
+    """Every posList text of one or many polygons parsed by one ``np.fromstring`` call, split
+    back per posList (views); None when that cannot be done exactly, and each ring is then
+    parsed on its own by :func:`_floats` (which also raises the one-line error).
 
-    The texts are joined with ``nan`` separators: a text holding a nan of its own shows up
-    as a wrong separator count. Saves the per-call cost of ~15 separate parses per building.
+    The texts are joined with ``nan`` separators and one more ``nan`` closes the last: with
+    no other ``n`` in any text (no nan/inf of their own), a full parse gives exactly one nan
+    per text and ends with one, while a bad token raises (recent NumPy) or stops fromstring
+    early (older NumPy: a DeprecationWarning, left to the default filters), and so loses at
+    least the closing nan.
+    Saves the per-call cost of ~15 separate parses per building, and a warnings context.
     """
     texts = [pl.text or "" for ls in lists for pl in ls]
-    if len(texts) < 2:
+    if not texts:
+        return None
+    joined = " nan ".join(texts) + " nan"
+    if joined.count("n") != 2 * len(texts):
         return None
     try:
-        flat = fromstring(" nan ".join(texts), dtype=float64, sep=" ")
-    except (ValueError, DeprecationWarning):
+        flat = fromstring(joined, dtype=float64, sep=" ")
+    except (ValueError, DeprecationWarning):  # DeprecationWarning: filters made it an error
         return None
     seps = np.flatnonzero(np.isnan(flat))
-    if len(seps) != len(texts) - 1:
+    if len(seps) != len(texts) or seps[-1] != len(flat) - 1:
         return None
     bounds = seps.tolist()
-    bounds.append(len(flat))
     out: list[list[np.ndarray]] = []
     a = 0
     k = 0
@@ -386,21 +383,21 @@ def _parse_all(lists: list[list[etree._Element]]) -> list[list[np.ndarray]] | No
 
 def semantics(values: list[Any]) -> dict[str, Any] | None:
     """CityJSON semantics for nested per-surface type lists (None where no type is known)."""
-    types: list[str] = []
-
-    def index(v: Any) -> Any:
-        if isinstance(v, list):
-            return [index(x) for x in v]
-        if v is None:
-            return None
-        if v not in types:
-            types.append(v)
-        return types.index(v)
-
-    mapped = index(values)
+    types: dict[str, int] = {}  # type → its index, in first-seen order
+    mapped = _semantic_values(values, types)
     if not types:
         return None
     return {"surfaces": [{"type": t} for t in types], "values": mapped}
+
+
+def _semantic_values(values: list[Any], types: dict[str, int]) -> list[Any]:
+    """``values`` with every type replaced by its index in ``types`` (added when new).
+
+    A module-level function, not a closure: a self-referencing nested function is a
+    reference cycle per call, i.e. garbage only the cyclic GC can free.
+    """
+    return [_semantic_values(v, types) if isinstance(v, list)
+            else None if v is None else types.setdefault(v, len(types)) for v in values]
 
 
 def canonical_ids(verts: np.ndarray, tol: float) -> np.ndarray:

@@ -22,13 +22,13 @@ from cityweaver.citygml.attributes import AttributeReader, address_text, is_uro
 from cityweaver.citygml.geometry import (
     GML,
     GML_ID,
+    ORIENTED_TAGS,
     T_POLYGON,
     T_SURFACE_MEMBER,
     XLINK_HREF,
     GeometryBuilder,
     ShellChecker,
     semantics,
-    strict_numbers,
 )
 from cityweaver.citygml.sources import GMLSource, expand_inputs
 from cityweaver.cityjson.model import Feature
@@ -49,8 +49,11 @@ GEN_NS = {f"http://www.opengis.net/citygml/generics/{v}" for v in CITYGML_VERSIO
 APP_NS = [f"http://www.opengis.net/citygml/appearance/{v}" for v in CITYGML_VERSIONS]
 MEMBER_TAGS = [f"{{{ns}}}cityObjectMember" for ns in CORE_NS] + [f"{{{GML}}}featureMember"]
 # appearance is not converted: its (often file-sized) members are dropped as they are read
-ITER_TAGS = MEMBER_TAGS + [f"{{{GML}}}Envelope"] + [
-    f"{{{ns}}}{tag}" for ns in APP_NS for tag in ("appearanceMember", "surfaceDataMember")]
+DROPPED_TAGS = [f"{{{ns}}}{tag}" for ns in APP_NS
+                for tag in ("appearanceMember", "surfaceDataMember")]
+# Orientable/TexturedSurface events only flag the member they are in (rare; see _iter_source)
+ITER_TAGS = MEMBER_TAGS + [f"{{{GML}}}Envelope"] + DROPPED_TAGS + list(ORIENTED_TAGS)
+_ORIENTED = frozenset(ORIENTED_TAGS)
 CJ_TYPES = {"Building": "Building", "BuildingPart": "BuildingPart",
             "BuildingInstallation": "BuildingInstallation"}
 SEMANTIC_TYPES = {"RoofSurface", "WallSurface", "GroundSurface", "ClosureSurface",
@@ -195,8 +198,12 @@ class CityGMLStream:
                 fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
                 load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True,
                 remove_blank_text=True)  # no whitespace nodes: less to build, walk, free
+            oriented = False  # an Orientable/TexturedSurface ended since the last member
             try:
                 for _, el in context:
+                    if el.tag in _ORIENTED:  # kept in the tree: it is inside a member
+                        oriented = True
+                        continue
                     if _local(el.tag) == "Envelope":
                         if srs is None and el.get("srsName"):
                             srs = self._parse_srs(el.get("srsName"), source, el.sourceline)
@@ -206,7 +213,8 @@ class CityGMLStream:
                     if el.tag in MEMBER_TAGS:
                         if srs is None:
                             srs = self._srs_in(el, source)
-                        yield from self._member(el, source, srs, attrs, counter)
+                        yield from self._member(el, source, srs, attrs, counter, oriented)
+                        oriented = False
                     _release(el)
             except etree.XMLSyntaxError as e:
                 raise InputError(f"malformed XML: {e.msg}", source.name, e.lineno) from None
@@ -226,7 +234,8 @@ class CityGMLStream:
 
     # per member ----------------------------------------------------------------------------------
     def _member(self, member: etree._Element, source: GMLSource, srs: SourceCRS | None,
-                attrs: AttributeReader, counter: list[int]) -> Iterator[Feature]:
+                attrs: AttributeReader, counter: list[int],
+                oriented: bool) -> Iterator[Feature]:
         for child in member:
             if not isinstance(child.tag, str):
                 continue
@@ -236,10 +245,9 @@ class CityGMLStream:
             if srs is None:
                 raise InputError("no srsName on the envelope or the geometry; give the CRS "
                                  "with --crs-override EPSG:N", source.name, child.sourceline)
-            geom = GeometryBuilder(child, source.name, self.stats)
+            geom = GeometryBuilder(child, source.name, self.stats, oriented)
             conv = _Converter(geom, attrs, self.lod, self.stats, source.name, counter)
-            with strict_numbers():
-                root_id = conv.convert(child, "Building", None)
+            root_id = conv.convert(child, "Building", None)
             objects = conv.objects
             verts = geom.vertices()
             verts = self._project(verts, srs, objects[root_id], source)
@@ -292,6 +300,54 @@ class CityGMLStream:
         self.stats["open_shells"] += new_shells
         self.stats["duplicate_points"] += new_dups
         self.stats["geometry_problems"] += new_shells + new_dups
+
+
+# What _Converter._property does with a property element (plain ints: an Enum member
+# lookup costs more than the dispatch it would name)
+(P_URO, P_GEN, P_GEOM, P_BOUNDED, P_ATTR, P_CHILDREN, P_TEXT, P_ADDRESS, P_SKIPPED, P_UNKNOWN,
+ P_IGNORED) = range(11)
+# P_GEOM arg: (LoD, geometry kind); P_ATTR: a bldg/core thematic attribute (or unknown, says
+# AttributeReader); P_CHILDREN arg: the child object's local name; P_TEXT: gml:name /
+# gml:description (arg: the attribute name); P_IGNORED: gml:boundedBy (the envelope)
+
+
+_PROP_KIND: dict[str, tuple[int, Any]] = {}  # property tag → (P_*, arg); few distinct tags
+
+
+def _prop_kind(tag: str) -> tuple[int, Any]:
+    """Classify a property tag once, so the per-element dispatch is one dict lookup."""
+    ns, name = _split(tag)
+    kind: tuple[int, Any] = (P_UNKNOWN, None)
+    if ns in BLDG_NS:
+        m = _geom_prop(name)
+        if m:
+            skip = m.group(2) in ("MultiCurve", "TerrainIntersection", "ImplicitRepresentation")
+            kind = (P_SKIPPED, None) if skip else (P_GEOM, (int(m.group(1)), m.group(2)))
+        elif name == "boundedBy":
+            kind = (P_BOUNDED, None)
+        elif name == "consistsOfBuildingPart":
+            kind = (P_CHILDREN, "BuildingPart")
+        elif name == "outerBuildingInstallation":
+            kind = (P_CHILDREN, "BuildingInstallation")
+        elif name == "address":
+            kind = (P_ADDRESS, None)
+        else:
+            kind = (P_SKIPPED, None) if name in SKIPPED else (P_ATTR, None)
+    elif ns == GML:
+        if name in ("name", "description"):
+            kind = (P_TEXT, name)
+        elif name == "boundedBy":
+            kind = (P_IGNORED, None)
+    elif ns in GEN_NS:
+        kind = (P_GEN, None)
+    elif is_uro(ns):
+        kind = (P_URO, None)
+    elif ns in CORE_NS:
+        kind = (P_SKIPPED, None) if name in SKIPPED else (P_ATTR, None)
+    elif "/appearance/" in ns:
+        kind = (P_SKIPPED, None)
+    _PROP_KIND[tag] = kind
+    return kind
 
 
 def _release(el: etree._Element) -> None:
@@ -383,52 +439,34 @@ class _Converter:
                   geoms: dict[int, list[tuple[str, etree._Element]]],
                   bounded: list[etree._Element],
                   children: list[tuple[etree._Element, str]]) -> None:
-        ns, name = _split(child.tag)
-        if ns in BLDG_NS:
-            m = _geom_prop(name)
-            if m:
-                kind = m.group(2)
-                if kind in ("MultiCurve", "TerrainIntersection", "ImplicitRepresentation"):
-                    self.stats["skipped_elements"] += 1
-                else:
-                    geoms.setdefault(int(m.group(1)), []).append((kind, child))
-            elif name == "boundedBy":
-                bounded.extend(c for c in child if isinstance(c.tag, str))
-            elif name == "consistsOfBuildingPart":
-                children += [(c, "BuildingPart") for c in child
-                             if isinstance(c.tag, str) and _local(c.tag) == "BuildingPart"]
-            elif name == "outerBuildingInstallation":
-                children += [(c, "BuildingInstallation") for c in child
-                             if isinstance(c.tag, str)
-                             and _local(c.tag) == "BuildingInstallation"]
-            elif name == "address":
-                for a in child:
-                    if isinstance(a.tag, str):
-                        obj.setdefault("address", []).append(address_text(a))
-            elif name in SKIPPED:
-                self.stats["skipped_elements"] += 1
-            elif not self.attrs.bldg(child, attributes):
-                self._unknown(child)
-        elif ns == GML:
-            if name in ("name", "description"):
-                text = (child.text or "").strip()
-                if text:
-                    attributes[name] = text if name not in attributes else \
-                        f"{attributes[name]}; {text}"
-            elif name != "boundedBy":
-                self._unknown(child)
-        elif ns in GEN_NS:
-            self.attrs.generic(child, attributes)
-        elif is_uro(ns):
+        tag = child.tag
+        what, arg = _PROP_KIND.get(tag) or _prop_kind(tag)
+        if what == P_URO:
             self.attrs.uro(child, attributes)
-        elif ns in CORE_NS:
-            if name in SKIPPED:
-                self.stats["skipped_elements"] += 1
-            elif not self.attrs.bldg(child, attributes):
+        elif what == P_GEN:
+            self.attrs.generic(child, attributes)
+        elif what == P_GEOM:
+            geoms.setdefault(arg[0], []).append((arg[1], child))
+        elif what == P_BOUNDED:
+            bounded.extend(c for c in child if isinstance(c.tag, str))
+        elif what == P_ATTR:
+            if not self.attrs.bldg(child, attributes):
                 self._unknown(child)
-        elif "/appearance/" in ns:
+        elif what == P_CHILDREN:  # BuildingPart / BuildingInstallation (arg: local name)
+            children += [(c, arg) for c in child
+                         if isinstance(c.tag, str) and _local(c.tag) == arg]
+        elif what == P_TEXT:
+            text = (child.text or "").strip()
+            if text:
+                attributes[arg] = text if arg not in attributes else \
+                    f"{attributes[arg]}; {text}"
+        elif what == P_ADDRESS:
+            for a in child:
+                if isinstance(a.tag, str):
+                    obj.setdefault("address", []).append(address_text(a))
+        elif what == P_SKIPPED:
             self.stats["skipped_elements"] += 1
-        else:
+        elif what == P_UNKNOWN:
             self._unknown(child)
 
     def _unknown(self, el: etree._Element) -> None:
