@@ -23,6 +23,7 @@ import hashlib
 import math
 import sys
 import time
+import warnings
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import asdict, dataclass, field
@@ -262,7 +263,11 @@ def _open_images(path: Path) -> Any:
         from cityweaver.imagery.tiles import TileIndex
     except ImportError as e:
         raise InputError(f"imagery support is not available ({e})", str(path)) from e
-    index = TileIndex(Path(path))
+    with warnings.catch_warnings():  # reported below, one line per broken image
+        warnings.simplefilter("ignore")
+        index = TileIndex(Path(path))
+    for msg in index.unreadable:
+        print(f"cityweaver: warning: {msg}; that image is ignored", file=sys.stderr)
     if not len(index):
         raise InputError("no placed image tiles (world file, GeoTIFF or mesh-code name)",
                          str(path))

@@ -144,5 +144,13 @@ def test_images_missing_or_broken_are_warnings_not_failures(tmp_path, random_mod
     res = CliRunner().invoke(main, ["generate", src, "--images", str(tiles), *args,
                                     "-o", str(tmp_path / "b.city.json")], catch_exceptions=False)
     assert res.exit_code == 0, res.output
-    assert "broken.png: cannot read image" in res.output and "without images" in res.output
+    assert "broken.png: cannot read image" in res.output and "that image is ignored" in res.output
     assert validate_file(tmp_path / "b.city.json") == []
+    # the broken file does not hide a good tile beside it: the building gets its image
+    _tile(tiles, "good", 495.0, 715.0)
+    res = CliRunner().invoke(main, ["generate", src, "--images", str(tiles), *args,
+                                    "-o", str(tmp_path / "c.city.json")], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    assert "broken.png: cannot read image" in res.output
+    assert "no tile covers it" not in res.output and "had no image" not in res.output
+    assert validate_file(tmp_path / "c.city.json") == []

@@ -224,6 +224,7 @@ class TileIndex:
     cache_size: int = 4
     tiles: list[Tile] = field(default_factory=list)
     unplaced: list[Path] = field(default_factory=list)
+    unreadable: list[str] = field(default_factory=list)  # one message per broken image
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
@@ -232,8 +233,15 @@ class TileIndex:
         self.crs = parse_crs(self.crs)
         for p in sorted(self.root.rglob("*")):
             if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file():
-                tile = open_tile(p, self.crs)
+                try:
+                    tile = open_tile(p, self.crs)
+                except InputError as e:  # one broken file must not hide the other tiles
+                    self.unreadable.append(str(e))
+                    continue
                 (self.tiles.append(tile) if tile else self.unplaced.append(p))
+        if self.unreadable:
+            warnings.warn(f"{len(self.unreadable)} unreadable image(s) in {self.root} are "
+                          f"ignored, e.g. {self.unreadable[0]}", stacklevel=2)
         if self.unplaced:
             warnings.warn(f"{len(self.unplaced)} image(s) in {self.root} have no world file, "
                           f"GeoTIFF tags or mesh-code name and are ignored", stacklevel=2)
