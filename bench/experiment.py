@@ -465,6 +465,8 @@ def run_method(name: str, areas: list[Area], settings: dict[str, Any] | str, sam
     results = run_pieces(round_robin(areas), settings, out / "generated", _slug(name),
                          t0 + budget, jobs)
     run = Run("", time.perf_counter() - t0, cpu_seconds=children_cpu() - cpu0)
+    rank = {a.name: i for i, a in enumerate(areas)}
+    results.sort(key=lambda r: (rank[r.piece.area], r.piece.index))  # rows in file order
     pairs = []
     for r in results:
         run.total[r.piece.area] = run.total.get(r.piece.area, 0) + r.piece.buildings
