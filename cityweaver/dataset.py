@@ -49,7 +49,7 @@ from cityweaver.model.tokenizer import GROUND, OTHER, PAD, ROOF, WALL, MeshToken
 
 CITYWEAVER_DATASET_VERSION = 1
 SHARD_SIZE = 512
-MAX_SKIP_EXAMPLES = 200
+MAX_SKIP_EXAMPLES = 40  # per skip reason, so that rare reasons are not crowded out
 ID_LEN, SOURCE_LEN, AREA_LEN = 96, 32, 64
 BUILDING_SUFFIXES = (".gml", ".xml", ".zip", ".json", ".jsonl", ".cjseq")
 # path keywords → source label (first match wins); others fall back to the parent folder name
@@ -368,7 +368,7 @@ class _Build:
 
     def skip(self, reason: str, fid: str, path: str) -> None:
         self.skipped[reason] += 1
-        if len(self.skip_examples) < MAX_SKIP_EXAMPLES:
+        if self.skipped[reason] <= MAX_SKIP_EXAMPLES:
             self.skip_examples.append({"id": fid, "file": path, "reason": reason})
 
     def run_file(self, path: str) -> None:
