@@ -52,35 +52,38 @@ def _normalise_prompt(p: np.ndarray) -> np.ndarray:
 
 
 class _Rules:
-    """The per-step vocabulary masks of the constraints (same slot for every row)."""
+    """The per-step vocabulary masks of the constraints (same slot for every row), as banned
+    sets (True = not allowed) so that a step applies them with one ``masked_fill``."""
 
     def __init__(self, model: MeshGenerator, device: torch.device) -> None:
         cfg = model.cfg
         v = cfg.vocab_size
-        self.axis_masks = torch.zeros(3, v, dtype=torch.bool, device=device)
+        axis = torch.zeros(3, v, dtype=torch.bool, device=device)
         for a in range(3):
             start = N_SPECIAL + (a * cfg.bins if cfg.tokenizer_mode == "axis" else 0)
-            self.axis_masks[a, start:start + cfg.bins] = True
-        self.eos_only = torch.zeros(v, dtype=torch.bool, device=device)
-        self.eos_only[EOS] = True
-        self.coord_or_eos = self.axis_masks[0] | self.eos_only
+            axis[a, start:start + cfg.bins] = True
+        eos = torch.zeros(v, dtype=torch.bool, device=device)
+        eos[EOS] = True
+        self.not_axis = ~axis
+        self.not_eos = ~eos
+        self.not_x_or_eos = ~(axis[0] | eos)
 
-    def allowed(self, k: int, cap: int, gen: torch.Tensor) -> torch.Tensor:
-        """(B, V) allowed tokens for generated position k given the tokens so far (B, k)."""
+    def banned(self, k: int, cap: int, gen: torch.Tensor) -> torch.Tensor:
+        """(B, V) tokens banned at generated position k given the tokens so far (B, k)."""
         slot = k % 9
         if k >= cap:
-            return self.eos_only.expand(gen.shape[0], -1)
-        base = self.coord_or_eos if (slot == 0 and k > 0) else self.axis_masks[slot % 3]
-        allowed = base.expand(gen.shape[0], -1)
-        if slot in (5, 8):
-            allowed = allowed.clone()
+            return self.not_eos.expand(gen.shape[0], -1)
+        base = self.not_x_or_eos if (slot == 0 and k > 0) else self.not_axis[slot % 3]
+        banned = base.expand(gen.shape[0], -1)
+        if slot in (5, 8):  # the z completing a vertex equal to an earlier one of the face
+            banned = banned.clone()
             face = gen[:, k - slot:]  # (B, slot) tokens of the current face
             xy = face[:, slot - 2:slot]
             for prev in range(slot // 3):
-                same = (face[:, 3 * prev:3 * prev + 2] == xy).all(1)
-                rows = torch.nonzero(same).flatten()
-                allowed[rows, face[rows, 3 * prev + 2]] = False
-        return allowed
+                same = (face[:, 3 * prev:3 * prev + 2] == xy).all(1, keepdim=True)
+                z = face[:, 3 * prev + 2:3 * prev + 3]
+                banned.scatter_(1, z, banned.gather(1, z) | same)
+        return banned
 
 
 def _top_p(logits: torch.Tensor, top_p: float, temperature: float,
@@ -180,9 +183,8 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
     gen_toks = torch.zeros((b, cap + 1), dtype=torch.long, device=device)  # filled column-wise
     logits = _forward(dec, seq, memory, pad, valid, padded, cache, 0)
     for k in range(cap + 1):
-        allowed = rules.allowed(k, cap, gen_toks[:, :k])
-        nxt = _top_p(logits.float().masked_fill(~allowed, float("-inf")), top_p, temperature,
-                     gen)
+        banned = rules.banned(k, cap, gen_toks[:, :k])
+        nxt = _top_p(logits.float().masked_fill(banned, float("-inf")), top_p, temperature, gen)
         gen_toks[:, k] = nxt
         done = nxt == EOS
         if bool(done.any()):

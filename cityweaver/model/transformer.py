@@ -292,10 +292,13 @@ class MeshDecoder(nn.Module):
                             blk.ln1.eps)
 
     def rope_table(self, length: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """cos/sin (length, head_dim/2) for positions 0..length-1, the values of
-        :func:`rope_tables` (same product and rounding), looked up by :meth:`decode_step`."""
+        """cos and signed sin (length, head_dim) for positions 0..length-1, looked up by
+        :meth:`decode_step`: the values of :func:`rope_tables` repeated per (even, odd) pair,
+        sin negated on the even element, so that the rotation is ``x * cos + swap(x) * sin``
+        (two products and one sum per element, the very roundings of :func:`apply_rope`)."""
         ang = torch.arange(length, device=self.inv_freq.device).float()[:, None] * self.inv_freq
-        return ang.cos(), ang.sin()
+        sin = ang.sin()
+        return ang.cos().repeat_interleave(2, -1), torch.stack((-sin, sin), -1).flatten(-2)
 
     def decode_step(self, tokens: torch.Tensor, slot: int, positions: torch.Tensor,
                     cache: KVCache, mask: torch.Tensor | None = None,
@@ -369,12 +372,10 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     hd = d // n_heads
     h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
     qkv = torch.addmm(p.qkv_b, h, p.qkv_wt).view(b, 3, n_heads, 1, hd)
-    if cos_sin is not None:  # q and k rotated together: apply_rope's arithmetic
-        pairs = qkv[:, :2].unflatten(-1, (hd // 2, 2))
-        x1, x2 = pairs[..., 0], pairs[..., 1]
-        cos, sin = cos_sin
-        qk = torch.stack((x1 * cos - x2 * sin, x1 * sin + x2 * cos), dim=-1).flatten(-2)
-        q, k = qk.unbind(1)
+    if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
+        qk = qkv[:, :2]
+        swapped = qk.unflatten(-1, (hd // 2, 2)).flip(-1).flatten(-2)
+        q, k = (qk * cos_sin[0] + swapped * cos_sin[1]).unbind(1)
     else:
         q, k = qkv[:, 0], qkv[:, 1]
     lc.k[:, :, start:start + 1] = k
