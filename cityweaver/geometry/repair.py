@@ -260,14 +260,15 @@ def repair_geometry(geometry: dict[str, Any], vertices: np.ndarray, snap: float 
     values = _shell_values(g)
     inserted, added = 0, []
     for k, shell in enumerate(shells):
-        polys = [[remap[np.asarray(r, np.int64)] for r in s] for s in shell]
-        rep = repair_shell(pts, [[_drop_repeats(r) for r in p] for p in polys], tol)
+        polys = [[_drop_repeats(remap[np.asarray(r, np.int64)]) for r in s] for s in shell]
+        rep = repair_shell(pts, polys, tol)
         if not rep.changed:
             continue
         inserted += rep.t_junctions
-        if rep.t_junctions:
-            for s, p in zip(shell, rep.polygons):
-                s[:] = [original[r].tolist() for r in p]
+        for s, before, after in zip(shell, polys, rep.polygons):
+            for i, (r0, r1) in enumerate(zip(before, after)):
+                if len(r1) != len(r0):  # only rings that got vertices are rewritten
+                    s[i] = original[r1].tolist()
         for ring, stype in rep.filled:
             shell.append([original[ring].tolist()])
             if values is not None:
