@@ -323,6 +323,7 @@ class BuildOptions:
     images: str | None = None
     images_crs: str | None = None
     max_faces: int | None = None  # None: as many as fit the model's context (face_cap)
+    max_len: int = MAX_LEN  # the context of the model to train (4096 for the base config)
     split: float = 0.9
     bins: int = 128
     mode: str = "axis"
@@ -357,7 +358,7 @@ class _Build:
         self.codes_fatal: Counter = Counter()
         self.validator_missing = False
         self.validator_note = ""
-        self.cap = face_cap(opts.max_faces)
+        self.cap = face_cap(opts.max_faces, opts.max_len)
         self.repair_tried = 0
         self.repair_failed: Counter = Counter()
         self.repair_counts: Counter = Counter()
@@ -583,7 +584,7 @@ def _manifest(b: _Build, opts: BuildOptions, seconds: float) -> dict[str, Any]:
         "max_faces": b.cap,
         "max_faces_rule": (f"at most {b.cap} triangles kept by the tokenizer (after its "
                            "degenerate and duplicate triangles are dropped): --max-faces "
-                           f"{opts.max_faces}, never more than a context of {MAX_LEN} tokens "
+                           f"{opts.max_faces}, never more than a context of {opts.max_len} tokens "
                            "holds (BOS + 9 a triangle + SEP + EOS)"),
         "split": {"train_share": opts.split, "by": "area (PLATEAU mesh code, else source file)",
                   "areas": b.splits},

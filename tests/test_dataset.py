@@ -289,6 +289,7 @@ def test_face_cap_follows_the_model_context(samples) -> None:
     assert MAX_LEN == ModelConfig().max_len
     assert face_cap(None) == (MAX_LEN - 3) // 9 == 227
     assert face_cap(200) == 200 and face_cap(10_000) == 227
+    assert face_cap(None, 4096) == 454 and face_cap(300, 4096) == 300  # the base config
     tok = MeshTokenizer(128)
     kept_of = lambda m: int(tok.encode_mesh(m).n_groups.sum())
     mesh = max((m for m in _meshes_by_id(sorted(samples.glob("*.gml"))).values()
