@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from cityweaver.cityjson import read_cityjson
 from cityweaver.geometry import (
+    SNAP_TOLERANCE,
     SURFACE_GROUND,
     SURFACE_ROOF,
     SURFACE_WALL,
@@ -178,3 +179,28 @@ def test_two_separate_boxes_are_two_components():
     assert m.n_components == 2
     assert np.bincount(m.components).tolist() == [12, 12]
     assert footprint(m).area == pytest.approx(8.0)
+
+
+@settings(max_examples=30, deadline=None)
+@given(sizes=st.lists(st.integers(1, 40), min_size=1, max_size=6),
+       scale=st.sampled_from([0.0005, 0.002, 1.0, 300.0]),
+       offset=st.floats(-4e6, 4e6), seed=st.integers(0, 2**31 - 1))
+def test_snap_groups_equals_one_group_at_a_time(sizes, scale, offset, seed):
+    """Snapping many groups in one call (the validator's batches) gives, group by group, what
+    snapping each group alone gives: same merged points in the same order, same mapping, and
+    points of different groups never merge even where they coincide."""
+    from cityweaver.geometry.mesh import snap_groups
+
+    rng = np.random.default_rng(seed)
+    base = rng.normal(size=(max(sizes), 3)) * scale + offset
+    groups = [base[rng.integers(0, len(base), n)] for n in sizes]  # repeats and shared points
+    merged, inv = snap_groups(np.concatenate(groups), np.repeat(np.arange(len(sizes)), sizes),
+                              SNAP_TOLERANCE)
+    m0, i0 = 0, 0
+    for g in groups:
+        alone, inv_alone = snap_groups(g, np.zeros(len(g), np.int64), SNAP_TOLERANCE)
+        assert np.array_equal(merged[m0:m0 + len(alone)], alone)
+        assert np.array_equal(inv[i0:i0 + len(g)] - m0, inv_alone)
+        assert np.abs(g - alone[inv_alone]).max() <= SNAP_TOLERANCE * (1 + 1e-6)  # one cell
+        m0, i0 = m0 + len(alone), i0 + len(g)
+    assert m0 == len(merged)

@@ -17,7 +17,7 @@ from cityweaver.cityjson.model import Feature, ListStream
 from cityweaver.cityjson.schema import validate_file
 from cityweaver.geometry import SURFACE_WALL, flatten_geometry, footprint, mesh_from_feature
 from cityweaver.quality.breakage import _outer_walls, _wall_frame
-from cityweaver.quality.validate import validate_feature
+from cityweaver.quality.validate import validate_feature, validate_features
 from cityweaver.sources import open_buildings
 
 OSAKA = "52350301_bldg_6697_op.gml"
@@ -220,3 +220,25 @@ def test_cityjson_11_upgraded_on_read(corpus, tmp_path):
     parts = [o for ln in lines[1:] for o in ln["CityObjects"].values()
              if o["type"] == "BuildingPart"]
     assert parts and all("cw_errors" in o["attributes"] for o in parts)
+
+
+def test_batch_reports_equal_one_by_one(osaka, corpus):
+    """validate_features on a batch (what the CLI runs, BATCH buildings at a time) reports
+    every building exactly as validate_feature does alone: real PLATEAU buildings plus
+    Vienna's parts (geometries sharing rings) and Rotterdam's open shells in one batch."""
+    feats = osaka + list(open_buildings([corpus / "cityjson/vienna/vienna.jsonl"]))[:15] \
+        + list(open_buildings(sorted((corpus / "cityjson/rotterdam").glob("*.json"))))[:30]
+    batch = validate_features(feats)
+    assert sum(r is not None for r in batch) > 60
+    codes = set()
+    for f, b in zip(feats, batch):
+        one = validate_feature(f)
+        assert (b is None) == (one is None)
+        if one is not None:
+            assert b.as_dict() == one.as_dict()
+            assert b.measures.keys() == one.measures.keys()
+            for k, m in one.measures.items():
+                for name, v in m.items():
+                    assert np.array_equal(b.measures[k][name], v, equal_nan=True)
+            codes |= set(one.codes)
+    assert len(codes) >= 3  # the batch mixes valid and invalid buildings
