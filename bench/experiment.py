@@ -72,6 +72,7 @@ BUILDING_TYPES = ("Building", "BuildingPart")
 
 METHODS = ("model (full)", "model, unified vocabulary", "model, no image", "model, one round",
            "procedural", "lod1")
+BASELINE = "procedural"  # what a row measured on a subset is compared with, on that subset
 # cheap methods first, so the time they leave passes on to the model rows
 RUN_ORDER = ("lod1", "procedural", "model, one round", "model (full)", "model, no image",
              "model, unified vocabulary")
@@ -547,28 +548,40 @@ def results_table(runs: dict[str, Run], areas: list[Area]) -> str:
     return "\n".join(lines)
 
 
+def baseline_on_same(run: Run, baseline: Run | None) -> str:
+    """The baseline's RMSE over exactly the buildings ``run`` was measured on: what a row that
+    ran out of time (measured on a subset) is to be compared with."""
+    if baseline is None or isinstance(baseline.evaluation, str):
+        return "–"
+    assert not isinstance(run.evaluation, str)
+    ids = {r["id"] for r in run.evaluation.pairs()}
+    rows = [r for r in baseline.evaluation.pairs() if r["id"] in ids]
+    return _cell(ev.summarise(rows).get("rmse"))
+
+
 def overall_table(runs: dict[str, Run]) -> str:
     """One row per method over all areas: the table to quote (README), like Table 1's rows."""
     head = ["method", "buildings", "RMSE (m) mean / median", "BMQI mean / median", "valid",
-            "model fallbacks (objects)", "generation s", "generation CPU s", "within budget"]
+            "model fallbacks (objects)", "generation s", "generation CPU s",
+            f"{BASELINE} RMSE on the same buildings", "within budget"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, run in runs.items():
         if isinstance(run.evaluation, str):
             lines.append(f"| {name} | – | not available: {run.evaluation} | – | – | – | "
-                         f"{run.seconds:.0f} | {run.cpu_seconds:.0f} | – |")
+                         f"{run.seconds:.0f} | {run.cpu_seconds:.0f} | – | – |")
             continue
         s = run.evaluation.summary()["overall"]
         lines.append("| " + " | ".join([
             name, f"{s['pairs']} / {s['ground_truth_lod2']}", _cell(s.get("rmse")),
             _cell(s.get("bmqi_generated")), _cell(s.get("valid_generated"), "{:.0%}"),
             str(run.fallbacks), f"{run.seconds:.0f}", f"{run.cpu_seconds:.0f}",
-            run.coverage()]) + " |")
+            baseline_on_same(run, runs.get(BASELINE)), run.coverage()]) + " |")
     gt = next((r.evaluation.summary()["overall"] for r in runs.values()
                if not isinstance(r.evaluation, str)), None)
     if gt is not None:
         lines.append(f"| (ground truth itself) | {gt['ground_truth_lod2']} | 0 | "
                      f"{_cell(gt.get('bmqi_ground_truth'))} | "
-                     f"{_cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – | – | – |")
+                     f"{_cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – | – | – | – |")
     return "\n".join(lines)
 
 
@@ -688,7 +701,8 @@ def budget_note(args: argparse.Namespace) -> str:
             f"first, time a method leaves unused passes on to the next); generate calls of up "
             f"to {args.chunk} buildings, {args.jobs} at a time, taken round-robin over the areas, so a "
             "method out of time has the first buildings of every area, the same buildings for "
-            "every method; its row says 'k of n' under 'within budget' and is measured on those")
+            "every method; its row says 'k of n' under 'within budget' and is measured on those, "
+            f"beside the {BASELINE} RMSE on the same buildings")
 
 
 def run_methods(wanted: list[str], areas: list[Area], args: argparse.Namespace,

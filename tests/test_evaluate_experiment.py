@@ -86,6 +86,7 @@ def test_pieces_round_robin_and_partial_rows(corpus: Path, tmp_path: Path) -> No
     for a in areas:
         assert [p.buildings for p in a.pieces] == [2, 2, 1]
     broken = areas[1].pieces[2]
+    whole = broken.input.read_text()
     broken.input.write_text("not json")
     run = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 600.0)
     assert run.coverage() == "9 of 10" and run.coverage(areas[0].name) == "all"
@@ -96,6 +97,13 @@ def test_pieces_round_robin_and_partial_rows(corpus: Path, tmp_path: Path) -> No
     table = exp.overall_table({"procedural": run})
     assert table.splitlines()[2].startswith("| procedural | 9 / 10 |")
     assert table.splitlines()[2].endswith("| 9 of 10 |")
+    # the complete baseline measured on the partial row's 9 buildings gives that row's figures
+    broken.input.write_text(whole)
+    full = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 600.0)
+    assert full.coverage() == "all"
+    part_rmse = exp._cell(run.evaluation.summary()["overall"]["rmse"])
+    assert exp.baseline_on_same(run, full) == part_rmse
+    assert exp._cell(full.evaluation.summary()["overall"]["rmse"]) != part_rmse
     late = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 0.0)
     assert late.evaluation == "0 of 10 buildings generated within the 0 s time budget"
     assert late.coverage() == "0 of 10"
