@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import os
 import sys
 import tempfile
 import time
@@ -99,9 +100,9 @@ def run_one(path: Path, args) -> dict:
     gen.warn = lambda msg: None
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.city.json"
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         write_stream(gen, str(out))
-        seconds = time.perf_counter() - t0
+        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
         schema = validate_file(out)
         doc = json.loads(out.read_text())
     lod2_back = sum(1 for oid in src.lod2 if any(
@@ -113,7 +114,7 @@ def run_one(path: Path, args) -> dict:
             "buildings": gen.summary.buildings, "failed": gen.summary.failed,
             "had_lod2": len(src.lod2), "lod2_regenerated": lod2_back,
             "schema_errors": len(schema), "good": good,
-            "methods": collections.Counter(m for m, _, _ in recs), "seconds": seconds,
+            "methods": collections.Counter(m for m, _, _ in recs), "seconds": seconds, "cpu": cpu,
             "tokens": runner.tokens_generated if runner else 0,
             "sampling_s": runner.sampling_seconds if runner else 0.0,
             "bmqi": [b for _, b, _ in recs if b is not None],
@@ -157,7 +158,7 @@ def main() -> None:
             continue
         print(_line(r), flush=True)
         for k in ("buildings", "failed", "had_lod2", "lod2_regenerated", "schema_errors", "good",
-                  "seconds", "tokens", "sampling_s", "errors"):
+                  "seconds", "cpu", "tokens", "sampling_s", "errors"):
             total[k] += r[k]
         methods.update(r["methods"])
         bmqi += r["bmqi"]
@@ -175,7 +176,9 @@ def main() -> None:
     print("by method: " + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)"
                                     for k, v in sorted(methods.items())))
     print(f"time {total['seconds']:.1f} s, {total['buildings'] / max(total['seconds'], 1e-9):.1f} "
-          "buildings/s (one CPU process)")
+          f"buildings/s (one CPU process); CPU time {total['cpu']:.1f} s, "
+          f"{total['buildings'] / max(total['cpu'], 1e-9):.1f} buildings per CPU-s "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
     if total["tokens"]:
         print(f"model: {total['tokens']} tokens in {total['sampling_s']:.1f} s sampling = "
               f"{total['tokens'] / max(total['sampling_s'], 1e-9):.0f} tokens/s in the loop")
