@@ -127,8 +127,10 @@ class GeometryBuilder:
     def index(self) -> dict[str, etree._Element]:
         """gml:id → surface element of the member, built on the first xlink only."""
         if self._index is None:
-            self._index = {gid: el for el in self.member.iter(*SURFACE_TAGS)
-                           if (gid := el.get(GML_ID))}
+            index = {el.get(GML_ID): el for el in self.member.iter(*SURFACE_TAGS)}
+            index.pop(None, None)  # dropped afterwards: cheaper than a test per element
+            index.pop("", None)
+            self._index = index
         return self._index
 
     # vertices --------------------------------------------------------------------------
@@ -298,28 +300,40 @@ class GeometryBuilder:
         # hot path: one flat loop (no generator layers) over the polygons in document order,
         # then all their posLists parsed with one call (:meth:`_parse_all`)
         nodes: list[etree._Element] = []
+        gids: list[str | None | bool] = []  # a polygon's id where known (False: not looked up)
+        index = None  # self.index, fetched (and built) at the first xlink only
         for node in prop.iter(T_POLYGON, T_SURFACE_MEMBER, T_TRIANGLE):
             if node.tag == T_SURFACE_MEMBER:
                 href = node.get(XLINK_HREF)
                 if href is None or len(node):
                     continue
-                target = self.index.get(href.lstrip("#"))
+                if index is None:
+                    index = self.index
+                gid = href.lstrip("#")
+                target = index.get(gid)
                 if target is None:
                     self.stats["geometry_problems"] += 1
                     self.stats["unresolved_xlinks"] += 1
                     continue
                 if target.tag != T_POLYGON:  # a referenced composite may itself hold xlinks
-                    nodes += self._polygons(target, 1)
+                    found = list(self._polygons(target, 1))
+                    nodes += found
+                    gids += [False] * len(found)
                     continue
-                node = target
+                nodes.append(target)
+                gids.append(gid)  # the index key is the target's gml:id
+                continue
             nodes.append(node)
+            gids.append(False)
         lists = [list(node.iter(T_POSLIST)) for node in nodes]
         parsed = _parse_all(lists)
         polygon = self._polygon
         for i, node in enumerate(nodes):
             rings = polygon(node, lists[i], parsed[i] if parsed is not None else None)
             if rings is not None:
-                gid = node.get(GML_ID)
+                gid = gids[i]
+                if gid is False:
+                    gid = node.get(GML_ID)
                 surfaces.append(rings)
                 sem.append(semantic_of.get(gid) if gid else None)
         return surfaces, sem
