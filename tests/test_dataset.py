@@ -230,10 +230,12 @@ def test_cli_dataset_and_errors(tmp_path, samples) -> None:
     m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert m["tokenizer"]["mode"] == "unified" and m["counts"]["train"] == 4
     assert m["counts"]["without_image"] == 4  # no --images: the model's "no image" input
-    # rebuilding replaces the old dataset in place
-    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "-q"])
-    assert r.exit_code == 0 and json.loads(
-        (tmp_path / "ds" / "manifest.json").read_text())["tokenizer"]["mode"] == "axis"
+    assert m["max_faces"] == (2048 - 3) // 9  # the default cap: what a 2048-token context holds
+    # rebuilding replaces the old dataset in place; a shorter context lowers the cap
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "-q", "--max-len", "1024"])
+    assert r.exit_code == 0
+    m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
+    assert m["tokenizer"]["mode"] == "axis" and m["max_faces"] == (1024 - 3) // 9
     (tmp_path / "other").mkdir()
     (tmp_path / "other" / "keep.txt").write_text("x")
     r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "other")])

@@ -15,8 +15,11 @@ from cityweaver.cli.common import EXIT_INVALID, handle_errors
               help="Folder of image tiles (world files, GeoTIFF or mesh-code names).")
 @click.option("--images-crs", default=None, metavar="EPSG:N",
               help="CRS of world-file tiles that have no .prj.")
-@click.option("--max-faces", default=200, show_default=True, type=int,
-              help="Skip buildings with more triangles than this.")
+@click.option("--max-faces", default=None, type=click.IntRange(min=1),
+              help="Skip buildings with more triangles than this (kept after the tokenizer "
+                   "drops degenerate ones). Default and upper bound: what --max-len holds.")
+@click.option("--max-len", default=2048, show_default=True, type=click.IntRange(min=16),
+              help="Context of the model to train, in tokens (tiny/small 2048, base 4096).")
 @click.option("--split", default=0.9, show_default=True, type=float,
               help="Share of each source's areas (by bytes) that goes to training.")
 @click.option("--bins", default=128, show_default=True, type=int,
@@ -36,7 +39,7 @@ from cityweaver.cli.common import EXIT_INVALID, handle_errors
 @click.option("-q", "--quiet", is_flag=True, help="No progress or summary on stderr.")
 @handle_errors
 def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_crs: str | None,
-            max_faces: int, split: float, bins: int, mode: str, image_size: int, margin: float,
+            max_faces: int | None, max_len: int, split: float, bins: int, mode: str, image_size: int, margin: float,
             mask_outside: bool, validate_mode: str, quiet: bool) -> None:
     """Build a training dataset from every LoD2 building of INPUT (CityGML, CityJSON, folders).
 
@@ -46,15 +49,16 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
     Examples:
       cityweaver render-ortho data/samples -o tiles
       cityweaver dataset data/samples --images tiles -o ds
-      cityweaver dataset ../shared/corpus/plateau ../shared/corpus/cityjson -o ds --max-faces 300
+      cityweaver dataset ../shared/corpus/plateau ../shared/corpus/cityjson -o ds --max-faces 150
     """
     import warnings
 
     from cityweaver.dataset import BuildOptions, build_dataset
 
-    opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces, split=split,
-                        bins=bins, mode=mode, image_size=image_size, margin=margin,
-                        mask_outside=mask_outside, validate=validate_mode,
+    opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
+                        max_len=max_len, split=split, bins=bins, mode=mode,
+                        image_size=image_size, margin=margin, mask_outside=mask_outside,
+                        validate=validate_mode,
                         progress=not quiet)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
