@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from lxml import etree
 
-from cityweaver.citygml.attributes import AttributeReader, address_text, is_uro
+from cityweaver.citygml.attributes import ELEMENTS, AttributeReader, address_text, is_uro
 from cityweaver.citygml.geometry import (
     GML,
     GML_ID,
@@ -350,6 +350,20 @@ def _prop_kind(tag: str) -> tuple[int, Any]:
     return kind
 
 
+_SURFACE_PROP: dict[str, int | str | None] = {}  # see _surface_prop
+
+
+def _surface_prop(tag: str) -> int | str | None:
+    """A boundary surface's property tag → the LoD of a ``lodNMultiSurface``, ``"opening"``,
+    or None; by local name (any namespace), cached per tag."""
+    name = _local(tag)
+    m = _geom_prop(name)
+    kind = int(m.group(1)) if m and m.group(2) == "MultiSurface" else \
+        "opening" if name == "opening" else None
+    _SURFACE_PROP[tag] = kind
+    return kind
+
+
 def _release(el: etree._Element) -> None:
     """Free a processed element and its already-processed siblings (flat memory)."""
     el.clear(keep_tail=False)
@@ -448,7 +462,7 @@ class _Converter:
         elif what == P_GEOM:
             geoms.setdefault(arg[0], []).append((arg[1], child))
         elif what == P_BOUNDED:
-            bounded.extend(c for c in child if isinstance(c.tag, str))
+            bounded.extend(child.iterchildren(ELEMENTS))
         elif what == P_ATTR:
             if not self.attrs.bldg(child, attributes):
                 self._unknown(child)
@@ -483,17 +497,21 @@ class _Converter:
             if stype not in SEMANTIC_TYPES:
                 self._unknown(surface)
                 continue
-            for prop in surface:
-                if not isinstance(prop.tag, str):
-                    continue
-                m = _geom_prop(_local(prop.tag))
-                if m and m.group(2) == "MultiSurface":
+            for prop in surface.iterchildren(ELEMENTS):
+                tag = prop.tag
+                lod = _SURFACE_PROP.get(tag, False)
+                if lod is False:
+                    lod = _surface_prop(tag)
+                if isinstance(lod, int):
                     # a C-level iter, not an XPath call per surface (~3x cheaper here); the
                     # ids (None for a polygon without one) are kept for _outside_solid
                     gids = [p.get(GML_ID) for p in prop.iter(T_POLYGON)]
-                    by_lod.setdefault(int(m.group(1)), []).append((stype, prop, gids))
-                    self.geom.semantic_of.update({gid: stype for gid in gids if gid})
-                elif _local(prop.tag) == "opening":
+                    by_lod.setdefault(lod, []).append((stype, prop, gids))
+                    typed = dict.fromkeys(gids, stype)  # in C; then drop the id-less
+                    typed.pop(None, None)
+                    typed.pop("", None)
+                    self.geom.semantic_of.update(typed)
+                elif lod == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
                             self._semantic_index([opening])
