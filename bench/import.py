@@ -100,32 +100,41 @@ READER_CODE = {
 }
 
 
-def reader_only(python: str, which: str, path: Path, runs: int = 3) -> tuple[float, float] | None:
-    """(CPU, wall) seconds iterating the reader alone (no start-up, no writing), best of
-    ``runs`` fresh processes: CPU time is what is robust to a loaded machine."""
-    best: tuple[float, float] | None = None
-    for _ in range(runs):
-        try:
-            _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
-        except FileNotFoundError:
-            return None
-        if rc != 0:
-            return None
-        _, cpu, wall = err.strip().splitlines()[-1].split()[:3]
-        if best is None or float(cpu) < best[0]:
-            best = (float(cpu), float(wall))
-    return best
+def reader_once(python: str, which: str, path: Path) -> tuple[float, float] | None:
+    """(CPU, wall) seconds of one fresh process iterating a reader alone (no start-up, no
+    writing); None when that reader is not installed or fails."""
+    try:
+        _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
+    except FileNotFoundError:
+        return None
+    if rc != 0:
+        return None
+    _, cpu, wall = err.strip().splitlines()[-1].split()[:3]
+    return float(cpu), float(wall)
 
 
 def compare(label: str, path: Path, python: str, runs: int) -> None:
-    """Print the reader-only CPU and wall times of both readers on ``path`` and the ratios."""
-    a = reader_only(sys.executable, "cityweaver", path, runs)
-    b = reader_only(python, "plateaukit", path, runs)
-    if a and b:
-        print(f"reader only on {label}, in process, best of {runs}: "
-              f"CPU cityweaver {a[0]:.2f} s, plateaukit {b[0]:.2f} s -> {b[0] / a[0]:.2f}x "
-              f"(target >= 3x: {'met' if b[0] / a[0] >= 3 else 'NOT met'}); "
-              f"wall {a[1]:.2f} s vs {b[1]:.2f} s -> {b[1] / a[1]:.2f}x", flush=True)
+    """Print the reader-only CPU and wall times of both readers on ``path`` and the ratios.
+
+    Best of ``runs`` fresh processes each, the two readers alternating so that both see the
+    same load: CPU time is what is robust to a loaded machine; the median is printed too.
+    """
+    ours: list[tuple[float, float]] = []
+    theirs: list[tuple[float, float]] = []
+    for _ in range(runs):
+        a = reader_once(sys.executable, "cityweaver", path)
+        b = reader_once(python, "plateaukit", path)
+        if a is None or b is None:
+            return
+        ours.append(a)
+        theirs.append(b)
+    a, b = min(ours), min(theirs)
+    ma, mb = sorted(ours)[runs // 2], sorted(theirs)[runs // 2]
+    print(f"reader only on {label}, in process, best of {runs}: "
+          f"CPU cityweaver {a[0]:.2f} s, plateaukit {b[0]:.2f} s -> {b[0] / a[0]:.2f}x "
+          f"(target >= 3x: {'met' if b[0] / a[0] >= 3 else 'NOT met'}; median "
+          f"{ma[0]:.2f} s vs {mb[0]:.2f} s -> {mb[0] / ma[0]:.2f}x); "
+          f"wall {a[1]:.2f} s vs {b[1]:.2f} s -> {b[1] / a[1]:.2f}x", flush=True)
 
 
 def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
@@ -247,7 +256,7 @@ def main() -> int:
                   f"plateaukit's reader): CPU {ours['cpu']:.2f} s vs {pk['cpu']:.2f} s -> "
                   f"{pk['cpu'] / ours['cpu']:.2f}x; wall {ours['seconds']:.2f} s vs "
                   f"{pk['seconds']:.2f} s -> {pk['seconds'] / ours['seconds']:.2f}x")
-            compare(plateau.name, plateau, python, runs=5)
+            compare(plateau.name, plateau, python, runs=7)
             if big is not None and args.plateaukit_synthetic:
                 pkb = plateaukit_run(python, big)
                 if pkb is not None:
