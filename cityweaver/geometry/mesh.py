@@ -52,8 +52,31 @@ CLASSIFY = {
 }
 
 
+class FaceGeometry:
+    """Per-face areas and unit normals of ``self.vertices`` / ``self.faces`` (k, 3), computed
+    once; shared by :class:`BuildingMesh` and BMQI's batch of meshes."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+
+    @cached_property
+    def _cross(self) -> np.ndarray:
+        v, f = self.vertices, self.faces
+        return cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+
+    @cached_property
+    def face_areas(self) -> np.ndarray:
+        return 0.5 * np.linalg.norm(self._cross, axis=1)
+
+    @cached_property
+    def face_normals(self) -> np.ndarray:
+        """Unit normals; zero vectors for zero-area faces."""
+        n = np.linalg.norm(self._cross, axis=1, keepdims=True)
+        return np.divide(self._cross, n, out=np.zeros_like(self._cross), where=n > 0)
+
+
 @dataclass
-class BuildingMesh:
+class BuildingMesh(FaceGeometry):
     """Triangles of a building with the semantic type of the surface each came from."""
 
     vertices: np.ndarray                 # (n, 3) float64, merged within the snap tolerance
@@ -66,23 +89,6 @@ class BuildingMesh:
     poly_object: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     objects: list[str] = field(default_factory=list)   # city object id per poly_object value
     geometries: list[int] = field(default_factory=list)  # geometry index in its object, per geom
-
-    # per-face quantities -------------------------------------------------------------------
-    @cached_property
-    def _cross(self) -> np.ndarray:
-        v = self.vertices
-        f = self.faces
-        return cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-
-    @cached_property
-    def face_areas(self) -> np.ndarray:
-        return 0.5 * np.linalg.norm(self._cross, axis=1)
-
-    @cached_property
-    def face_normals(self) -> np.ndarray:
-        """Unit normals; zero vectors for zero-area faces."""
-        n = np.linalg.norm(self._cross, axis=1, keepdims=True)
-        return np.divide(self._cross, n, out=np.zeros_like(self._cross), where=n > 0)
 
     # topology ------------------------------------------------------------------------------
     @cached_property

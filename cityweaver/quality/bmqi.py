@@ -42,9 +42,8 @@ from shapely.geometry.base import BaseGeometry
 
 from cityweaver.geometry import CLASSIFY, SNAP_TOLERANCE, BuildingMesh
 from cityweaver.geometry.footprint import footprints as _footprints
-from cityweaver.geometry.mesh import vertex_components
+from cityweaver.geometry.mesh import FaceGeometry, vertex_components
 from cityweaver.geometry.surfaces import SURFACE_ROOF, SURFACE_WALL
-from cityweaver.geometry.triangulate import cross
 
 CONSTANTS: dict[str, Any] = {
     "combination": "geometric mean of r_aa, r_fv, r_oe",
@@ -86,7 +85,7 @@ class BMQIResult:
 
 
 @dataclass
-class _Meshes:
+class _Meshes(FaceGeometry):
     """Several meshes as one: vertices and faces concatenated (index spaces kept apart), so
     every term is a few segmented numpy calls for the whole batch (``mesh_of_*`` = batch index).
     """
@@ -107,20 +106,6 @@ class _Meshes:
                    np.concatenate([m.face_type for m in meshes]),
                    np.repeat(np.arange(len(meshes)), nf),
                    np.repeat(np.arange(len(meshes)), np.diff(v_off)), len(meshes))
-
-    @cached_property
-    def face_areas(self) -> np.ndarray:
-        return 0.5 * np.linalg.norm(self._cross, axis=1)
-
-    @cached_property
-    def face_normals(self) -> np.ndarray:
-        n = np.linalg.norm(self._cross, axis=1, keepdims=True)
-        return np.divide(self._cross, n, out=np.zeros_like(self._cross), where=n > 0)
-
-    @cached_property
-    def _cross(self) -> np.ndarray:
-        v, f = self.vertices, self.faces
-        return cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
 
     @cached_property
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
