@@ -159,6 +159,22 @@ def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
             "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
 
 
+def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
+    """plateaukit's reader on ``path``, our whole ``import --seq`` beside it, then the
+    reader-only comparison (best of ``runs``); False when plateaukit is not there."""
+    pk = plateaukit_run(python, path)
+    if pk is None:
+        return False
+    report(f"plateaukit {path.name}", pk)
+    ours = run_import(path, out)
+    print(f"whole process on {path.name} (cityweaver import --seq incl. start-up and writing, "
+          f"vs plateaukit's reader): CPU {ours['cpu']:.2f} s vs {pk['cpu']:.2f} s -> "
+          f"{pk['cpu'] / ours['cpu']:.2f}x; wall {ours['seconds']:.2f} s vs "
+          f"{pk['seconds']:.2f} s -> {pk['seconds'] / ours['seconds']:.2f}x")
+    compare(path.name, path, python, runs=runs)
+    return True
+
+
 def corpus_check(corpus: Path, tmp: Path) -> bool:
     """Every CityGML 1.0/2.0 file of the corpus: schema-valid, counts equal to the GML's."""
     from lxml import etree
@@ -238,35 +254,15 @@ def main() -> int:
         if not args.no_synthetic:
             big = synthetic(plateau, args.synthetic_mb, Path(tempfile.gettempdir())
                             / "cw-synthetic-plateau.gml")
-            try:
-                r = run_import(big, out)
-                report(f"synthetic {big.name}", r)
-                print(f"peak RSS target < 300 MB on the synthetic file: "
-                      f"{'met' if r['rss_mb'] < 300 else 'NOT met'} ({r['rss_mb']:.0f} MB)")
-            finally:
-                pass
+            r = run_import(big, out)
+            report(f"synthetic {big.name}", r)
+            print(f"peak RSS target < 300 MB on the synthetic file: "
+                  f"{'met' if r['rss_mb'] < 300 else 'NOT met'} ({r['rss_mb']:.0f} MB)")
         python = args.plateaukit or sys.executable
-        pk = plateaukit_run(python, plateau)
-        if pk is None:
+        if not against_plateaukit(python, plateau, out, runs=7):
             print("plateaukit: not installed (or failed) — no comparison")
-        else:
-            report(f"plateaukit {plateau.name}", pk)
-            ours = run_import(plateau, out)
-            print(f"whole process (cityweaver import --seq incl. start-up and writing, vs "
-                  f"plateaukit's reader): CPU {ours['cpu']:.2f} s vs {pk['cpu']:.2f} s -> "
-                  f"{pk['cpu'] / ours['cpu']:.2f}x; wall {ours['seconds']:.2f} s vs "
-                  f"{pk['seconds']:.2f} s -> {pk['seconds'] / ours['seconds']:.2f}x")
-            compare(plateau.name, plateau, python, runs=7)
-            if big is not None and args.plateaukit_synthetic:
-                pkb = plateaukit_run(python, big)
-                if pkb is not None:
-                    report(f"plateaukit {big.name}", pkb)
-                    oursb = run_import(big, out)
-                    print(f"whole process on {big.name}: CPU {oursb['cpu']:.1f} s vs "
-                          f"{pkb['cpu']:.1f} s -> {pkb['cpu'] / oursb['cpu']:.2f}x; wall "
-                          f"{oursb['seconds']:.1f} s vs {pkb['seconds']:.1f} s -> "
-                          f"{pkb['seconds'] / oursb['seconds']:.2f}x")
-                    compare(big.name, big, python, runs=1)
+        elif big is not None and args.plateaukit_synthetic:
+            against_plateaukit(python, big, out, runs=1)
         if big is not None:
             big.unlink(missing_ok=True)
         # last: the check grows this process, and a forked child's peak RSS counts the parent's
