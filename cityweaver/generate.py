@@ -528,6 +528,9 @@ class Summary:
         return "\n".join(lines)
 
 
+PROGRESS_EVERY = 10.0  # seconds between progress lines
+
+
 class GenerateStream:
     """A FeatureStream: the input's features, each with generated LoD2.0 solids added."""
 
@@ -541,6 +544,8 @@ class GenerateStream:
         self.metadata: dict[str, Any] = {}
         self.warn = warn or (lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr))
         self.generator.warn = lambda msg: self.warn(msg)
+        self.progress = False          # a progress line on stderr at most every PROGRESS_EVERY s
+        self._last_progress = time.perf_counter()
 
     @property
     def epsg(self) -> int | None:
@@ -574,10 +579,22 @@ class GenerateStream:
             chunk.append(feature)
             if len(chunk) >= self.options.chunk:
                 yield from self._process(chunk)
+                self._report_progress()
                 chunk = []
         if chunk:
             yield from self._process(chunk)
         self.summary.elapsed = time.perf_counter() - self.summary.started
+
+    def _report_progress(self) -> None:
+        """A model run takes seconds per building: without a sign of life it looks stuck."""
+        now = time.perf_counter()
+        if not self.progress or now - self._last_progress < PROGRESS_EVERY:
+            return
+        self._last_progress = now
+        s = self.summary
+        rate = s.buildings / max(now - s.started, 1e-9)
+        print(f"generate: {s.buildings} buildings so far, {rate:.2f} buildings/s, "
+              f"{s.fallbacks} model fallbacks, {s.failed} failed", file=sys.stderr, flush=True)
 
     def _check_crs(self) -> None:
         if not self.metadata:

@@ -235,3 +235,22 @@ def test_stdin_seq_regenerated_replaces_its_own_solid(corpus):
         root = f["CityObjects"][f["id"]]
         assert [g["lod"] for g in root["geometry"]].count("2.0") == 1
         assert root["attributes"]["cw_method"] == "lod1"
+
+
+def test_progress_lines_go_to_stderr_per_chunk(samples, monkeypatch, capsys):
+    """A long run says how far it is on stderr (one line per chunk here), never on stdout."""
+    import cityweaver.generate as gen_mod
+
+    monkeypatch.setattr(gen_mod, "PROGRESS_EVERY", 0.0)
+    gml = samples / "52350301_bldg_6697_op.gml"
+    stream = generate_stream(open_buildings([gml]), method="lod1",
+                             options=GenerateOptions(chunk=20, score=False))
+    stream.progress = True
+    features = list(stream)
+    out, err = capsys.readouterr()
+    lines = [ln for ln in err.splitlines() if ln.startswith("generate:")]
+    assert out == ""
+    assert len(lines) == len(features) // 20  # after every full chunk
+    assert lines[0].startswith("generate: ") and "buildings so far" in lines[0]
+    counts = [int(ln.split()[1]) for ln in lines]
+    assert counts == sorted(counts) and counts[-1] <= stream.summary.buildings

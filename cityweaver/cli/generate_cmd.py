@@ -41,7 +41,7 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_erro
               help="CPU threads for the model (0 = torch's default).")
 @click.option("--max-faces", type=click.IntRange(4, 2000), default=200, show_default=True,
               help="Length cap of a generated building, in triangles.")
-@click.option("--quiet", "-q", is_flag=True, help="No per-building warnings.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress lines or per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
              bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
@@ -90,6 +90,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
         fell_back = False
     if quiet:
         gen.warn = lambda msg: None
+    gen.progress = not quiet
     if images and gen.runner is None:
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
     write_stream(gen, output, seq=seq)
