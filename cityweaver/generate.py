@@ -402,8 +402,8 @@ class Generator:
                 shell = shell_from_candidate(cand, b, step)
             except Exception:  # noqa: BLE001, S112 - a broken candidate is just a failed one
                 continue
-            if len(shell.polygons) < 4:
-                continue
+            if len(shell.polygons) < 4 or not is_closed(shell):
+                continue  # cannot pass validation (302/303): spare the BMQI and validator
             result, errors = self._safe_score(shell, b)
             value = getattr(result, "bmqi", 0.0) if result is not None else 0.0
             current = best[i]

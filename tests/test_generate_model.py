@@ -154,3 +154,27 @@ def test_images_missing_or_broken_are_warnings_not_failures(tmp_path, random_mod
     assert "broken.png: cannot read image" in res.output
     assert "no tile covers it" not in res.output and "had no image" not in res.output
     assert validate_file(tmp_path / "c.city.json") == []
+
+
+def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
+    """`_take_best` on real tokenizer output: an open candidate (a roof alone) is skipped without
+    scoring, a tokenised gable house passes and ends the building's rounds as the model's."""
+    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions, Generator, ModelRunner
+
+    fp = box(38120.0, -11880.0, 38131.3, -11872.9)
+    shell, _ = procedural_shell(fp, 3.2, 8.0, RoofParams(shape="gable"))
+    tris, types = _triangles(shell)
+    tok = tokenizer.MeshTokenizer(bins=128)
+    _, box_ = tok.encode_prompt(fp, 3.2, 8.0)
+    dec = tok.decode(tok.encode_triangles(tris, types).ids, box_)
+    house = dec.triangles[dec.part == tokenizer.PART_GENERATED]
+    roof_only = tris[types == SURFACE_ROOF]
+    b = BuildingInput("b", fp, 3.2, 8.0)
+    gen = Generator(GenerateOptions(method="model"), ModelRunner(DEFAULT_MODEL))  # 128 bins
+    best = [None]
+    assert not gen._take_best(b, [roof_only], 1, best, 0)
+    assert best[0] is None  # open: never scored, never kept
+    assert gen._take_best(b, [roof_only, house], 2, best, 0)
+    o = best[0]
+    assert o.method == "model" and o.rounds == 2 and o.errors == [] and o.bmqi.bmqi >= 0.95
+    assert gen._finish(b, o, 2) is o
