@@ -4,6 +4,11 @@ Vertices are quantised once here (``transform`` with millimetre scale, or 1e-8 d
 geographic CRSs) and de-duplicated per feature. For a single CityJSON document the CityObjects
 and the vertices are spooled to two temporary files as features arrive and joined at the end,
 so memory stays flat however many buildings pass through.
+
+Encoding: ``json.dumps(ensure_ascii=False, separators=(",", ":"))`` defines the bytes. orjson
+writes the very same bytes for plain JSON values (str, int, bool, None, lists, dicts with str
+keys, and floats that ``repr`` prints without an exponent), about 6x faster; a feature holding
+anything else (other types, exponent floats, nan) is encoded by ``json`` as before.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ from collections.abc import Iterable
 from typing import IO, Any, Self
 
 import numpy as np
+import orjson
 
 from cityweaver.atomic import atomic_output
 from cityweaver.cityjson.model import Feature, FeatureStream, crs_url
@@ -45,6 +51,102 @@ def map_boundaries(boundaries: Any, index: np.ndarray) -> Any:
     return boundaries
 
 
+class _NotPlain(Exception):
+    """A feature the fast path does not vouch for: it is written by the general one."""
+
+
+_SCALARS = frozenset({str, int, bool, type(None)})  # encoded alike by json and orjson
+_LISTS = {list}
+_STR = {str}
+
+
+def _map_rings(boundaries: list, get: Any) -> list:
+    """:func:`map_boundaries` over nested lists of ints only, ``get`` the table's __getitem__.
+
+    A ring is a handful of indices, so a C-level ``map`` over a list beats a numpy fancy
+    index (three array conversions per ring); a surface's rings go in one comprehension.
+    Anything but lists of ints raises _NotPlain (the general path decides).
+    """
+    if type(boundaries) is not list:
+        raise _NotPlain
+    if not boundaries:
+        return []
+    head = boundaries[0]
+    try:  # any index numpy would take as is maps alike; a float raises (numpy casts it)
+        if type(head) is int:
+            return list(map(get, boundaries))
+        if type(head) is list and head and type(head[0]) is int and \
+                set(map(type, boundaries)) == _LISTS:  # a surface: its rings at once
+            return [list(map(get, ring)) for ring in boundaries]  # a ring of lists: TypeError
+    except TypeError:
+        raise _NotPlain from None
+    return [_map_rings(b, get) for b in boundaries]
+
+
+def _plain(value: Any) -> bool:
+    """True when orjson encodes ``value`` to exactly the bytes json.dumps gives.
+
+    Exact types only (subclasses such as numpy scalars go to json); floats outside
+    [1e-4, 1e16) are written with an exponent in a different form (``1e-08`` vs ``1e-8``),
+    and nan/inf compare false, so both go to json too. Lists of scalars are checked by one
+    C-level pass over their element types.
+    """
+    t = type(value)
+    if t in _SCALARS:
+        return True
+    if t is float:
+        return value == 0.0 or 1e-4 <= abs(value) < 1e16
+    if t is list or t is tuple:
+        return set(map(type, value)) <= _SCALARS or all(map(_plain, value))
+    if t is dict:
+        return set(map(type, value)) <= _STR and _plain(list(value.values()))
+    return False
+
+
+def _plain_except(mapping: dict[str, Any], skip: str | None) -> bool:
+    """:func:`_plain` for a dict, leaving out the value under ``skip``."""
+    return set(map(type, mapping)) <= _STR and \
+        _plain([v for k, v in mapping.items() if k != skip])
+
+
+def _plain_geometry(g: dict[str, Any], get: Any) -> dict[str, Any]:
+    """``{**g, "boundaries": mapped}`` (key order kept) when the rest of ``g`` is plain."""
+    if not _plain_except(g, "boundaries"):
+        raise _NotPlain
+    return {**g, "boundaries": _map_rings(g["boundaries"], get)}
+
+
+def _dumps(value: Any) -> str:
+    """The compact json.dumps form (see the module docstring)."""
+    return json.dumps(value, ensure_ascii=False, separators=(",", ":"))
+
+
+def unique_rows(ints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(ints, axis=0, return_inverse=True)`` for (n, 3) int64: same sorted rows.
+
+    One building's quantised coordinates span far less than 2**21 steps per axis, so the rows
+    pack (offset by their minimum, which keeps the order) into one int64 key whose order is
+    the rows' lexicographic order; one argsort of that replaces ``unique(axis=0)``'s
+    structured-dtype sort (~3x cheaper). Wider spans take ``np.unique`` itself.
+    """
+    n = len(ints)
+    if n == 0:
+        return ints, np.zeros(0, dtype=np.intp)
+    q = ints - ints.min(axis=0)
+    if int(q.max()) >= 1 << 21:
+        uniq, inverse = np.unique(ints, axis=0, return_inverse=True)
+        return uniq, np.asarray(inverse).reshape(-1)
+    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    order = key.argsort()
+    sorted_key = key[order]
+    first = np.empty(n, dtype=bool)
+    first[0] = True
+    np.not_equal(sorted_key[1:], sorted_key[:-1], out=first[1:])
+    inverse = np.empty(n, dtype=np.intp)
+    inverse[order] = np.cumsum(first) - 1
+    return ints[order[first]], inverse
+
+
 class CityJSONWriter:
     """Write Features as CityJSON 2.0 (``seq=False``) or CityJSONSeq (``seq=True``).
 
@@ -61,6 +163,7 @@ class CityJSONWriter:
         self.count = 0
         self._out_cm = None
         self._out: IO[str] | None = None
+        self._to_stdout = target is None or str(target) == "-"
         self._objects: IO[str] | None = None
         self._verts: IO[str] | None = None
         self._nverts = 0
@@ -96,7 +199,7 @@ class CityJSONWriter:
 
     # public ---------------------------------------------------------------------------
     def write(self, feature: Feature) -> None:
-        """Quantise and write one feature (flushed at once in seq mode)."""
+        """Quantise and write one feature (in seq mode to stdout, flushed at once)."""
         verts = np.asarray(feature.vertices, dtype=np.float64).reshape(-1, 3)
         if self._translate is None:
             self._start(verts)
@@ -104,26 +207,56 @@ class CityJSONWriter:
             self._lo = np.minimum(self._lo, verts.min(axis=0))
             self._hi = np.maximum(self._hi, verts.max(axis=0))
         ints = np.round((verts - self._translate) / self._scale).astype(np.int64)
-        uniq, inverse = np.unique(ints, axis=0, return_inverse=True) if len(ints) else (ints, ints)
-        inverse = np.asarray(inverse).reshape(-1)
-        if self.seq:
+        uniq, inverse = unique_rows(ints)
+        if not self.seq:
+            inverse = inverse + self._nverts
+        text = self._encode_plain(feature, inverse, uniq)
+        if text is None:  # the general path: json for everything
             objects = self._remap_objects(feature, inverse)
-            line = {"type": "CityJSONFeature", "id": feature.id, "CityObjects": objects,
-                    "vertices": uniq.tolist()}
-            self._out.write(json.dumps(line, ensure_ascii=False, separators=(",", ":")) + "\n")
-            self._out.flush()
-        else:
-            objects = self._remap_objects(feature, inverse + self._nverts)
-            for oid, obj in objects.items():
-                sep = "," if self._nobjects else ""
-                self._nobjects += 1
-                self._objects.write(sep + json.dumps(oid, ensure_ascii=False) + ":"
-                                    + json.dumps(obj, ensure_ascii=False, separators=(",", ":")))
-            if len(uniq):
-                body = ",".join(f"[{a},{b},{c}]" for a, b, c in uniq.tolist())
-                self._verts.write(("," if self._nverts else "") + body)
-            self._nverts += len(uniq)
+            if self.seq:
+                text = _dumps({"type": "CityJSONFeature", "id": feature.id,
+                               "CityObjects": objects, "vertices": uniq.tolist()})
+            else:
+                text = ",".join(json.dumps(oid, ensure_ascii=False) + ":" + _dumps(obj)
+                                for oid, obj in objects.items())
+                verts_text = ",".join(f"[{a},{b},{c}]" for a, b, c in uniq.tolist())
+                text = (text, verts_text)
+        self._emit(text, len(feature.city_objects), len(uniq))
         self.count += 1
+
+    def _encode_plain(self, feature: Feature, inverse: np.ndarray,
+                      uniq: np.ndarray) -> str | tuple[str, str] | None:
+        """The feature's text by orjson (seq: the line; else the CityObjects members and the
+        vertices), or None when it holds anything orjson might write differently."""
+        try:
+            objects = self._remap_plain(feature, inverse.tolist().__getitem__)
+            if self.seq:
+                if type(feature.id) is not str:
+                    return None
+                line = {"type": "CityJSONFeature", "id": feature.id, "CityObjects": objects,
+                        "vertices": uniq}  # an int64 array: digits as tolist() gives them
+                return orjson.dumps(line, option=orjson.OPT_SERIALIZE_NUMPY).decode()
+            # {"a":{..},"b":{..}} without its braces is the members joined by ","
+            members = orjson.dumps(objects).decode()[1:-1]
+            verts_text = orjson.dumps(uniq, option=orjson.OPT_SERIALIZE_NUMPY).decode()[1:-1]
+            return members, verts_text
+        except (_NotPlain, TypeError):  # TypeError: orjson refused a value
+            return None
+
+    def _emit(self, text: str | tuple[str, str], n_objects: int, n_verts: int) -> None:
+        """Write one feature's text: a seq line, or spooled members and vertices."""
+        if self.seq:
+            self._out.write(text + "\n")
+            if self._to_stdout:  # a reader at the other end of a pipe; a file is renamed
+                self._out.flush()  # into place at the end, so flushing it buys nothing
+            return
+        members, verts_text = text
+        if members:
+            self._objects.write(("," if self._nobjects else "") + members)
+        self._nobjects += n_objects
+        if verts_text:
+            self._verts.write(("," if self._nverts else "") + verts_text)
+        self._nverts += n_verts
 
     # internals --------------------------------------------------------------------------
     def _remap_objects(self, feature: Feature, index: np.ndarray) -> dict[str, Any]:
@@ -135,6 +268,22 @@ class CityJSONWriter:
                     {**g, "boundaries": map_boundaries(g["boundaries"], index)}
                     for g in obj["geometry"]
                 ]
+            out[oid] = obj
+        return out
+
+    def _remap_plain(self, feature: Feature, get: Any) -> dict[str, Any]:
+        """:meth:`_remap_objects` for the orjson path (same keys in the same order);
+        _NotPlain unless every value is :func:`_plain` (boundaries: see :func:`_map_rings`)."""
+        out: dict[str, Any] = {}
+        for oid, obj in feature.city_objects.items():
+            if type(oid) is not str:
+                raise _NotPlain
+            obj = dict(obj)
+            geometry = obj.get("geometry")
+            if not _plain_except(obj, "geometry" if geometry else None):
+                raise _NotPlain
+            if geometry:
+                obj["geometry"] = [_plain_geometry(g, get) for g in geometry]
             out[oid] = obj
         return out
 
