@@ -279,8 +279,9 @@ def _candidates_of(seqs: Any, k: int, n: int) -> list[Any]:
     return list(seqs[k * n:(k + 1) * n])
 
 
-def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -> Shell:
-    """Generated triangles (k, 3, 3) → a shell on the exact footprint.
+def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -> Shell | None:
+    """Generated triangles (k, 3, 3) → a shell on the exact footprint, None when they cannot
+    close it (:func:`encloses_floor`; checked before the costly merging).
 
     The floor is the input footprint itself (not the quantised prompt); generated vertices
     within one quantisation step of a footprint corner or of the ground are moved onto it,
@@ -303,12 +304,31 @@ def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -
     faces = np.vstack([ftris, gen_faces])
     ftype = classify_polygons(verts, faces, np.arange(len(faces)), len(faces))
     keep = ftype[len(ftris):] != SURFACE_GROUND
+    if not encloses_floor(verts, gen_faces[keep], poly.area):
+        return None
     merged = shell_from_triangles(verts, gen_faces[keep], ftype[len(ftris):][keep])
     # the exact floor polygon, welded onto the merged shell's vertices
     shell = Shell(np.vstack([merged.vertices, floor.vertices]), merged.polygons, merged.types)
     base = len(merged.vertices)
     shell.add([[i + base for i in r] for r in floor.polygons[0]], SURFACE_GROUND)
     return fix_t_junctions(compact(shell))
+
+
+FLUX_TOL = 1e-6  # relative; closed dataset decodes stay below 5e-11
+
+
+def encloses_floor(vertices: np.ndarray, faces: np.ndarray, floor_area: float) -> bool:
+    """Whether outward triangles can close a solid over a floor of ``floor_area`` m².
+
+    Over a closed surface the signed areas projected on the xy plane cancel (the divergence
+    theorem for the field (0, 0, 1)); the floor faces down, so the other faces must add up to
+    +floor_area whatever their connectivity or T-junctions. A cheap necessary condition: it
+    rejects nearly every candidate of an undertrained model before merging and validation.
+    """
+    t = vertices[faces]
+    d1, d2 = t[:, 1, :2] - t[:, 0, :2], t[:, 2, :2] - t[:, 0, :2]
+    area = 0.5 * float((d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]).sum())
+    return abs(area - floor_area) <= FLUX_TOL * max(floor_area, 1.0)
 
 
 def extrude_floor(poly: Any, ground_z: float) -> Shell:
@@ -402,7 +422,7 @@ class Generator:
                 shell = shell_from_candidate(cand, b, step)
             except Exception:  # noqa: BLE001, S112 - a broken candidate is just a failed one
                 continue
-            if len(shell.polygons) < 4 or not is_closed(shell):
+            if shell is None or len(shell.polygons) < 4 or not is_closed(shell):
                 continue  # cannot pass validation (302/303): spare the BMQI and validator
             result, errors = self._safe_score(shell, b)
             value = getattr(result, "bmqi", 0.0) if result is not None else 0.0

@@ -9,6 +9,8 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 
 from cityweaver.cityjson.schema import validate_file
@@ -17,6 +19,7 @@ from cityweaver.generate import shell_from_candidate
 from cityweaver.generate_inputs import BuildingInput
 from cityweaver.geometry_out import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
 from cityweaver.procedural import RoofParams, procedural_shell
+from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
 
 tokenizer = pytest.importorskip("cityweaver.model.tokenizer")
 
@@ -178,3 +181,48 @@ def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     o = best[0]
     assert o.method == "model" and o.rounds == 2 and o.errors == [] and o.bmqi.bmqi >= 0.95
     assert gen._finish(b, o, 2) is o
+
+
+@settings(max_examples=40, deadline=None)
+@given(fp=st.one_of(convex_footprints(), orthogonal_non_convex_footprints()),
+       height=st.floats(3, 25), shape=st.sampled_from(["hip", "gable", "flat"]),
+       drop=st.integers(0, 1000))
+def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, height, shape,
+                                                                             drop):
+    """The cheap pre-check of the loop is never wrong on a closed solid (procedural houses of
+    every roof shape on convex and L/T/U footprints), and catches a roof with a hole."""
+    from cityweaver.generate import encloses_floor
+
+    shell, _ = procedural_shell(fp, 2.0, height, RoofParams(shape=shape))
+    tris, types = _triangles_any(shell)
+    body = types != SURFACE_GROUND
+    verts = tris.reshape(-1, 3)
+    faces = np.arange(len(verts)).reshape(-1, 3)
+    assert encloses_floor(verts, faces[body], fp.area)
+    roof = np.flatnonzero(types == SURFACE_ROOF)
+    holed = np.delete(faces, roof[drop % len(roof)], axis=0)[np.delete(body, roof[drop % len(roof)])]
+    assert not encloses_floor(verts, holed, fp.area)
+
+
+def _triangles_any(shell) -> tuple[np.ndarray, np.ndarray]:
+    """Earcut triangles of every (possibly non-convex) polygon, outward as the polygon."""
+    import mapbox_earcut as earcut
+
+    from cityweaver.geometry_out import triangle_normals
+
+    tris, types = [], []
+    for rings, t in zip(shell.polygons, shell.types):
+        ring = np.asarray(rings[0])
+        p = shell.vertices[ring]
+        n = np.cross(p[1] - p[0], p[2] - p[0]) if len(p) == 3 else \
+            np.sum(np.cross(p - p.mean(0), np.roll(p, -1, 0) - p.mean(0)), axis=0)
+        ax = int(np.argmax(np.abs(n)))
+        uv = np.delete(p, ax, axis=1)
+        tri = earcut.triangulate_float64(uv, np.array([len(p)], np.uint32)).reshape(-1, 3)
+        cand = p[tri]
+        nn, _ = triangle_normals(cand.reshape(-1, 3), np.arange(len(tri) * 3).reshape(-1, 3))
+        flip = (nn @ n) < 0
+        cand[flip] = cand[flip][:, ::-1]
+        tris += list(cand)
+        types += [t] * len(cand)
+    return np.array(tris), np.array(types)
