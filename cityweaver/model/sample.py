@@ -15,6 +15,11 @@ exactly as it would alone. Constraints applied to the logits at every step:
   forced, so every returned sequence ends with EOS.
 
 Finished rows are dropped from the batch (and from the KV cache) as they end.
+
+``precision`` picks the arithmetic of the one-token steps (see :data:`PRECISIONS`): ``fp32``
+(default, the model's own logits), ``int8`` (fastest at one row per step) or ``bf16`` (fastest
+for batches of rows); both reduced ones change the logits slightly, so the samples of a seed
+differ from fp32's, while every constraint above holds the same way.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ from cityweaver.model.transformer import (
     N_SLOTS,
     N_SPECIAL,
     PAD,
+    PRECISIONS,
     SEP,
     KVCache,
     MeshGenerator,
@@ -125,14 +131,19 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
            images: Sequence[np.ndarray | None] | None = None, n_candidates: int = 1,
            top_p: float = 0.95, temperature: float = 1.0, max_faces: int = 200,
            seed: int | None = 0, batch_size: int = 64, use_cache: bool = True,
-           ) -> list[np.ndarray]:
+           precision: str = "fp32") -> list[np.ndarray]:
     """Sample ``n_candidates`` continuations of every prompt.
 
     Returns ``len(prompts) * n_candidates`` full sequences (prompt, generated tokens, EOS) as
     int64 arrays, building-major: candidate c of prompt i is at ``i * n_candidates + c``.
     ``images[i]`` is an (S, S, 3) uint8 crop or None. ``seed`` makes the draw reproducible.
-    ``use_cache=False`` recomputes the whole prefix every step (for benchmarks and tests).
+    ``use_cache=False`` recomputes the whole prefix every step (for benchmarks and tests; fp32
+    only). ``precision`` is that of the cached one-token steps (module docstring).
     """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    if precision != "fp32" and not use_cache:
+        raise ValueError("reduced precision is a property of the KV-cache step: use_cache=True")
     model.eval()
     device = next(model.parameters()).device
     ps = [_normalise_prompt(p) for p in prompts]
@@ -149,7 +160,7 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
         where = {b: j for j, b in enumerate(bidx)}
         mem_rows = memory[torch.tensor([where[i] for i, _ in chunk], device=device)]
         seqs = _decode_chunk(model, [ps[i] for i, _ in chunk], mem_rows, rules, top_p,
-                             temperature, max_faces, gen, use_cache)
+                             temperature, max_faces, gen, use_cache, precision)
         for j, s in enumerate(seqs):
             out[start + j] = s
     return out
@@ -157,7 +168,8 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
 
 def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch.Tensor,
                   rules: _Rules, top_p: float, temperature: float, max_faces: int,
-                  gen: torch.Generator, use_cache: bool) -> list[np.ndarray]:
+                  gen: torch.Generator, use_cache: bool, precision: str = "fp32",
+                  ) -> list[np.ndarray]:
     """Decode one batch of rows to EOS; returns each row's full sequence."""
     device = memory.device
     dec = model.decoder
@@ -178,7 +190,7 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
     gen_toks = torch.zeros((b, 0), dtype=torch.long, device=device)
     active = torch.arange(b, device=device)
     results: list[np.ndarray | None] = [None] * b
-    cache = dec.new_cache(total) if use_cache else None
+    cache = dec.new_cache(total, precision) if use_cache else None
     rope = dec.rope_table(total) if cache is not None and dec.pos is None else None
     gen_toks = torch.zeros((b, cap + 1), dtype=torch.long, device=device)  # filled column-wise
     logits = _forward(dec, seq, memory, pad, valid, padded, cache, 0)

@@ -10,6 +10,14 @@ the one-token step the sampler runs: the same arithmetic as :meth:`MeshDecoder.h
 written with plain functional calls on tensors gathered once per cache (at batch 1 the per-step
 cost of ``nn.Module`` dispatch, dropout no-ops and per-call position tables is as large as the
 matrix-vector products themselves).
+
+The step runs in one of :data:`PRECISIONS`, chosen per cache (``new_cache(length, precision)``):
+``fp32`` is the module path's arithmetic; ``bf16`` (bf16 weights and activations in the
+matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
+(weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
+bytes, for one row at a time, where a step only reads weights) change the logits slightly.
+In every precision the residual stream, layer norms, the final norm and the vocabulary head stay
+fp32; the prefill runs the fp32 module path and stores its keys/values in the cache's dtype.
 """
 
 from __future__ import annotations
@@ -25,6 +33,7 @@ from torch import nn
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
 from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
+PRECISIONS = ("fp32", "bf16", "int8")  # of the one-token step, see MeshDecoder.new_cache
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
@@ -93,46 +102,63 @@ def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.T
 
 
 class LayerCache:
-    """One block's cache: growing self-attention K/V and fixed cross-attention K/V."""
+    """One block's cache: growing self-attention K/V and fixed cross-attention K/V, stored in
+    ``dtype`` (the one-token step's activation dtype; the module path casts what it reads)."""
 
-    def __init__(self) -> None:
+    def __init__(self, dtype: torch.dtype = torch.float32) -> None:
+        self.dtype = dtype
         self.k: torch.Tensor | None = None  # (B, H, Lmax, Dh) preallocated
         self.v: torch.Tensor | None = None
         self.cross_k: torch.Tensor | None = None
         self.cross_v: torch.Tensor | None = None
 
 
+class StepLinear(NamedTuple):
+    """A linear layer prepared for one-token steps (see :meth:`MeshDecoder.prepared`).
+
+    fp32 / bf16: ``weight`` is a contiguous (in, out) copy in that dtype and ``scale`` None;
+    int8: ``weight`` is the (out, in) int8 matrix and ``scale`` its per-output-channel bf16
+    scale. ``bias`` is in the step's activation dtype.
+    """
+
+    weight: torch.Tensor
+    bias: torch.Tensor
+    scale: torch.Tensor | None
+
+
+def step_linear(x: torch.Tensor, lin: StepLinear) -> torch.Tensor:
+    """``x @ W.T + b`` for (B, in) activations of the step's dtype."""
+    if lin.scale is None:
+        return torch.addmm(lin.bias, x, lin.weight)
+    return torch.ops.aten._weight_int8pack_mm(x, lin.weight, lin.scale).add_(lin.bias)
+
+
 class BlockTensors(NamedTuple):
-    """One block's parameters for :meth:`MeshDecoder.decode_step`: norms and biases are the
-    parameters themselves, weights ``*_wt`` contiguous (in, out) copies (see
-    :meth:`MeshDecoder.transposed`)."""
+    """One block's parameters for :meth:`MeshDecoder.decode_step`: norms are the (fp32)
+    parameters themselves, linear layers :class:`StepLinear` in the cache's precision, whose
+    activation dtype is ``dtype``."""
 
     ln1_w: torch.Tensor
     ln1_b: torch.Tensor
-    qkv_wt: torch.Tensor
-    qkv_b: torch.Tensor
-    out_wt: torch.Tensor
-    out_b: torch.Tensor
+    qkv: StepLinear
+    out: StepLinear
     ln2_w: torch.Tensor
     ln2_b: torch.Tensor
-    cq_wt: torch.Tensor
-    cq_b: torch.Tensor
-    cout_wt: torch.Tensor
-    cout_b: torch.Tensor
+    cq: StepLinear
+    cout: StepLinear
     ln3_w: torch.Tensor
     ln3_b: torch.Tensor
-    fc1_wt: torch.Tensor
-    fc1_b: torch.Tensor
-    fc2_wt: torch.Tensor
-    fc2_b: torch.Tensor
+    fc1: StepLinear
+    fc2: StepLinear
     eps: float
+    dtype: torch.dtype
 
 
 class KVCache:
     """Per-layer caches plus the shared fill length (all rows advance together)."""
 
-    def __init__(self, n_layers: int, max_len: int) -> None:
-        self.layers = [LayerCache() for _ in range(n_layers)]
+    def __init__(self, n_layers: int, max_len: int, dtype: torch.dtype = torch.float32) -> None:
+        self.layers = [LayerCache(dtype) for _ in range(n_layers)]
         self.max_len = max_len
         self.length = 0
         self.blocks: list[BlockTensors] = []  # filled by MeshDecoder.new_cache for decode_step
@@ -176,11 +202,12 @@ class SelfAttention(nn.Module):
             if cache.k is None:
                 # uninitialised: attention only ever reads the filled positions [0, start + t)
                 shape = (b, self.n_heads, max_len, d // self.n_heads)
-                cache.k = k.new_empty(shape)
-                cache.v = v.new_empty(shape)
+                cache.k = k.new_empty(shape, dtype=cache.dtype)
+                cache.v = v.new_empty(shape, dtype=cache.dtype)
             cache.k[:, :, start:start + t] = k
             cache.v[:, :, start:start + t] = v
-            k, v = cache.k[:, :, :start + t], cache.v[:, :, :start + t]
+            # type_as: a no-op for an fp32 cache; a reduced-precision one is read back in fp32
+            k, v = cache.k[:, :, :start + t].type_as(q), cache.v[:, :, :start + t].type_as(q)
             if mask is None and t > 1:
                 causal = True  # prefill from an empty cache: plain causal attention
         # no attention dropout: on CPU it forces the unfused path (dropout stays on residuals)
@@ -204,13 +231,13 @@ class CrossAttention(nn.Module):
     def forward(self, x: torch.Tensor, memory: torch.Tensor | None,
                 cache: LayerCache | None) -> torch.Tensor:
         b, t, d = x.shape
+        q = self.q(x).view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
         if cache is not None and cache.cross_k is not None:
-            k, v = cache.cross_k, cache.cross_v
+            k, v = cache.cross_k.type_as(q), cache.cross_v.type_as(q)
         else:
             k, v = self.memory_kv(memory)
             if cache is not None:
-                cache.cross_k, cache.cross_v = k, v
-        q = self.q(x).view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
+                cache.cross_k, cache.cross_v = k.to(cache.dtype), v.to(cache.dtype)
         y = F.scaled_dot_product_attention(q, k, v)
         return self.out(y.transpose(1, 2).reshape(b, t, d))
 
@@ -253,43 +280,48 @@ class MeshDecoder(nn.Module):
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.vocab_size, bias=False)
         self.head.weight = self.tok.weight
-        self._transposed: dict[int, tuple[tuple, torch.Tensor]] = {}  # see transposed()
+        self._prepared: dict[tuple[int, str], tuple[tuple, StepLinear]] = {}  # see prepared()
         self.apply(_init_weights)
         for name, p in self.named_parameters():  # GPT-2 scaled init of residual projections
             if name.endswith(("out.weight", "mlp.2.weight")):
                 nn.init.normal_(p, 0.0, 0.02 / math.sqrt(2 * cfg.n_layers))
 
-    def new_cache(self, length: int | None = None) -> KVCache:
-        """An empty cache for sequences of at most ``length`` tokens (default max_len)."""
-        cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len))
-        cache.blocks = [self._block_tensors(blk) for blk in self.blocks]
+    def new_cache(self, length: int | None = None, precision: str = "fp32") -> KVCache:
+        """An empty cache for sequences of at most ``length`` tokens (default max_len), whose
+        :meth:`decode_step` runs in ``precision`` (one of :data:`PRECISIONS`)."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
+                             f"not {precision!r}")
+        dtype = torch.float32 if precision == "fp32" else torch.bfloat16
+        cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len),
+                        dtype)
+        cache.blocks = [self._block_tensors(blk, precision) for blk in self.blocks]
         return cache
 
-    def transposed(self, w: torch.Tensor) -> torch.Tensor:
-        """``w.t()`` as a contiguous copy, kept until ``w`` changes (in place or moved).
+    def prepared(self, lin: nn.Linear, precision: str) -> StepLinear:
+        """``lin`` as a :class:`StepLinear` of ``precision``, kept until its weight changes.
 
         At one token per row a linear layer is a matrix-vector product bound by reading the
-        weights; MKL reads an (in, out) matrix about 15 % faster than nn.Linear's (out, in).
-        The copy is refreshed when the parameter's version counter or storage changes, so
-        sampling between optimiser steps sees the current weights.
+        weights; MKL reads an (in, out) matrix about 15 % faster than nn.Linear's (out, in), and
+        int8 weights are a quarter of the bytes. The copy is refreshed when the weight's version
+        counter or storage changes, so sampling between optimiser steps sees the current weights.
         """
-        key = (w._version, w.data_ptr(), w.device)
-        hit = self._transposed.get(id(w))
+        w, b = lin.weight, lin.bias
+        key = (w._version, w.data_ptr(), w.device, b._version)
+        hit = self._prepared.get((id(w), precision))
         if hit is None or hit[0] != key:
             with torch.inference_mode(False), torch.no_grad():
-                hit = (key, w.detach().t().contiguous())
-            self._transposed[id(w)] = hit
+                hit = (key, _prepare_linear(w.detach(), b.detach(), precision))
+            self._prepared[(id(w), precision)] = hit
         return hit[1]
 
-    def _block_tensors(self, blk: Block) -> BlockTensors:
+    def _block_tensors(self, blk: Block, precision: str) -> BlockTensors:
         """Gather a block's tensors once per cache, so a step skips ``nn.Module`` lookups."""
         a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
-        t = self.transposed
-        return BlockTensors(blk.ln1.weight, blk.ln1.bias, t(a.qkv.weight), a.qkv.bias,
-                            t(a.out.weight), a.out.bias, blk.ln2.weight, blk.ln2.bias,
-                            t(c.q.weight), c.q.bias, t(c.out.weight), c.out.bias, blk.ln3.weight,
-                            blk.ln3.bias, t(fc1.weight), fc1.bias, t(fc2.weight), fc2.bias,
-                            blk.ln1.eps)
+        lins = [self.prepared(m, precision) for m in (a.qkv, a.out, c.q, c.out, fc1, fc2)]
+        return BlockTensors(blk.ln1.weight, blk.ln1.bias, *lins[:2], blk.ln2.weight,
+                            blk.ln2.bias, *lins[2:4], blk.ln3.weight, blk.ln3.bias, *lins[4:],
+                            blk.ln1.eps, torch.float32 if precision == "fp32" else torch.bfloat16)
 
     def rope_table(self, length: int) -> tuple[torch.Tensor, torch.Tensor]:
         """cos and signed sin (length, head_dim) for positions 0..length-1, looked up by
@@ -320,7 +352,9 @@ class MeshDecoder(nn.Module):
             x = x + F.embedding(positions, self.pos.weight)
         else:
             cos, sin = rope if rope is not None else self.rope_table(cache.max_len)
-            cos_sin = (cos[positions][:, None, None, None], sin[positions][:, None, None, None])
+            dt = cache.blocks[0].dtype  # rotated in the step's dtype (a no-op cast in fp32)
+            cos_sin = (cos[positions][:, None, None, None].to(dt),
+                       sin[positions][:, None, None, None].to(dt))
         for p, lc in zip(cache.blocks, cache.layers, strict=True):
             x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
@@ -367,28 +401,48 @@ class MeshDecoder(nn.Module):
 def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
                 cos_sin: tuple[torch.Tensor, torch.Tensor] | None, mask: torch.Tensor | None,
                 n_heads: int) -> torch.Tensor:
-    """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode."""
+    """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode.
+
+    The residual ``x`` and the layer norms are fp32; the normed activations are cast to the
+    block's dtype (a no-op in fp32) for the linear layers and attention.
+    """
     b, d = x.shape
     hd = d // n_heads
-    h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
-    qkv = torch.addmm(p.qkv_b, h, p.qkv_wt).view(b, 3, n_heads, 1, hd)
+    h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps).to(p.dtype)
+    qkv = step_linear(h, p.qkv).view(b, 3, n_heads, 1, hd)
     if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
         qk = qkv[:, :2]
         swapped = qk.unflatten(-1, (hd // 2, 2)).flip(-1).flatten(-2)
         q, k = (qk * cos_sin[0] + swapped * cos_sin[1]).unbind(1)
     else:
         q, k = qkv[:, 0], qkv[:, 1]
-    lc.k[:, :, start:start + 1] = k
-    lc.v[:, :, start:start + 1] = qkv[:, 2]
-    y = F.scaled_dot_product_attention(q, lc.k[:, :, :start + 1], lc.v[:, :, :start + 1],
-                                       attn_mask=mask)
-    x = x + torch.addmm(p.out_b, y.reshape(b, d), p.out_wt)
-    h = F.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps)
-    q = torch.addmm(p.cq_b, h, p.cq_wt).view(b, n_heads, 1, hd)
+    lc.k.narrow(2, start, 1).copy_(k)
+    lc.v.narrow(2, start, 1).copy_(qkv[:, 2])
+    y = F.scaled_dot_product_attention(q, lc.k.narrow(2, 0, start + 1),
+                                       lc.v.narrow(2, 0, start + 1), attn_mask=mask)
+    x = x + step_linear(y.view(b, d), p.out)
+    h = F.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps).to(p.dtype)
+    q = step_linear(h, p.cq).view(b, n_heads, 1, hd)
     y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
-    x = x + torch.addmm(p.cout_b, y.reshape(b, d), p.cout_wt)
-    h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps)
-    return x + torch.addmm(p.fc2_b, F.gelu(torch.addmm(p.fc1_b, h, p.fc1_wt)), p.fc2_wt)
+    x = x + step_linear(y.view(b, d), p.cout)
+    h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps).to(p.dtype)
+    return x + step_linear(F.gelu(step_linear(h, p.fc1)), p.fc2)
+
+
+def _prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLinear:
+    """The step copy of one linear layer (weight ``w`` (out, in), bias ``b``) in ``precision``.
+
+    int8 is symmetric per output channel: the scale is rounded to bf16 first (the kernel's scale
+    dtype) and the weights quantised against that rounded scale, so that ``q * scale`` is the
+    weight the kernel multiplies by.
+    """
+    if precision == "fp32":
+        return StepLinear(w.t().contiguous(), b, None)
+    if precision == "bf16":
+        return StepLinear(w.t().contiguous().bfloat16(), b.bfloat16(), None)
+    scale = (w.abs().amax(1) / 127).clamp_min(1e-12).bfloat16()
+    q = (w / scale.float()[:, None]).round().clamp(-127, 127).to(torch.int8).contiguous()
+    return StepLinear(q, b.bfloat16(), scale)
 
 
 def _init_weights(m: nn.Module) -> None:
