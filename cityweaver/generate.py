@@ -76,6 +76,7 @@ class GenerateOptions:
     device: str = "cpu"               # "auto" = cuda when available
     max_faces: int = 200              # length cap of a generated sequence, in triangles
     threads: int | None = 1           # torch CPU threads (1 is fastest on a busy small machine)
+    jobs: int = 1                     # worker processes, each with its own model copy
     score: bool = True                # BMQI + validate every result (needed for model)
 
 
@@ -201,6 +202,7 @@ class ModelRunner:
             except InputError as e:  # one unreadable tile must not stop the city
                 print(f"cityweaver: warning: {e}; generating without images", file=sys.stderr)
         self.seed = seed
+        self.model_path, self.images_path = model_path, images  # for --jobs workers
         self.rounds_run = 0
         self.tokens_generated = 0
         self.sampling_seconds = 0.0
@@ -565,6 +567,7 @@ class GenerateStream:
         self.warn = warn or (lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr))
         self.generator.warn = lambda msg: self.warn(msg)
         self.progress = False          # a progress line on stderr at most every PROGRESS_EVERY s
+        self.quiet = False             # no warnings (workers of a --jobs run too)
         self._last_progress = time.perf_counter()
 
     @property
@@ -592,18 +595,48 @@ class GenerateStream:
         return {"buildings": self.summary.buildings, "failed": self.summary.failed}
 
     def __iter__(self) -> Iterator[Feature]:
+        if self.options.jobs > 1:
+            from cityweaver.generate_workers import map_chunks
+
+            results = map_chunks(self._chunks(), self.epsg_after_first, self.options,
+                                 self.runner, quiet=self.quiet)
+        else:
+            results = (process_chunk(self.generator, chunk, i, self.epsg, self.warn)
+                       for i, chunk in self._chunks())
+        for res in results:
+            self._absorb(res)
+            yield from res.features
+            self._report_progress()
+        self.summary.elapsed = time.perf_counter() - self.summary.started
+
+    def _chunks(self) -> Iterator[tuple[int, list[Feature]]]:
+        """(index, features) in input order; the CRS is checked on the first feature."""
         chunk: list[Feature] = []
+        index = 0
         for feature in self.source:
-            if not chunk:
+            if not chunk and index == 0:
                 self._check_crs()
             chunk.append(feature)
             if len(chunk) >= self.options.chunk:
-                yield from self._process(chunk)
-                self._report_progress()
-                chunk = []
+                yield index, chunk
+                index, chunk = index + 1, []
         if chunk:
-            yield from self._process(chunk)
-        self.summary.elapsed = time.perf_counter() - self.summary.started
+            yield index, chunk
+
+    def epsg_after_first(self) -> int | None:
+        """The source's CRS, known once the first feature has been read (for the workers)."""
+        return self.epsg
+
+    def _absorb(self, res: ChunkResult) -> None:
+        """Add one processed chunk's counts to the summary and the runner's figures."""
+        self.summary.features += res.features_seen
+        self.summary.failed += res.failed
+        for o in res.outcomes:
+            self.summary.add(o)
+        if self.runner is not None and self.options.jobs > 1:  # serial runs count in place
+            self.runner.tokens_generated += res.tokens
+            self.runner.sampling_seconds += res.sampling_seconds
+            self.runner.without_image += res.without_image
 
     def _report_progress(self) -> None:
         """A model run takes seconds per building: without a sign of life it looks stuck."""
@@ -637,30 +670,63 @@ class GenerateStream:
             meta["cw_bmqi_definition"] = _jsonable(bmqi_mod.CONSTANTS)
         return meta
 
-    def _process(self, chunk: list[Feature]) -> Iterator[Feature]:
-        jobs: list[tuple[Feature, BuildingInput]] = []
-        for feature in chunk:
-            self.summary.features += 1
-            for oid in generation_targets(feature):
-                b = building_input(feature, oid)
-                for w in b.warnings:
-                    self.warn(f"{oid}: {w}")
-                if b.problem:
-                    self.summary.failed += 1
-                    self.warn(f"{oid}: {b.problem}; passed through unchanged")
-                    continue
-                jobs.append((feature, b))
-        for feature in chunk:  # inputs are read: now the stripped LoDs may go
-            drop_lods(feature, self.options.drop_lods)
-        outcomes = self.generator.run([b for _, b in jobs], self.epsg)
-        for (feature, b), o in zip(jobs, outcomes):
-            if o.shell is None:
-                self.summary.failed += 1
-                self.warn(f"{b.object_id}: {o.message}; passed through unchanged")
+
+@dataclass
+class ChunkResult:
+    """One processed chunk: its features (solids attached) and what the summary needs.
+
+    Outcomes keep their scores but not their shells (already attached), so a chunk done in
+    a worker process travels back small."""
+
+    features: list[Feature]
+    outcomes: list[Outcome]
+    features_seen: int
+    failed: int
+    tokens: int = 0
+    sampling_seconds: float = 0.0
+    without_image: int = 0
+
+
+def process_chunk(generator: Generator, chunk: list[Feature], index: int, epsg: int | None,
+                  warn: Any) -> ChunkResult:
+    """Generate every usable building of one chunk of features, in place.
+
+    The model's seeds follow the chunk's ``index`` (``index * max_rounds`` rounds before it),
+    so a run gives the same buildings whether its chunks run in one process or in several.
+    """
+    runner = generator.runner
+    before = (runner.tokens_generated, runner.sampling_seconds, runner.without_image) \
+        if runner is not None else (0, 0.0, 0)
+    if runner is not None:
+        runner.rounds_run = index * generator.options.max_rounds
+    jobs: list[tuple[Feature, BuildingInput]] = []
+    failed = 0
+    for feature in chunk:
+        for oid in generation_targets(feature):
+            b = building_input(feature, oid)
+            for w in b.warnings:
+                warn(f"{oid}: {w}")
+            if b.problem:
+                failed += 1
+                warn(f"{oid}: {b.problem}; passed through unchanged")
                 continue
-            attach(feature, b.object_id, o, self.options)
-            self.summary.add(o)
-        yield from chunk
+            jobs.append((feature, b))
+    for feature in chunk:  # inputs are read: now the stripped LoDs may go
+        drop_lods(feature, generator.options.drop_lods)
+    outcomes = generator.run([b for _, b in jobs], epsg)
+    kept: list[Outcome] = []
+    for (feature, b), o in zip(jobs, outcomes):
+        if o.shell is None:
+            failed += 1
+            warn(f"{b.object_id}: {o.message}; passed through unchanged")
+            continue
+        attach(feature, b.object_id, o, generator.options)
+        o.shell = None
+        kept.append(o)
+    after = (runner.tokens_generated, runner.sampling_seconds, runner.without_image) \
+        if runner is not None else (0, 0.0, 0)
+    return ChunkResult(chunk, kept, len(chunk), failed, after[0] - before[0],
+                       after[1] - before[1], after[2] - before[2])
 
 
 def _device(name: str) -> str:

@@ -254,3 +254,27 @@ def test_progress_lines_go_to_stderr_per_chunk(samples, monkeypatch, capsys):
     assert lines[0].startswith("generate: ") and "buildings so far" in lines[0]
     counts = [int(ln.split()[1]) for ln in lines]
     assert counts == sorted(counts) and counts[-1] <= stream.summary.buildings
+
+
+def test_jobs_give_the_same_city_as_one_process(samples):
+    """--jobs 2 (spawned workers, each with its own model) writes exactly what one process
+    writes, in the same order: seeds follow the chunk, not the process."""
+    import itertools
+
+    gml = samples / "52350301_bldg_6697_op.gml"
+
+    def run(jobs: int):
+        feats = list(itertools.islice(open_buildings([gml]), 10))
+        opts = GenerateOptions(chunk=3, jobs=jobs, max_rounds=1, candidates=2, max_faces=12)
+        stream = generate_stream(iter(feats), method="model", options=opts)
+        stream.quiet = True
+        return [json.dumps([f.city_objects, np.asarray(f.vertices).tolist()], sort_keys=True,
+                           default=str) for f in stream], stream
+
+    one, s1 = run(1)
+    two, s2 = run(2)
+    assert len(one) == 10 and one == two
+    assert s1.summary.buildings == s2.summary.buildings == 10
+    assert s1.summary.by_method == s2.summary.by_method
+    # same draws: the token count of 10 x 2 sampled sequences would differ with other seeds
+    assert s1.runner.tokens_generated == s2.runner.tokens_generated > 0

@@ -18,7 +18,7 @@ from cityweaver.cli import main
 from cityweaver.generate import shell_from_candidate
 from cityweaver.generate_inputs import BuildingInput
 from cityweaver.geometry_out import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
-from cityweaver.procedural import RoofParams, procedural_shell
+from cityweaver.procedural import RoofParams, clean_footprint, procedural_shell
 from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
 
 tokenizer = pytest.importorskip("cityweaver.model.tokenizer")
@@ -198,10 +198,11 @@ def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, 
     body = types != SURFACE_GROUND
     verts = tris.reshape(-1, 3)
     faces = np.arange(len(verts)).reshape(-1, 3)
-    assert encloses_floor(verts, faces[body], fp.area)
+    area = clean_footprint(fp).area  # the floor the shell stands on
+    assert encloses_floor(verts, faces[body], area)
     roof = np.flatnonzero(types == SURFACE_ROOF)
     holed = np.delete(faces, roof[drop % len(roof)], axis=0)[np.delete(body, roof[drop % len(roof)])]
-    assert not encloses_floor(verts, holed, fp.area)
+    assert not encloses_floor(verts, holed, area)
 
 
 def _triangles_any(shell) -> tuple[np.ndarray, np.ndarray]:

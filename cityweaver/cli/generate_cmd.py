@@ -41,17 +41,21 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_erro
               help="CPU threads for the model (0 = torch's default).")
 @click.option("--max-faces", type=click.IntRange(4, 2000), default=200, show_default=True,
               help="Length cap of a generated building, in triangles.")
+@click.option("--jobs", "-j", type=click.IntRange(1, 256), default=1, show_default=True,
+              help="Worker processes (each loads the model once); about N times faster on N "
+                   "cores.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress lines or per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
              bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
-             threads, max_faces, quiet) -> None:
+             threads, max_faces, jobs, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
     Examples:
       cityweaver generate city.city.json --images tiles/ -o city_lod2.city.json
       cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
+      cityweaver generate city.city.json --images tiles/ --jobs 4 -o city_lod2.city.json
 
     Without --method, the model is used when one is available; otherwise the procedural
     baseline is used, with a warning and exit code 1.
@@ -71,7 +75,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
     options = GenerateOptions(max_rounds=max_rounds, candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
-                              max_faces=max_faces, threads=threads or None,
+                              max_faces=max_faces, threads=threads or None, jobs=jobs,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
     chosen = method or "model"
     try:
@@ -90,7 +94,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
         fell_back = False
     if quiet:
         gen.warn = lambda msg: None
-    gen.progress = not quiet
+    gen.progress, gen.quiet = not quiet, quiet
     if images and gen.runner is None:
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
     write_stream(gen, output, seq=seq)
