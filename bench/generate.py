@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import collections
 import os
+import resource
 import sys
 import tempfile
 import time
@@ -93,16 +94,16 @@ def run_one(path: Path, args) -> dict:
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,
                            candidates=args.candidates, roof=RoofParams(pitch_deg=args.pitch),
                            device=args.device, max_faces=args.max_faces,
-                           threads=args.threads)
+                           threads=args.threads, jobs=args.jobs)
     src = Counting(open_buildings([str(path)]))
     gen = generate_stream(src, images=args.images, method=args.method, model=args.model,
                           options=opts)
     gen.warn = lambda msg: None
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.city.json"
-        t0, c0 = time.perf_counter(), time.process_time()
+        t0, c0 = time.perf_counter(), _cpu()
         write_stream(gen, str(out))
-        seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
+        seconds, cpu = time.perf_counter() - t0, _cpu() - c0
         schema = validate_file(out)
         doc = json.loads(out.read_text())
     lod2_back = sum(1 for oid in src.lod2 if any(
@@ -119,6 +120,12 @@ def run_one(path: Path, args) -> dict:
             "sampling_s": runner.sampling_seconds if runner else 0.0,
             "bmqi": [b for _, b, _ in recs if b is not None],
             "errors": sum(1 for _, _, e in recs if e)}
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and of its finished children (the --jobs workers)."""
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return time.process_time() + kids.ru_utime + kids.ru_stime
 
 
 def _line(r: dict) -> str:
@@ -140,6 +147,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--max-faces", type=int, default=200)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes (generate --jobs)")
     ap.add_argument("--nrw", type=int, default=0, help="also the first N NRW LoD2 tiles")
     args = ap.parse_args()
     paths = [Path(p) for p in args.inputs] or [CORPUS / s for s in DEFAULT_SETS]
@@ -176,9 +184,12 @@ def main() -> None:
     print("by method: " + ", ".join(f"{k} {v} ({100 * v / n:.1f}%)"
                                     for k, v in sorted(methods.items())))
     print(f"time {total['seconds']:.1f} s, {total['buildings'] / max(total['seconds'], 1e-9):.1f} "
-          f"buildings/s (one CPU process); CPU time {total['cpu']:.1f} s, "
+          f"buildings/s ({args.jobs} process(es)); CPU time {total['cpu']:.1f} s, "
           f"{total['buildings'] / max(total['cpu'], 1e-9):.1f} buildings per CPU-s "
           f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)")
+    per_bldg = total["seconds"] / n
+    print(f"1 km² of PLATEAU (~3,000 buildings) at this rate: {3000 * per_bldg / 60:.0f} min "
+          f"wall with --jobs {args.jobs} (target < 60)")
     if total["tokens"]:
         print(f"model: {total['tokens']} tokens in {total['sampling_s']:.1f} s sampling = "
               f"{total['tokens'] / max(total['sampling_s'], 1e-9):.0f} tokens/s in the loop")
