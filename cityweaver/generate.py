@@ -550,9 +550,6 @@ class Summary:
         return "\n".join(lines)
 
 
-PROGRESS_EVERY = 10.0  # seconds between progress lines
-
-
 class GenerateStream:
     """A FeatureStream: the input's features, each with generated LoD2.0 solids added."""
 
@@ -566,9 +563,7 @@ class GenerateStream:
         self.metadata: dict[str, Any] = {}
         self.warn = warn or (lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr))
         self.generator.warn = lambda msg: self.warn(msg)
-        self.progress = False          # a progress line on stderr at most every PROGRESS_EVERY s
         self.quiet = False             # no warnings (workers of a --jobs run too)
-        self._last_progress = time.perf_counter()
 
     @property
     def epsg(self) -> int | None:
@@ -606,7 +601,6 @@ class GenerateStream:
         for res in results:
             self._absorb(res)
             yield from res.features
-            self._report_progress()
         self.summary.elapsed = time.perf_counter() - self.summary.started
 
     def _chunks(self) -> Iterator[tuple[int, list[Feature]]]:
@@ -637,17 +631,6 @@ class GenerateStream:
             self.runner.tokens_generated += res.tokens
             self.runner.sampling_seconds += res.sampling_seconds
             self.runner.without_image += res.without_image
-
-    def _report_progress(self) -> None:
-        """A model run takes seconds per building: without a sign of life it looks stuck."""
-        now = time.perf_counter()
-        if not self.progress or now - self._last_progress < PROGRESS_EVERY:
-            return
-        self._last_progress = now
-        s = self.summary
-        rate = s.buildings / max(now - s.started, 1e-9)
-        print(f"generate: {s.buildings} buildings so far, {rate:.2f} buildings/s, "
-              f"{s.fallbacks} model fallbacks, {s.failed} failed", file=sys.stderr, flush=True)
 
     def _check_crs(self) -> None:
         if not self.metadata:

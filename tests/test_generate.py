@@ -237,23 +237,25 @@ def test_stdin_seq_regenerated_replaces_its_own_solid(corpus):
         assert root["attributes"]["cw_method"] == "lod1"
 
 
-def test_progress_lines_go_to_stderr_per_chunk(samples, monkeypatch, capsys):
-    """A long run says how far it is on stderr (one line per chunk here), never on stdout."""
-    import cityweaver.generate as gen_mod
+def test_progress_lines_go_to_stderr_only(samples, tmp_path, monkeypatch):
+    """Import and generate say how far they are on stderr (every building here, the interval
+    set to 0), the counts rising to the total; stdout keeps only the CityJSONSeq; -q is
+    silent."""
+    import cityweaver.cli.common as common
 
-    monkeypatch.setattr(gen_mod, "PROGRESS_EVERY", 0.0)
-    gml = samples / "52350301_bldg_6697_op.gml"
-    stream = generate_stream(open_buildings([gml]), method="lod1",
-                             options=GenerateOptions(chunk=20, score=False))
-    stream.progress = True
-    features = list(stream)
-    out, err = capsys.readouterr()
-    lines = [ln for ln in err.splitlines() if ln.startswith("generate:")]
-    assert out == ""
-    assert len(lines) == len(features) // 20  # after every full chunk
-    assert lines[0].startswith("generate: ") and "buildings so far" in lines[0]
-    counts = [int(ln.split()[1]) for ln in lines]
-    assert counts == sorted(counts) and counts[-1] <= stream.summary.buildings
+    monkeypatch.setattr(common, "PROGRESS_EVERY", 0.0)
+    gml = str(samples / "52350301_bldg_6697_op.gml")
+    for args in (["import", gml, "--seq"], ["generate", gml, "--method", "lod1", "--seq"]):
+        res = _run(args)
+        assert res.exit_code == 0, res.stderr
+        lines = [ln for ln in res.stderr.splitlines() if "buildings so far" in ln]
+        counts = [int(ln.split()[1]) for ln in lines]
+        assert len(lines) == 80 and counts == sorted(counts) and counts[-1] == 80, lines[-3:]
+        assert lines[0].startswith(args[0] + ": ")
+        assert all(json.loads(ln)["type"] in ("CityJSON", "CityJSONFeature")
+                   for ln in res.stdout.splitlines())
+        quiet = _run(args + ["-q"])
+        assert "so far" not in quiet.stderr
 
 
 def test_jobs_give_the_same_city_as_one_process(samples):

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import functools
 import sys
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import click
@@ -12,6 +13,38 @@ import click
 from cityweaver.errors import InputError
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
+PROGRESS_EVERY = 10.0  # seconds between progress lines
+
+
+class Progress:
+    """A feature stream that prints a progress line on stderr at most every PROGRESS_EVERY s.
+
+    A city takes minutes to import or generate and must not look stuck. ``count`` gives the
+    buildings done so far (default: features passed on), ``extra`` more text for the line;
+    every other attribute (``epsg``, ``metadata``, ``stats``…) is the wrapped stream's.
+    """
+
+    def __init__(self, stream: Any, label: str, count: Callable[[], int] | None = None,
+                 extra: Callable[[], str] | None = None) -> None:
+        self._stream, self._label = stream, label
+        self._count, self._extra = count, extra
+        self._seen = 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._stream, name)
+
+    def __iter__(self) -> Iterator[Any]:
+        start = last = time.perf_counter()
+        for feature in self._stream:
+            self._seen += 1
+            yield feature
+            now = time.perf_counter()
+            if now - last >= PROGRESS_EVERY:
+                last = now
+                n = self._count() if self._count else self._seen
+                more = self._extra() if self._extra else ""
+                click.echo(f"{self._label}: {n} buildings so far, {n / (now - start):.1f} "
+                           f"buildings/s{more}", err=True)
 
 
 def fail(message: str) -> None:

@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, handle_errors
+from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, handle_errors
 
 
 @click.command("generate")
@@ -94,9 +94,12 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
         fell_back = False
     if quiet:
         gen.warn = lambda msg: None
-    gen.progress, gen.quiet = not quiet, quiet
+    gen.quiet = quiet
     if images and gen.runner is None:
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
-    write_stream(gen, output, seq=seq)
+    s = gen.summary
+    write_stream(gen if quiet else Progress(
+        gen, "generate", count=lambda: s.buildings,
+        extra=lambda: f", {s.fallbacks} model fallbacks, {s.failed} failed"), output, seq=seq)
     click.echo(gen.summary_text(), err=True)
     sys.exit(EXIT_INVALID if gen.summary.failed or fell_back else EXIT_OK)

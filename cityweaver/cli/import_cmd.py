@@ -8,7 +8,7 @@ from typing import Any
 
 import click
 
-from cityweaver.cli.common import handle_errors
+from cityweaver.cli.common import Progress, handle_errors
 
 
 def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> list[str]:
@@ -63,7 +63,7 @@ def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> li
                    "y=northing), projected input kept; keep: input CRS; EPSG:N: reproject.")
 @click.option("--crs-override", default=None, metavar="EPSG:N",
               help="Use this CRS for the input instead of its srsName (unknown or missing).")
-@click.option("-q", "--quiet", is_flag=True, help="No summary on stderr.")
+@click.option("-q", "--quiet", is_flag=True, help="No progress lines or summary on stderr.")
 @handle_errors
 def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, crs: str,
             crs_override: str | None, quiet: bool) -> None:
@@ -80,7 +80,7 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
 
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)
-    write_stream(stream, output, seq=seq)
+    write_stream(stream if quiet else Progress(stream, "import"), output, seq=seq)
     if not quiet:
         for line in summary_lines(stream.stats, stream.epsg, time.perf_counter() - start):
             click.echo(f"cityweaver import: {line}", err=True)
