@@ -1,8 +1,10 @@
-"""Sampler throughput: generated tokens/s at batch 1 and batched, with and without KV cache.
+"""Sampler throughput: generated tokens/s at batch 1 and batched, with and without KV cache,
+per precision of the one-token step; and what a precision costs in validation quality.
 
     python bench/sample.py                     # small (~20 M) config, random weights
     python bench/sample.py --model cityweaver/models/default --threads 1
     python bench/sample.py --config tiny --faces 40 --batch 16 --candidates 4
+    python bench/sample.py --model cityweaver/models/default --quality /tmp/Dall_shell
 
 The prompts are real footprints: the first buildings of a corpus PLATEAU file, triangulated by
 ``MeshTokenizer.encode_prompt``. A model with random weights rarely emits EOS, so every row
@@ -11,6 +13,11 @@ generator's speed depends on. Each figure is the best of ``--repeat`` runs, in C
 this process (``time.process_time``: the machine is shared, so wall time mostly measures the
 neighbours) and in wall time; the load average is printed with them. Figures, not a timed
 test.
+
+``--quality DATASET`` prints, instead, the token-weighted cross-entropy and next-token accuracy
+of the model on the first ``--samples`` usable validation samples, through the sampler's own
+logits (``teacher_forced``: prefill, then one-token steps) in every precision, next to the
+training code's ``evaluate`` (the full fp32 forward pass).
 """
 
 from __future__ import annotations
@@ -24,9 +31,9 @@ import numpy as np
 import torch
 
 from cityweaver.model.checkpoint import config_by_name, load_model
-from cityweaver.model.sample import sample
+from cityweaver.model.sample import sample, teacher_forced
 from cityweaver.model.tokenizer import MeshTokenizer
-from cityweaver.model.transformer import MeshGenerator
+from cityweaver.model.transformer import PRECISIONS, MeshGenerator
 
 ROOT = Path(__file__).resolve().parent.parent
 PLATEAU = ROOT / "data" / "samples" / "52350301_bldg_6697_op.gml"
@@ -51,13 +58,15 @@ def footprint_prompts(n: int) -> list[np.ndarray]:
     return out
 
 
-def run(model, prompts, n_cand, faces, use_cache, repeat) -> tuple[float, float, int]:
+def run(model, prompts, n_cand, faces, use_cache, repeat,
+        precision: str = "fp32") -> tuple[float, float, int]:
     """Best-of-``repeat`` generated tokens per CPU second and per wall second, and the count."""
     cpu = wall = 0.0
     for _ in range(repeat):
         t, w = time.process_time(), time.perf_counter()
         seqs = sample(model, prompts, None, n_candidates=n_cand, max_faces=faces, seed=0,
-                      use_cache=use_cache, batch_size=len(prompts) * n_cand)
+                      use_cache=use_cache, batch_size=len(prompts) * n_cand,
+                      precision=precision)
         dt, dw = time.process_time() - t, time.perf_counter() - w
         gen = sum(len(s) - len(prompts[k // n_cand]) for k, s in enumerate(seqs))
         cpu, wall = max(cpu, gen / dt), max(wall, gen / dw)
@@ -65,8 +74,32 @@ def run(model, prompts, n_cand, faces, use_cache, repeat) -> tuple[float, float,
 
 
 def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:
-    print(f"{label:26s} {fig[0]:8.0f} tokens/CPU-s {fig[1]:8.0f} tokens/wall-s "
-          f"({fig[2]} tokens){extra}")
+    print(f"{label:32s} {fig[0]:8.0f} tokens/CPU-s {fig[1]:8.0f} tokens/wall-s "
+          f"({fig[2]} tokens){extra}", flush=True)
+
+
+def quality(model: MeshGenerator, dataset: Path, n: int) -> None:
+    """Validation CE / accuracy of the sampler's logits per precision, and ``evaluate``'s."""
+    from cityweaver.model.train import TrainSettings, evaluate, load_split, usable_indices
+
+    ds = load_split(dataset, "val")
+    idx = usable_indices(ds, model.cfg.max_len)[0][:n]
+    items = [ds[int(i)] for i in idx]
+    ref = evaluate(model, ds, idx, TrainSettings(max_eval=n), torch.device("cpu"))
+    print(f"{len(idx)} validation samples of {dataset}: evaluate() (full fp32 forward) "
+          f"CE {ref['val_loss']:.4f}, accuracy {ref['val_acc']:.4f}, {ref['val_tokens']} tokens")
+    seqs = [np.asarray(s.tokens) for s in items]
+    plens = [int(s.prompt_len) for s in items]
+    imgs = [np.asarray(s.image) if s.has_image else None for s in items]
+    for prec in PRECISIONS:
+        t = time.process_time()
+        logits = teacher_forced(model, seqs, plens, imgs, precision=prec)
+        lg = torch.cat(logits)
+        tgt = torch.from_numpy(np.concatenate([q[n:] for q, n in zip(seqs, plens)]))
+        ce = float(torch.nn.functional.cross_entropy(lg, tgt))
+        acc = float((lg.argmax(-1) == tgt).float().mean())
+        print(f"sampler logits, {prec:5s}: CE {ce:.4f}, accuracy {acc:.4f} ({len(tgt)} tokens, "
+              f"{time.process_time() - t:.0f} CPU-s)", flush=True)
 
 
 def main() -> None:
@@ -78,6 +111,9 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16, help="buildings per batch")
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
+    ap.add_argument("--precision", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
+    ap.add_argument("--quality", type=Path, help="dataset: print validation CE per precision")
+    ap.add_argument("--samples", type=int, default=400, help="validation samples (--quality)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -86,17 +122,26 @@ def main() -> None:
     print(f"model {model.cfg.name}: {model.num_parameters() / 1e6:.1f} M parameters, "
           f"{args.threads} thread(s), face cap {args.faces}, best of {args.repeat}, "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    if args.quality:
+        quality(model, args.quality, args.samples)
+        return
     prompts = footprint_prompts(args.batch)
     print(f"prompts: {len(prompts)} real footprints, {np.mean([len(p) for p in prompts]):.0f} "
           "tokens on average")
-    run(model, prompts[:1], 1, 3, True, 1)  # warm-up
-    b1 = run(model, prompts[:1], 1, args.faces, True, args.repeat)
+    for prec in args.precision:
+        run(model, prompts[:1], 1, 3, True, 1, prec)  # warm-up (and the weight copies)
     b1n = run(model, prompts[:1], 1, args.faces, False, args.repeat)
-    bb = run(model, prompts, args.candidates, args.faces, True, args.repeat)
-    _report("batch 1, KV cache:", b1)
-    _report("batch 1, no KV cache:", b1n, f"  -> cache speed-up x{b1[0] / b1n[0]:.1f} (CPU)")
-    _report(f"batch {len(prompts)}x{args.candidates}, KV cache:", bb,
-            f"  -> x{bb[0] / b1[0]:.1f} over batch 1 (CPU)")
+    _report("batch 1, no KV cache, fp32:", b1n)
+    first = None  # the first precision's figures, the reference of the ratios
+    base = args.precision[0]
+    for prec in args.precision:
+        b1 = run(model, prompts[:1], 1, args.faces, True, args.repeat, prec)
+        bb = run(model, prompts, args.candidates, args.faces, True, args.repeat, prec)
+        first = first or (b1, bb)
+        _report(f"batch 1, KV cache, {prec}:", b1, f"  -> x{b1[0] / b1n[0]:.1f} over no cache, "
+                f"x{b1[0] / first[0][0]:.2f} over {base} (CPU)")
+        _report(f"batch {len(prompts)}x{args.candidates}, KV cache, {prec}:", bb,
+                f"  -> x{bb[0] / b1[0]:.1f} over batch 1, x{bb[0] / first[1][0]:.2f} over {base}")
     print(f"load average after: {os.getloadavg()[0]:.1f}")
 
 

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from cityweaver.dataset import load_split
-from cityweaver.model.sample import sample
+from cityweaver.model.checkpoint import load_model
+from cityweaver.model.sample import sample, teacher_forced
 from cityweaver.model.tokenizer import MeshTokenizer
-from cityweaver.model.transformer import BOS, EOS, SEP, MeshGenerator, ModelConfig
+from cityweaver.model.transformer import BOS, EOS, PRECISIONS, SEP, MeshGenerator, ModelConfig
 
 torch.set_num_threads(1)
 TOK = MeshTokenizer()
@@ -59,20 +60,23 @@ def check_sequence(seq: np.ndarray, prompt: np.ndarray, max_faces: int) -> None:
     assert len(TOK.decode(seq, box).triangles) == (len(prompt) - 2) // 9 + len(faces)
 
 
-def test_constraints_hold(model, prompts):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_constraints_hold(model, prompts, precision):
     ps, ims = prompts
-    out = sample(model, ps, ims, n_candidates=3, max_faces=12, seed=1)
+    out = sample(model, ps, ims, n_candidates=3, max_faces=12, seed=1, precision=precision)
     assert len(out) == 3 * len(ps)
     for k, seq in enumerate(out):
         check_sequence(seq, ps[k // 3], 12)
     assert len({tuple(s) for s in out}) == len(out)  # candidates differ
 
 
-def test_repeated_vertices_banned_even_when_likely(model, prompts):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_repeated_vertices_banned_even_when_likely(model, prompts, precision):
     """At temperature 0 an untrained model repeats tokens; the sampler still never closes a
-    face on a repeated vertex."""
+    face on a repeated vertex, in every precision of the step."""
     ps, ims = prompts
-    for seq, p in zip(sample(model, ps, ims, temperature=0.0, max_faces=20), ps, strict=True):
+    out = sample(model, ps, ims, temperature=0.0, max_faces=20, precision=precision)
+    for seq, p in zip(out, ps, strict=True):
         check_sequence(seq, p, 20)
 
 
@@ -117,8 +121,57 @@ def test_prompt_forms_and_errors(model, prompts):
         sample(model, ps, [None])
 
 
-def test_length_cap_respects_max_len(model, prompts):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_length_cap_respects_max_len(model, prompts, precision):
     """A cap beyond max_len is cut to what fits, and the sequence still ends with EOS."""
     ps, ims = prompts
-    seq = sample(model, ps[:1], ims[:1], max_faces=10_000, temperature=0.0)[0]
+    seq = sample(model, ps[:1], ims[:1], max_faces=10_000, temperature=0.0,
+                 precision=precision)[0]
     assert len(seq) <= model.cfg.max_len and seq[-1] == EOS
+
+
+def test_precision_errors(model, prompts):
+    ps, ims = prompts
+    with pytest.raises(ValueError, match="precision must be one of"):
+        sample(model, ps[:1], ims[:1], precision="fp8")
+    with pytest.raises(ValueError, match="use_cache=True"):
+        sample(model, ps[:1], ims[:1], precision="int8", use_cache=False)
+
+
+@pytest.fixture(scope="module")
+def shipped_val(sample_dataset):
+    """The shipped model and real sequences (prompt, mesh, EOS) with their crops."""
+    from pathlib import Path
+
+    m = load_model(Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default")
+    ds = load_split(sample_dataset, "val")
+    items = [ds[i] for i in range(min(len(ds), 6))]
+    return (m, [s.tokens.numpy() for s in items], [int(s.prompt_len) for s in items],
+            [s.image.numpy() if s.has_image else None for s in items])
+
+
+def test_teacher_forced_is_the_forward_pass(shipped_val):
+    """The sampler's logits along a real sequence (prefill + fp32 one-token steps, batched with
+    left padding) are the full forward pass's at the same positions, to fp32 rounding."""
+    m, seqs, plens, ims = shipped_val
+    got = teacher_forced(m, seqs, plens, ims, batch_size=4)
+    with torch.no_grad():
+        for q, n, im, lg in zip(seqs, plens, ims, got, strict=True):
+            img = torch.from_numpy(im if im is not None else np.zeros((64, 64, 3), np.uint8))
+            full = m(torch.from_numpy(q)[None], img[None], torch.tensor([im is not None]))[0][0]
+            assert lg.shape == (len(q) - n, m.cfg.vocab_size)
+            assert torch.allclose(full[n - 1:-1], lg, atol=1e-4), (full[n - 1:-1] - lg).abs().max()
+
+
+@pytest.mark.parametrize("precision", ["bf16", "int8"])
+def test_reduced_precision_logits_close_to_fp32(shipped_val, precision):
+    """bf16 / int8 steps change the shipped model's logits on real sequences by at most 0.15
+    (measured: ~0.05), the next-token distributions by at most 0.03 in total variation
+    (measured: ~0.012), and keep the most likely token at >= 99 % of the positions."""
+    m, seqs, plens, ims = shipped_val
+    ref = torch.cat(teacher_forced(m, seqs, plens, ims))
+    low = torch.cat(teacher_forced(m, seqs, plens, ims, precision=precision))
+    assert 0 < float((low - ref).abs().max()) < 0.15
+    tv = 0.5 * (torch.softmax(low, -1) - torch.softmax(ref, -1)).abs().sum(-1)
+    assert float(tv.max()) < 0.03
+    assert float((low.argmax(-1) == ref.argmax(-1)).float().mean()) >= 0.99

@@ -25,6 +25,7 @@ differ from fp32's, while every constraint above holds the same way.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -166,6 +167,53 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
     return out
 
 
+class _Rows:
+    """A batch of left-padded prompts, prefilled, advanced one generated token per step.
+
+    Shared by sampling and :func:`teacher_forced`: the prompts are run through the module path
+    (into the KV cache of ``precision`` when ``use_cache``), then every :meth:`step` appends one
+    token per row, at body slot ``k % 9``, and gives the next logits (B, V).
+    """
+
+    def __init__(self, dec: Any, prompts: list[np.ndarray], memory: torch.Tensor, gen_len: int,
+                 use_cache: bool, precision: str) -> None:
+        device = memory.device
+        plen = np.array([len(p) for p in prompts])
+        self.p_max = p_max = int(plen.max())
+        toks = np.full((len(prompts), p_max), PAD, dtype=np.int64)
+        for j, p in enumerate(prompts):
+            toks[j, p_max - len(p):] = p
+        self.dec, self.memory = dec, memory
+        self.pad = torch.from_numpy(p_max - plen).to(device)  # left padding per row
+        total = p_max + gen_len
+        self.valid = torch.arange(total, device=device)[None, :] >= self.pad[:, None]  # real keys
+        self.padded = bool((self.pad > 0).any())
+        self.seq = torch.from_numpy(toks).to(device)
+        self.cache = dec.new_cache(total, precision) if use_cache else None
+        self.rope = dec.rope_table(total) if use_cache and dec.pos is None else None
+        self.logits = _forward(dec, self.seq, memory, self.pad, self.valid, self.padded,
+                               self.cache, 0)
+
+    def step(self, nxt: torch.Tensor, k: int) -> torch.Tensor:
+        """Logits after appending generated token ``k`` (B,) to every row."""
+        if self.cache is not None:
+            # generated token k sits in the body (part 1) at triangle slot k % 9
+            p = self.p_max + k
+            mask = self.valid[:, None, None, :p + 1] if self.padded else None
+            return self.dec.decode_step(nxt, N_SLOTS + k % 9, p - self.pad, self.cache, mask,
+                                        self.rope)
+        self.seq = torch.cat([self.seq, nxt[:, None]], 1)
+        return _forward(self.dec, self.seq, self.memory, self.pad, self.valid, self.padded,
+                        None, 0)
+
+    def keep(self, index: torch.Tensor) -> None:
+        """Keep only the rows in ``index``."""
+        self.memory, self.pad = self.memory[index], self.pad[index]
+        self.valid, self.seq = self.valid[index], self.seq[index]
+        if self.cache is not None:
+            self.cache.reorder(index)
+
+
 def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch.Tensor,
                   rules: _Rules, top_p: float, temperature: float, max_faces: int,
                   gen: torch.Generator, use_cache: bool, precision: str = "fp32",
@@ -174,26 +222,15 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
     device = memory.device
     dec = model.decoder
     b = len(prompts)
-    plen = np.array([len(p) for p in prompts])
-    p_max = int(plen.max())
+    p_max = max(len(p) for p in prompts)
     if p_max >= dec.cfg.max_len:
         raise ValueError(f"prompt of {p_max} tokens does not fit max_len {dec.cfg.max_len}")
     cap = 9 * min(max_faces, (dec.cfg.max_len - p_max - 1) // 9)
-    toks = np.full((b, p_max), PAD, dtype=np.int64)
-    for j, p in enumerate(prompts):
-        toks[j, p_max - len(p):] = p
-    pad = torch.from_numpy(p_max - plen).to(device)  # left padding per row
-    total = p_max + cap + 1
-    valid = torch.arange(total, device=device)[None, :] >= pad[:, None]  # (B, L) real keys
-    padded = bool((pad > 0).any())
-    seq = torch.from_numpy(toks).to(device)
-    gen_toks = torch.zeros((b, 0), dtype=torch.long, device=device)
+    rows = _Rows(dec, prompts, memory, cap + 1, use_cache, precision)
     active = torch.arange(b, device=device)
     results: list[np.ndarray | None] = [None] * b
-    cache = dec.new_cache(total, precision) if use_cache else None
-    rope = dec.rope_table(total) if cache is not None and dec.pos is None else None
     gen_toks = torch.zeros((b, cap + 1), dtype=torch.long, device=device)  # filled column-wise
-    logits = _forward(dec, seq, memory, pad, valid, padded, cache, 0)
+    logits = rows.logits
     for k in range(cap + 1):
         banned = rules.banned(k, cap, gen_toks[:, :k])
         nxt = _top_p(logits.float().masked_fill(banned, float("-inf")), top_p, temperature, gen)
@@ -206,18 +243,49 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
             keep = torch.nonzero(~done).flatten()
             if len(keep) == 0:
                 break
-            active, gen_toks, memory = active[keep], gen_toks[keep], memory[keep]
-            pad, valid, seq, nxt = pad[keep], valid[keep], seq[keep], nxt[keep]
-            if cache is not None:
-                cache.reorder(keep)
-        if cache is not None:
-            # generated token k sits in the body (part 1) at triangle slot k % 9
-            mask = valid[:, None, None, :p_max + k + 1] if padded else None
-            logits = dec.decode_step(nxt, N_SLOTS + k % 9, p_max + k - pad, cache, mask, rope)
-        else:
-            seq = torch.cat([seq, nxt[:, None]], 1)
-            logits = _forward(dec, seq, memory, pad, valid, padded, None, 0)
+            active, gen_toks, nxt = active[keep], gen_toks[keep], nxt[keep]
+            rows.keep(keep)
+        logits = rows.step(nxt, k)
     return [r if r is not None else np.zeros(0, np.int64) for r in results]
+
+
+@torch.inference_mode()
+def teacher_forced(model: MeshGenerator, sequences: Sequence[np.ndarray],
+                   prompt_lens: Sequence[int], images: Sequence[np.ndarray | None] | None = None,
+                   precision: str = "fp32", batch_size: int = 16) -> list[torch.Tensor]:
+    """The sampler's logits along known sequences: for each ``BOS … SEP body EOS`` sequence, the
+    (len - prompt_len, V) fp32 logits that predict its body tokens and EOS, computed exactly as
+    :func:`sample` computes them (prefill, then cached one-token steps in ``precision``).
+
+    What a reduced precision costs is measured with it: cross-entropy and accuracy of these
+    logits against the sequence, per precision. Rows are batched by length.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    model.eval()
+    device = next(model.parameters()).device
+    seqs = [np.asarray(q, dtype=np.int64).reshape(-1) for q in sequences]
+    img, has = _images_tensor(images, len(seqs), device)
+    order = np.argsort([len(q) - n for q, n in zip(seqs, prompt_lens, strict=True)], kind="stable")
+    out: list[torch.Tensor] = [torch.zeros(0)] * len(seqs)
+    for c in range(0, len(order), batch_size):
+        idx = order[c:c + batch_size]
+        body = [seqs[i][int(prompt_lens[i]):] for i in idx]
+        n_gen = max(len(t) for t in body)
+        feed = np.full((len(idx), n_gen), PAD, dtype=np.int64)
+        for j, t in enumerate(body):
+            feed[j, :len(t)] = t
+        memory = model.encode(img[idx], has[idx])
+        rows = _Rows(model.decoder, [seqs[i][:int(prompt_lens[i])] for i in idx], memory,
+                     n_gen, True, precision)
+        feed_t = torch.from_numpy(feed).to(device)
+        steps = [rows.logits.float()]
+        for k in range(n_gen - 1):
+            steps.append(rows.step(feed_t[:, k], k).float())
+        logits = torch.stack(steps, 1)
+        for j, i in enumerate(idx):
+            out[i] = logits[j, :len(body[j])]
+    return out
 
 
 def _forward(dec, x: torch.Tensor, memory: torch.Tensor, pad: torch.Tensor, valid: torch.Tensor,

@@ -276,6 +276,9 @@ class MeshDecoder(nn.Module):
         hd = cfg.d_model // cfg.n_heads
         self.register_buffer("inv_freq", 1.0 / 10000 ** (torch.arange(0, hd, 2).float() / hd),
                              persistent=False)
+        # index that swaps each (even, odd) pair of a head: one gather in decode_step's RoPE
+        self.register_buffer("pair_swap", torch.arange(hd).view(-1, 2).flip(-1).flatten(),
+                             persistent=False)
         self.blocks = nn.ModuleList(Block(cfg) for _ in range(cfg.n_layers))
         self.ln_f = nn.LayerNorm(cfg.d_model)
         self.head = nn.Linear(cfg.d_model, cfg.vocab_size, bias=False)
@@ -354,7 +357,7 @@ class MeshDecoder(nn.Module):
             cos, sin = rope if rope is not None else self.rope_table(cache.max_len)
             dt = cache.blocks[0].dtype  # rotated in the step's dtype (a no-op cast in fp32)
             cos_sin = (cos[positions][:, None, None, None].to(dt),
-                       sin[positions][:, None, None, None].to(dt))
+                       sin[positions][:, None, None, None].to(dt), self.pair_swap)
         for p, lc in zip(cache.blocks, cache.layers, strict=True):
             x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
@@ -399,8 +402,8 @@ class MeshDecoder(nn.Module):
 
 
 def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
-                cos_sin: tuple[torch.Tensor, torch.Tensor] | None, mask: torch.Tensor | None,
-                n_heads: int) -> torch.Tensor:
+                cos_sin: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+                mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
     """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode.
 
     The residual ``x`` and the layer norms are fp32; the normed activations are cast to the
@@ -412,7 +415,7 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     qkv = step_linear(h, p.qkv).view(b, 3, n_heads, 1, hd)
     if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
         qk = qkv[:, :2]
-        swapped = qk.unflatten(-1, (hd // 2, 2)).flip(-1).flatten(-2)
+        swapped = qk.index_select(-1, cos_sin[2])
         q, k = (qk * cos_sin[0] + swapped * cos_sin[1]).unbind(1)
     else:
         q, k = qkv[:, 0], qkv[:, 1]
