@@ -78,7 +78,7 @@ def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:
           f"({fig[2]} tokens){extra}", flush=True)
 
 
-def quality(model: MeshGenerator, dataset: Path, n: int) -> None:
+def quality(model: MeshGenerator, dataset: Path, n: int, precisions: list[str]) -> None:
     """Validation CE / accuracy of the sampler's logits per precision, and ``evaluate``'s."""
     from cityweaver.model.train import TrainSettings, evaluate, load_split, usable_indices
 
@@ -91,7 +91,7 @@ def quality(model: MeshGenerator, dataset: Path, n: int) -> None:
     seqs = [np.asarray(s.tokens) for s in items]
     plens = [int(s.prompt_len) for s in items]
     imgs = [np.asarray(s.image) if s.has_image else None for s in items]
-    for prec in PRECISIONS:
+    for prec in precisions:
         t = time.process_time()
         logits = teacher_forced(model, seqs, plens, imgs, precision=prec)
         lg = torch.cat(logits)
@@ -123,7 +123,7 @@ def main() -> None:
           f"{args.threads} thread(s), face cap {args.faces}, best of {args.repeat}, "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     if args.quality:
-        quality(model, args.quality, args.samples)
+        quality(model, args.quality, args.samples, args.precision)
         return
     prompts = footprint_prompts(args.batch)
     print(f"prompts: {len(prompts)} real footprints, {np.mean([len(p) for p in prompts]):.0f} "

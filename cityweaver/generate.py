@@ -76,6 +76,7 @@ class GenerateOptions:
     device: str = "cpu"               # "auto" = cuda when available
     max_faces: int = 200              # length cap of a generated sequence, in triangles
     threads: int | None = 1           # torch CPU threads (1 is fastest on a busy small machine)
+    precision: str = "fp32"           # of the sampler's one-token steps (model.sample)
     jobs: int = 1                     # worker processes, each with its own model copy
     score: bool = True                # BMQI + validate every result (needed for model)
 
@@ -246,7 +247,7 @@ class ModelRunner:
         t0 = time.perf_counter()
         seqs = self.sample_fn(self.model, prompts, images, n_candidates=options.candidates,
                               top_p=options.top_p, temperature=options.temperature, seed=seed,
-                              max_faces=options.max_faces)
+                              max_faces=options.max_faces, precision=options.precision)
         self.sampling_seconds += time.perf_counter() - t0
         out = []
         for k, box in enumerate(boxes):

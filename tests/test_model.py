@@ -207,10 +207,10 @@ def test_shipped_default_model_loads_and_samples(sample_dataset):
     assert all(o[-1] == 2 and len(o) < s.prompt_len + 9 * 150 + 1 for o in outs)
 
 
-@pytest.mark.parametrize("precision", ["bf16", "int8"])
-def test_reduced_precision_step(precision):
-    """A bf16 / int8 cache keeps its keys/values in bf16 and gives logits within quantisation
-    error of the fp32 step (random weights of std 0.02: |d logit| < 0.05); the prepared
+@pytest.mark.parametrize("precision,tol", [("bf16", 0.05), ("int8", 0.05), ("int4", 0.2)])
+def test_reduced_precision_step(precision, tol):
+    """A reduced-precision cache keeps its keys/values in bf16 and gives logits within
+    quantisation error ``tol`` of the fp32 step (random weights of std 0.02); the prepared
     weights follow an in-place change of the parameters, and unknown precisions are refused."""
     from cityweaver.model.transformer import _prepare_linear, step_linear
 
@@ -229,15 +229,16 @@ def test_reduced_precision_step(precision):
                 toks[:, i], int(sl[0, i]), torch.full((2,), i), c) for i in range(6, 12)])
         assert c.layers[0].k.dtype == c.layers[0].cross_v.dtype == torch.bfloat16
         diff = (logits[precision] - logits["fp32"]).abs().max()
-        assert 0 < diff < 0.05, diff
+        assert 0 < diff < tol, diff
         lin = m.decoder.blocks[0].mlp[0]
         x = torch.randn(3, lin.in_features)
         prep = _prepare_linear(lin.weight, lin.bias, precision)
         exact = x @ lin.weight.T + lin.bias
-        assert (step_linear(x.bfloat16(), prep).float() - exact).abs().max() < 0.05
-        before = [t.clone() for t in m.decoder.new_cache(16, precision).blocks[0].fc1 if t is not None]
+        assert (step_linear(x.bfloat16(), prep).float() - exact).abs().max() < tol
+        before = [t.clone() for t in m.decoder.new_cache(16, precision).blocks[0].fc1[:3]
+                  if t is not None]
         lin.weight.mul_(2)  # (int8: the same integers, a doubled scale)
-        after = [t for t in m.decoder.new_cache(16, precision).blocks[0].fc1 if t is not None]
+        after = [t for t in m.decoder.new_cache(16, precision).blocks[0].fc1[:3] if t is not None]
         assert not all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
     with pytest.raises(ValueError, match="precision must be one of"):
         m.decoder.new_cache(16, "fp16")

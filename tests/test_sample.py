@@ -163,15 +163,27 @@ def test_teacher_forced_is_the_forward_pass(shipped_val):
             assert torch.allclose(full[n - 1:-1], lg, atol=1e-4), (full[n - 1:-1] - lg).abs().max()
 
 
-@pytest.mark.parametrize("precision", ["bf16", "int8"])
-def test_reduced_precision_logits_close_to_fp32(shipped_val, precision):
-    """bf16 / int8 steps change the shipped model's logits on real sequences by at most 0.15
-    (measured: ~0.05), the next-token distributions by at most 0.03 in total variation
-    (measured: ~0.012), and keep the most likely token at >= 99 % of the positions."""
+@pytest.mark.parametrize("precision,max_logit,max_tv,agree", [
+    ("bf16", 0.15, 0.03, 0.99), ("int8", 0.15, 0.03, 0.99), ("int4", 0.8, 0.2, 0.97)])
+def test_reduced_precision_logits_close_to_fp32(shipped_val, precision, max_logit, max_tv,
+                                                agree):
+    """Reduced-precision steps change the shipped model's logits on real sequences by at most
+    ``max_logit`` (measured on 8 validation sequences: bf16 / int8 ~0.05, int4 ~0.4), the
+    next-token distributions by at most ``max_tv`` in total variation (~0.012, ~0.09), and keep
+    the most likely token at ``agree`` of the positions or more (99.7 %, 98.2 %)."""
     m, seqs, plens, ims = shipped_val
     ref = torch.cat(teacher_forced(m, seqs, plens, ims))
     low = torch.cat(teacher_forced(m, seqs, plens, ims, precision=precision))
-    assert 0 < float((low - ref).abs().max()) < 0.15
+    assert 0 < float((low - ref).abs().max()) < max_logit
     tv = 0.5 * (torch.softmax(low, -1) - torch.softmax(ref, -1)).abs().sum(-1)
-    assert float(tv.max()) < 0.03
-    assert float((low.argmax(-1) == ref.argmax(-1)).float().mean()) >= 0.99
+    assert float(tv.max()) < max_tv
+    assert float((low.argmax(-1) == ref.argmax(-1)).float().mean()) >= agree
+
+
+def test_cli_offers_every_precision():
+    """``cityweaver generate --precision`` lists exactly the sampler's precisions (written out
+    there so that the CLI starts without importing torch)."""
+    from cityweaver.cli.generate_cmd import generate
+
+    opt = next(o for o in generate.params if o.name == "precision")
+    assert tuple(opt.type.choices) == PRECISIONS

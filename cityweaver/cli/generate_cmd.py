@@ -41,6 +41,11 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
               help="CPU threads for the model (0 = torch's default).")
 @click.option("--max-faces", type=click.IntRange(4, 2000), default=200, show_default=True,
               help="Length cap of a generated building, in triangles.")
+@click.option("--precision", type=click.Choice(["fp32", "bf16", "int8", "int4"]),
+              default="fp32", show_default=True,
+              help="Arithmetic of the model's sampling steps: bf16 is fastest for batches of "
+                   "candidates, int8 / int4 for one at a time; each changes the logits slightly "
+                   "(README: generate, performance).")
 @click.option("--jobs", "-j", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Worker processes (each loads the model once); about N times faster on N "
                    "cores.")
@@ -48,7 +53,7 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
              bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
-             threads, max_faces, jobs, quiet) -> None:
+             threads, max_faces, precision, jobs, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
@@ -76,6 +81,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
+                              precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
     chosen = method or "model"
     try:

@@ -15,7 +15,9 @@ The step runs in one of :data:`PRECISIONS`, chosen per cache (``new_cache(length
 ``fp32`` is the module path's arithmetic; ``bf16`` (bf16 weights and activations in the
 matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
 (weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
-bytes, for one row at a time, where a step only reads weights) change the logits slightly.
+bytes, for one row at a time, where a step only reads weights) and ``int4`` (weight-only,
+asymmetric per group of :data:`INT4_GROUP` input channels: an eighth of the bytes) change the
+logits slightly.
 In every precision the residual stream, layer norms, the final norm and the vocabulary head stay
 fp32; the prefill runs the fp32 module path and stores its keys/values in the cache's dtype.
 """
@@ -33,7 +35,8 @@ from torch import nn
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
 from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
-PRECISIONS = ("fp32", "bf16", "int8")  # of the one-token step, see MeshDecoder.new_cache
+PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
+INT4_GROUP = 32  # input channels sharing one int4 scale / zero point
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
@@ -118,19 +121,26 @@ class StepLinear(NamedTuple):
 
     fp32 / bf16: ``weight`` is a contiguous (in, out) copy in that dtype and ``scale`` None;
     int8: ``weight`` is the (out, in) int8 matrix and ``scale`` its per-output-channel bf16
-    scale. ``bias`` is in the step's activation dtype.
+    scale; int4: ``weight`` is torch's packed int4 layout and ``scale`` the bf16 (in / group,
+    out, 2) scales and zero points of groups of ``group`` input channels. ``bias`` is in the
+    step's activation dtype.
     """
 
     weight: torch.Tensor
     bias: torch.Tensor
     scale: torch.Tensor | None
+    group: int = 0  # int4 only
 
 
 def step_linear(x: torch.Tensor, lin: StepLinear) -> torch.Tensor:
     """``x @ W.T + b`` for (B, in) activations of the step's dtype."""
     if lin.scale is None:
         return torch.addmm(lin.bias, x, lin.weight)
-    return torch.ops.aten._weight_int8pack_mm(x, lin.weight, lin.scale).add_(lin.bias)
+    if lin.group:
+        y = torch.ops.aten._weight_int4pack_mm_for_cpu(x, lin.weight, lin.group, lin.scale)
+    else:
+        y = torch.ops.aten._weight_int8pack_mm(x, lin.weight, lin.scale)
+    return y.add_(lin.bias)
 
 
 class BlockTensors(NamedTuple):
@@ -435,17 +445,31 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
 def _prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLinear:
     """The step copy of one linear layer (weight ``w`` (out, in), bias ``b``) in ``precision``.
 
-    int8 is symmetric per output channel: the scale is rounded to bf16 first (the kernel's scale
-    dtype) and the weights quantised against that rounded scale, so that ``q * scale`` is the
-    weight the kernel multiplies by.
+    int8 is symmetric per output channel, int4 asymmetric per group of input channels (the
+    kernel's ``(q - 8) * scale + zero``). Scales and zero points are rounded to bf16 first (the
+    kernels' dtype) and the weights quantised against the rounded values, so that the
+    dequantised weight is the one the kernel multiplies by.
     """
     if precision == "fp32":
         return StepLinear(w.t().contiguous(), b, None)
     if precision == "bf16":
         return StepLinear(w.t().contiguous().bfloat16(), b.bfloat16(), None)
-    scale = (w.abs().amax(1) / 127).clamp_min(1e-12).bfloat16()
-    q = (w / scale.float()[:, None]).round().clamp(-127, 127).to(torch.int8).contiguous()
-    return StepLinear(q, b.bfloat16(), scale)
+    if precision == "int8":
+        scale = (w.abs().amax(1) / 127).clamp_min(1e-12).bfloat16()
+        q = (w / scale.float()[:, None]).round().clamp(-127, 127).to(torch.int8).contiguous()
+        return StepLinear(q, b.bfloat16(), scale)
+    n, k = w.shape
+    if k % INT4_GROUP:
+        raise ValueError(f"int4 needs input sizes that are multiples of {INT4_GROUP}, not {k}")
+    wg = w.float().reshape(n, k // INT4_GROUP, INT4_GROUP)
+    lo, hi = wg.amin(-1), wg.amax(-1)
+    scale = ((hi - lo) / 15).clamp_min(1e-12).bfloat16()
+    zero = (lo + 8 * scale.float()).bfloat16()
+    q = ((wg - zero.float()[..., None]) / scale.float()[..., None]).round().add(8).clamp(0, 15)
+    packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(
+        q.to(torch.int32).reshape(n, k), 1)
+    sz = torch.stack((scale, zero), -1).transpose(0, 1).contiguous()
+    return StepLinear(packed, b.bfloat16(), sz, INT4_GROUP)
 
 
 def _init_weights(m: nn.Module) -> None:
