@@ -162,6 +162,7 @@ class BlockTensors(NamedTuple):
     fc2: StepLinear
     eps: float
     dtype: torch.dtype
+    gelu: str  # "none" (erf, the trained one) in fp32; "tanh" in bf16, see _block_tensors
 
 
 class KVCache:
@@ -332,9 +333,13 @@ class MeshDecoder(nn.Module):
         """Gather a block's tensors once per cache, so a step skips ``nn.Module`` lookups."""
         a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
         lins = [self.prepared(m, precision) for m in (a.qkv, a.out, c.q, c.out, fc1, fc2)]
+        # bf16's erf GELU costs ~0.1 ms a block on this CPU; the tanh form differs from it by
+        # < 1e-3, below bf16's resolution of the activations
+        low = precision != "fp32"
         return BlockTensors(blk.ln1.weight, blk.ln1.bias, *lins[:2], blk.ln2.weight,
                             blk.ln2.bias, *lins[2:4], blk.ln3.weight, blk.ln3.bias, *lins[4:],
-                            blk.ln1.eps, torch.float32 if precision == "fp32" else torch.bfloat16)
+                            blk.ln1.eps, torch.bfloat16 if low else torch.float32,
+                            "tanh" if low else "none")
 
     def rope_table(self, length: int) -> tuple[torch.Tensor, torch.Tensor]:
         """cos and signed sin (length, head_dim) for positions 0..length-1, looked up by
@@ -439,7 +444,7 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
     x = x + step_linear(y.view(b, d), p.cout)
     h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps).to(p.dtype)
-    return x + step_linear(F.gelu(step_linear(h, p.fc1)), p.fc2)
+    return x + step_linear(F.gelu(step_linear(h, p.fc1), approximate=p.gelu), p.fc2)
 
 
 def _prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLinear:
@@ -459,8 +464,9 @@ def _prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLin
         q = (w / scale.float()[:, None]).round().clamp(-127, 127).to(torch.int8).contiguous()
         return StepLinear(q, b.bfloat16(), scale)
     n, k = w.shape
-    if k % INT4_GROUP:
-        raise ValueError(f"int4 needs input sizes that are multiples of {INT4_GROUP}, not {k}")
+    if k % INT4_GROUP or n % 16:  # the packing kernel's tiles
+        raise ValueError(f"int4 needs input sizes that are multiples of {INT4_GROUP} and output "
+                         f"sizes that are multiples of 16, not {k} and {n}")
     wg = w.float().reshape(n, k // INT4_GROUP, INT4_GROUP)
     lo, hi = wg.amin(-1), wg.amax(-1)
     scale = ((hi - lo) / 15).clamp_min(1e-12).bfloat16()
