@@ -61,7 +61,7 @@ def check_outputs(features: list[Feature], tmp_path: Path, epsg: int | None = No
         with CityJSONWriter(str(target), seq=is_seq, epsg=epsg) as w:
             for f in features:
                 w.write(f)
-    lines = seq.read_text(encoding="utf-8").splitlines()
+    lines = seq.read_text(encoding="utf-8").split("\n")[:-1]  # not splitlines(): U+0085
     header = json.loads(lines[0])
     for f, line in zip(features, lines[1:], strict=True):
         objects, verts = reference(f, header, 0)
@@ -91,7 +91,7 @@ def test_write_stream_to_a_file_equals_the_reference(samples: Path, tmp_path: Pa
     stream = read_citygml([str(samples / "51357382_bldg_6697_op.gml")])
     out = tmp_path / "a.city.jsonl"
     assert write_stream(stream, str(out), seq=True) == 4
-    lines = out.read_text(encoding="utf-8").splitlines()
+    lines = out.read_text(encoding="utf-8").split("\n")[:-1]
     header = json.loads(lines[0])
     assert header["metadata"]["referenceSystem"].endswith("/10167")
     features = list(read_citygml([str(samples / "51357382_bldg_6697_op.gml")]))

@@ -10,11 +10,13 @@ gets their coordinates and their semantics.
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import orjson
 from lxml import etree
 
 from cityweaver.errors import InputError
@@ -115,6 +117,11 @@ class GeometryBuilder:
         self.count = 0
         self.ring_starts: list[int] = []  # first vertex of every ring, in creation order
         self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
+        # gml:id → Polygon of the boundary surfaces read so far (the reader lists them for
+        # their semantics anyway): PLATEAU's lod2Solid xlinks all point there, so the full
+        # :attr:`index` walk is only needed on a miss. gml:ids are unique in a document, so
+        # both give the same element
+        self.boundary_polygons: dict[str, etree._Element] = {}
         self.member = member
         self._index: dict[str, etree._Element] | None = None
         # any OrientableSurface / TexturedSurface: take the slow, orientation-aware walk.
@@ -301,16 +308,19 @@ class GeometryBuilder:
         # then all their posLists parsed with one call (:meth:`_parse_all`)
         nodes: list[etree._Element] = []
         gids: list[str | None | bool] = []  # a polygon's id where known (False: not looked up)
-        index = None  # self.index, fetched (and built) at the first xlink only
+        index = None  # self.index, fetched (and built) at the first miss only
+        known = self.boundary_polygons
         for node in prop.iter(T_POLYGON, T_SURFACE_MEMBER, T_TRIANGLE):
             if node.tag == T_SURFACE_MEMBER:
                 href = node.get(XLINK_HREF)
                 if href is None or len(node):
                     continue
-                if index is None:
-                    index = self.index
                 gid = href.lstrip("#")
-                target = index.get(gid)
+                target = known.get(gid)
+                if target is None:
+                    if index is None:
+                        index = self.index
+                    target = index.get(gid)
                 if target is None:
                     self.stats["geometry_problems"] += 1
                     self.stats["unresolved_xlinks"] += 1
@@ -355,6 +365,31 @@ class GeometryBuilder:
         return shells, sems
 
 
+_NOT_JSON_NUMBERS = re.compile(r"[^0-9eE+\-. ,nul]")  # what ",null,".join(texts) may hold
+
+
+def _json_numbers(texts: list[str]) -> np.ndarray | None:
+    """:func:`_parse_all`'s flat array (a nan after each text) by ``orjson.loads``, or None.
+
+    Numbers as JSON (single-space separated digits, no sign, dot or exponent of their own
+    that JSON forbids) parsed by orjson's correctly rounded reader: the very doubles strtod
+    gives (checked on all 4.7 M coordinates of the corpus and 300 k hard cases), at about a
+    fifth of ``np.fromstring``'s cost. Anything else (other whitespace, ``+1``, ``.5``,
+    ``-0``, whose sign JSON drops, letters, commas) returns None: ``np.fromstring`` decides.
+    """
+    joined = ",null,".join([t.strip() for t in texts])
+    if joined.count("n") != len(texts) - 1 or joined.count(",") != 2 * len(texts) - 2 or \
+            _NOT_JSON_NUMBERS.search(joined):
+        return None
+    doc = "[" + joined.replace(" ", ",") + ",null]"
+    if "-0," in doc:
+        return None
+    try:
+        return np.array(orjson.loads(doc), dtype=float64)
+    except (orjson.JSONDecodeError, ValueError, TypeError):
+        return None
+
+
 def _parse_all(lists: list[list[etree._Element]]) -> list[list[np.ndarray]] | None:
     """Every posList text of one or many polygons parsed by one ``np.fromstring`` call, split
     back per posList (views); None when that cannot be done exactly, and each ring is then
@@ -370,13 +405,15 @@ def _parse_all(lists: list[list[etree._Element]]) -> list[list[np.ndarray]] | No
     texts = [pl.text or "" for ls in lists for pl in ls]
     if not texts:
         return None
-    joined = " nan ".join(texts) + " nan"
-    if joined.count("n") != 2 * len(texts):
-        return None
-    try:
-        flat = fromstring(joined, dtype=float64, sep=" ")
-    except (ValueError, DeprecationWarning):  # DeprecationWarning: filters made it an error
-        return None
+    flat = _json_numbers(texts)
+    if flat is None:
+        joined = " nan ".join(texts) + " nan"
+        if joined.count("n") != 2 * len(texts):
+            return None
+        try:
+            flat = fromstring(joined, dtype=float64, sep=" ")
+        except (ValueError, DeprecationWarning):  # DeprecationWarning: filters made it one
+            return None
     seps = np.flatnonzero(np.isnan(flat))
     if len(seps) != len(texts) or seps[-1] != len(flat) - 1:
         return None

@@ -492,6 +492,7 @@ class _Converter:
     def _semantic_index(self, bounded: list[etree._Element]) -> dict[int, list]:
         """Map boundary polygons to their semantic type; group boundary surfaces by LoD."""
         by_lod: dict[int, list] = {}
+        known = self.geom.boundary_polygons
         for surface in bounded:
             stype = _local(surface.tag)
             if stype not in SEMANTIC_TYPES:
@@ -505,16 +506,18 @@ class _Converter:
                 if isinstance(lod, int):
                     # a C-level iter, not an XPath call per surface (~3x cheaper here); the
                     # ids (None for a polygon without one) are kept for _outside_solid
-                    gids = [p.get(GML_ID) for p in prop.iter(T_POLYGON)]
+                    polygons = list(prop.iter(T_POLYGON))
+                    gids = [p.get(GML_ID) for p in polygons]
                     by_lod.setdefault(lod, []).append((stype, prop, gids))
-                    typed = dict.fromkeys(gids, stype)  # in C; then drop the id-less
-                    typed.pop(None, None)
-                    typed.pop("", None)
-                    self.geom.semantic_of.update(typed)
+                    # in C; an id-less polygon's None / "" key is never looked up
+                    self.geom.semantic_of.update(dict.fromkeys(gids, stype))
+                    known.update(zip(gids, polygons))  # what xlinks resolve to (see geometry)
                 elif lod == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
                             self._semantic_index([opening])
+        known.pop(None, None)  # like the full index: no id, no target
+        known.pop("", None)
         return by_lod
 
     def _wanted(self, lods: set[int]) -> list[int]:
@@ -616,12 +619,10 @@ class _Converter:
     def _outside_solid(self, surfaces: list, solids: list[etree._Element]) -> None:
         """Count boundary polygons that no solid of the same LoD refers to (not written)."""
         used: set[str | None] = set()
-        for s in solids:  # one walk per solid: xlink targets and inline polygon ids
-            for e in s.iter(T_SURFACE_MEMBER, T_POLYGON):
-                if e.tag == T_POLYGON:
-                    used.add(e.get(GML_ID))
-                elif h := e.get(XLINK_HREF):
-                    used.add(h.lstrip("#"))
+        for s in solids:  # inline polygon ids and xlink targets, one single-tag walk each
+            used.update([e.get(GML_ID) for e in s.iter(T_POLYGON)])
+            used.update([h.lstrip("#") for e in s.iter(T_SURFACE_MEMBER)
+                         if (h := e.get(XLINK_HREF))])
         contains = used.__contains__  # the polygon ids were listed by _semantic_index
         outside = sum(len(gids) - sum(map(contains, gids)) for _, _, gids in surfaces)
         self.stats["surfaces_outside_solid"] += outside
