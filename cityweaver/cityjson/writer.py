@@ -121,6 +121,9 @@ def _dumps(value: Any) -> str:
     return json.dumps(value, ensure_ascii=False, separators=(",", ":"))
 
 
+_PACK = np.array([1 << 42, 1 << 21, 1], dtype=np.int64)
+
+
 def unique_rows(ints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``np.unique(ints, axis=0, return_inverse=True)`` for (n, 3) int64: same sorted rows.
 
@@ -136,7 +139,7 @@ def unique_rows(ints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if int(q.max()) >= 1 << 21:
         uniq, inverse = np.unique(ints, axis=0, return_inverse=True)
         return uniq, np.asarray(inverse).reshape(-1)
-    key = (q[:, 0] << 42) | (q[:, 1] << 21) | q[:, 2]
+    key = q @ _PACK  # (x << 42) | (y << 21) | z: the fields do not overlap
     order = key.argsort()
     sorted_key = key[order]
     first = np.empty(n, dtype=bool)
@@ -203,7 +206,7 @@ class CityJSONWriter:
         verts = np.asarray(feature.vertices, dtype=np.float64).reshape(-1, 3)
         if self._translate is None:
             self._start(verts)
-        if len(verts):
+        if len(verts) and not self.seq:  # the extent is in the document's header only
             self._lo = np.minimum(self._lo, verts.min(axis=0))
             self._hi = np.maximum(self._hi, verts.max(axis=0))
         ints = np.round((verts - self._translate) / self._scale).astype(np.int64)
