@@ -100,78 +100,65 @@ READER_CODE = {
 }
 
 
-def reader_once(python: str, which: str, path: Path) -> tuple[float, float] | None:
-    """(CPU, wall) seconds of one fresh process iterating a reader alone (no start-up, no
-    writing); None when that reader is not installed or fails."""
+def reader_once(python: str, which: str, path: Path) -> dict[str, float] | None:
+    """One fresh process iterating a reader alone (no writing): in-process CPU and wall
+    seconds of the iteration (no start-up), the whole process's CPU seconds and peak RSS,
+    and the buildings; None when that reader is not installed or fails."""
     try:
-        _, _, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
+        _, rss, rc, err = timed([python, "-c", READER_CODE[which], str(path)])
     except FileNotFoundError:
         return None
     if rc != 0:
+        print(f"{which} reader failed: {err.strip().splitlines()[-1:]}")
         return None
-    _, cpu, wall = err.strip().splitlines()[-1].split()[:3]
-    return float(cpu), float(wall)
+    n, cpu, wall = err.strip().splitlines()[-1].split()[:3]
+    return {"cpu": float(cpu), "wall": float(wall), "process_cpu": CPU["last"], "rss_mb": rss,
+            "buildings": int(n)}
 
 
-def compare(label: str, path: Path, python: str, runs: int) -> None:
-    """Print the reader-only CPU and wall times of both readers on ``path`` and the ratios.
-
-    Best of ``runs`` fresh processes each, the two readers alternating so that both see the
-    same load: CPU time is what is robust to a loaded machine; the median is printed too.
-    """
-    ours: list[tuple[float, float]] = []
-    theirs: list[tuple[float, float]] = []
-    for _ in range(runs):
-        a = reader_once(sys.executable, "cityweaver", path)
-        b = reader_once(python, "plateaukit", path)
-        if a is None or b is None:
-            return
-        ours.append(a)
-        theirs.append(b)
-    a, b = min(ours), min(theirs)
-    ma, mb = sorted(ours)[runs // 2], sorted(theirs)[runs // 2]
-    print(f"reader only on {label}, in process, best of {runs}: "
-          f"CPU cityweaver {a[0]:.2f} s, plateaukit {b[0]:.2f} s -> {b[0] / a[0]:.2f}x "
-          f"(target >= 3x: {'met' if b[0] / a[0] >= 3 else 'NOT met'}; median "
-          f"{ma[0]:.2f} s vs {mb[0]:.2f} s -> {mb[0] / ma[0]:.2f}x); "
-          f"wall {a[1]:.2f} s vs {b[1]:.2f} s -> {b[1] / a[1]:.2f}x", flush=True)
+def best_median(values: list[float]) -> tuple[float, float]:
+    return min(values), sorted(values)[len(values) // 2]
 
 
-def plateaukit_run(python: str, path: Path) -> dict[str, float] | None:
-    """plateaukit's CityGML reader on ``path`` (in its own interpreter/venv), if installed."""
-    code = ("import sys\n"
-            "from plateaukit.readers.citygml.parsers.city_gml_parser import "
-            "PLATEAUCityGMLParser\n"
-            "p = PLATEAUCityGMLParser(target_epsg=6677)  # projected, like ours\n"
-            "with open(sys.argv[1], 'rb') as fh:\n"
-            "    n = sum(1 for _ in p.iterparse(fh))\n"
-            "print(n, file=sys.stderr)\n")
-    try:
-        secs, rss, rc, err = timed([python, "-c", code, str(path)])
-    except FileNotFoundError:
-        return None
-    if rc != 0:
-        print(f"plateaukit run failed: {err.strip().splitlines()[-1:]}")
-        return None
-    mb = path.stat().st_size / 1e6
-    buildings = int(err.strip().splitlines()[-1])
-    return {"seconds": secs, "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
-            "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
+def ratio_line(what: str, ours: list[float], theirs: list[float]) -> str:
+    """``what``: best and median CPU seconds of both and plateaukit / cityweaver."""
+    (a, ma), (b, mb) = best_median(ours), best_median(theirs)
+    return (f"{what}, best of {len(ours)}: CPU cityweaver {a:.2f} s, plateaukit {b:.2f} s -> "
+            f"{b / a:.2f}x (target >= 3x: {'met' if b / a >= 3 else 'NOT met'}); median "
+            f"{ma:.2f} s vs {mb:.2f} s -> {mb / ma:.2f}x "
+            f"({'met' if mb / ma >= 3 else 'NOT met'})")
 
 
 def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
-    """plateaukit's reader on ``path``, our whole ``import --seq`` beside it, then the
-    reader-only comparison (best of ``runs``); False when plateaukit is not there."""
-    pk = plateaukit_run(python, path)
-    if pk is None:
-        return False
-    report(f"plateaukit {path.name}", pk)
-    ours = run_import(path, out)
-    print(f"whole process on {path.name} (cityweaver import --seq incl. start-up and writing, "
-          f"vs plateaukit's reader): CPU {ours['cpu']:.2f} s vs {pk['cpu']:.2f} s -> "
-          f"{pk['cpu'] / ours['cpu']:.2f}x; wall {ours['seconds']:.2f} s vs "
-          f"{pk['seconds']:.2f} s -> {pk['seconds'] / ours['seconds']:.2f}x")
-    compare(path.name, path, python, runs=runs)
+    """plateaukit's reader, our reader alone and our whole ``import --seq`` on ``path``,
+    ``runs`` fresh processes each, alternating so that all three see the same load (CPU time
+    is what is robust to a loaded machine); best and median ratios. False when plateaukit is
+    not there."""
+    ours: list[dict[str, float]] = []
+    theirs: list[dict[str, float]] = []
+    whole: list[dict[str, float]] = []
+    for _ in range(runs):
+        b = reader_once(python, "plateaukit", path)
+        if b is None:
+            return False
+        a = reader_once(sys.executable, "cityweaver", path)
+        if a is None:
+            return False
+        theirs.append(b)
+        ours.append(a)
+        whole.append(run_import(path, out))
+    mb = path.stat().st_size / 1e6
+    pk = min(theirs, key=lambda r: r["process_cpu"])
+    print(f"{'plateaukit ' + path.name:<44} {mb:8.1f} MB {pk['buildings']:7.0f} bldg "
+          f"peak RSS {pk['rss_mb']:6.0f} MB | reader CPU {pk['cpu']:6.1f} s "
+          f"{pk['buildings'] / pk['cpu']:6.0f} bldg/s {mb / pk['cpu']:6.2f} MB/s "
+          f"(best of {runs})", flush=True)
+    print(ratio_line(f"reader only on {path.name}, in process", [r["cpu"] for r in ours],
+                     [r["cpu"] for r in theirs]), flush=True)
+    print(ratio_line(f"whole process on {path.name} (cityweaver import --seq incl. start-up "
+                     f"and writing, vs plateaukit's reader process)",
+                     [r["cpu"] for r in whole], [r["process_cpu"] for r in theirs]), flush=True)
+    report(f"cityweaver import --seq {path.name} (best)", min(whole, key=lambda r: r["cpu"]))
     return True
 
 
@@ -239,6 +226,9 @@ def main() -> int:
                     help="interpreter with plateaukit installed (default: this one, if it has it)")
     ap.add_argument("--plateaukit-synthetic", action="store_true",
                     help="also run plateaukit on the synthetic file (slow: minutes)")
+    ap.add_argument("--runs", type=int, default=7, help="comparison runs on the corpus file")
+    ap.add_argument("--synthetic-runs", type=int, default=3,
+                    help="comparison runs on the synthetic file")
     args = ap.parse_args()
     corpus = args.corpus
     ok = True
@@ -259,10 +249,10 @@ def main() -> int:
             print(f"peak RSS target < 300 MB on the synthetic file: "
                   f"{'met' if r['rss_mb'] < 300 else 'NOT met'} ({r['rss_mb']:.0f} MB)")
         python = args.plateaukit or sys.executable
-        if not against_plateaukit(python, plateau, out, runs=7):
+        if not against_plateaukit(python, plateau, out, runs=args.runs):
             print("plateaukit: not installed (or failed) — no comparison")
         elif big is not None and args.plateaukit_synthetic:
-            against_plateaukit(python, big, out, runs=1)
+            against_plateaukit(python, big, out, runs=args.synthetic_runs)
         if big is not None:
             big.unlink(missing_ok=True)
         # last: the check grows this process, and a forked child's peak RSS counts the parent's
