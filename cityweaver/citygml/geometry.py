@@ -113,7 +113,7 @@ class GeometryBuilder:
                  oriented: bool | None = None):
         self.path = path
         self.stats = stats
-        self.chunks: list[np.ndarray] = []
+        self.chunks: list[np.ndarray] = []  # flat x, y, z runs: one reshape at the end
         self.count = 0
         self.ring_starts: list[int] = []  # first vertex of every ring, in creation order
         self.semantic_of: dict[str, str] = {}  # polygon gml:id → semantic surface type
@@ -144,7 +144,7 @@ class GeometryBuilder:
     def vertices(self) -> np.ndarray:
         if not self.chunks:
             return np.zeros((0, 3))
-        return np.concatenate(self.chunks)
+        return np.concatenate(self.chunks).reshape(-1, 3)
 
     def _ring(self, ring: etree._Element) -> list[int] | None:
         return self._add(ring_coordinates(ring, self.path), ring)
@@ -157,7 +157,7 @@ class GeometryBuilder:
             self.stats["geometry_problems"] += 1
             self.stats["degenerate_rings"] += 1
             return None
-        self.chunks.append(pts)
+        self.chunks.append(pts.ravel())
         self.ring_starts.append(self.count)
         idx = list(range(self.count, self.count + len(pts)))
         self.count += len(pts)
@@ -205,7 +205,7 @@ class GeometryBuilder:
                         self.stats["degenerate_rings"] += 1
                         idx = None
                     else:
-                        self.chunks.append(vals[:3 * n].reshape(n, 3))
+                        self.chunks.append(vals[:3 * n])
                         c = self.count
                         self.ring_starts.append(c)
                         self.count = c + n
@@ -316,11 +316,14 @@ class GeometryBuilder:
                 if href is None or len(node):
                     continue
                 gid = href.lstrip("#")
-                target = known.get(gid)
-                if target is None:
-                    if index is None:
-                        index = self.index
-                    target = index.get(gid)
+                target = known.get(gid)  # a Polygon, if there
+                if target is not None:
+                    nodes.append(target)
+                    gids.append(gid)
+                    continue
+                if index is None:
+                    index = self.index
+                target = index.get(gid)
                 if target is None:
                     self.stats["geometry_problems"] += 1
                     self.stats["unresolved_xlinks"] += 1
