@@ -257,7 +257,9 @@ class Reprojector:
         if self.identity:
             return pts[:, [1, 0, 2]] if self.swap_output else pts
         # one contiguous (3, n) copy transformed in place: no per-axis buffer copies in pyproj
-        xyz = pts.T[[1, 0, 2] if self.swap_input else [0, 1, 2]].astype(np.float64, order="C")
+        # (the fancy index already makes it; astype would copy it once more)
+        xyz = np.ascontiguousarray(pts.T[[1, 0, 2] if self.swap_input else [0, 1, 2]],
+                                   dtype=np.float64)
         self._tr.transform(xyz[0], xyz[1], xyz[2], inplace=True)
         return np.ascontiguousarray(xyz.T)
 

@@ -209,7 +209,9 @@ class CityJSONWriter:
         if len(verts) and not self.seq:  # the extent is in the document's header only
             self._lo = np.minimum(self._lo, verts.min(axis=0))
             self._hi = np.maximum(self._hi, verts.max(axis=0))
-        ints = np.round((verts - self._translate) / self._scale).astype(np.int64)
+        q = verts - self._translate
+        q /= self._scale
+        ints = np.rint(q, out=q).astype(np.int64)  # rint: np.round(x) without its wrapper
         uniq, inverse = unique_rows(ints)
         if not self.seq:
             inverse = inverse + self._nverts
