@@ -98,7 +98,7 @@ def _top_p(logits: torch.Tensor, top_p: float, temperature: float,
     """Sample one token per row from the nucleus (greedy when temperature <= 0)."""
     if temperature <= 0:
         return logits.argmax(-1)
-    probs = torch.softmax(logits / temperature, dim=-1)
+    probs = torch.softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
     if top_p < 1.0:
         sp, si = probs.sort(-1, descending=True)
         drop = (sp.cumsum(-1) - sp) > top_p  # keeps at least the most likely token

@@ -371,12 +371,13 @@ class MeshDecoder(nn.Module):
         else:
             cos, sin = rope if rope is not None else self.rope_table(cache.max_len)
             dt = cache.blocks[0].dtype  # rotated in the step's dtype (a no-op cast in fp32)
-            cos_sin = (cos[positions][:, None, None, None].to(dt),
-                       sin[positions][:, None, None, None].to(dt), self.pair_swap)
+            shape = (len(positions), 1, 1, 1, cos.shape[-1])
+            cos_sin = (cos.index_select(0, positions).view(shape).to(dt),
+                       sin.index_select(0, positions).view(shape).to(dt), self.pair_swap)
         for p, lc in zip(cache.blocks, cache.layers, strict=True):
             x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
-        x = F.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
+        x = torch.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
         return F.linear(x, self.head.weight)
 
     def hidden(self, tokens: torch.Tensor, memory: torch.Tensor | None,
@@ -422,11 +423,12 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode.
 
     The residual ``x`` and the layer norms are fp32; the normed activations are cast to the
-    block's dtype (a no-op in fp32) for the linear layers and attention.
+    block's dtype (a no-op in fp32) for the linear layers and attention. ``torch.layer_norm``
+    is ``F.layer_norm`` without its Python wrapper (a third of its cost at one row).
     """
     b, d = x.shape
     hd = d // n_heads
-    h = F.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps).to(p.dtype)
     qkv = step_linear(h, p.qkv).view(b, 3, n_heads, 1, hd)
     if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
         qk = qkv[:, :2]
@@ -439,11 +441,11 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     y = F.scaled_dot_product_attention(q, lc.k.narrow(2, 0, start + 1),
                                        lc.v.narrow(2, 0, start + 1), attn_mask=mask)
     x = x + step_linear(y.view(b, d), p.out)
-    h = F.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps).to(p.dtype)
     q = step_linear(h, p.cq).view(b, n_heads, 1, hd)
     y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
     x = x + step_linear(y.view(b, d), p.cout)
-    h = F.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps).to(p.dtype)
     return x + step_linear(F.gelu(step_linear(h, p.fc1), approximate=p.gelu), p.fc2)
 
 
