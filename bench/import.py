@@ -151,8 +151,9 @@ def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
     pk = min(theirs, key=lambda r: r["process_cpu"])
     print(f"{'plateaukit ' + path.name:<44} {mb:8.1f} MB {pk['buildings']:7.0f} bldg "
           f"peak RSS {pk['rss_mb']:6.0f} MB | reader CPU {pk['cpu']:6.1f} s "
-          f"{pk['buildings'] / pk['cpu']:6.0f} bldg/s {mb / pk['cpu']:6.2f} MB/s "
-          f"(best of {runs})", flush=True)
+          f"{pk['buildings'] / pk['cpu']:6.0f} bldg/s {mb / pk['cpu']:6.2f} MB/s | wall "
+          f"{pk['wall']:6.1f} s {pk['buildings'] / pk['wall']:6.0f} bldg/s "
+          f"{mb / pk['wall']:6.2f} MB/s (best of {runs})", flush=True)
     print(ratio_line(f"reader only on {path.name}, in process", [r["cpu"] for r in ours],
                      [r["cpu"] for r in theirs]), flush=True)
     print(ratio_line(f"whole process on {path.name} (cityweaver import --seq incl. start-up "

@@ -487,7 +487,7 @@ class ShellChecker:
         self.tol = tol
         self.batch_vertices = batch_vertices
         self.verts: list[np.ndarray] = []
-        self.starts: list[np.ndarray] = []
+        self.starts: list[int] = []  # ring start offsets in the batch's vertex array
         self.ranges: list[tuple[int, int, bool]] = []  # (first, end vertex, is solid)
         self.n = 0
         self.open_shells = 0
@@ -498,7 +498,8 @@ class ShellChecker:
         if not ranges or len(verts) == 0:
             return
         self.verts.append(verts)
-        self.starts.append(np.asarray(ring_starts, dtype=np.int64) + self.n)
+        n = self.n
+        self.starts += [s + n for s in ring_starts]  # one array per batch, not per building
         self.ranges += [(v0 + self.n, v1 + self.n, kind != "MultiSurface")
                         for kind, v0, v1 in ranges]
         self.n += len(verts)
@@ -508,8 +509,9 @@ class ShellChecker:
     def flush(self) -> None:
         if not self.ranges:
             return
-        shells, dups = _batch_problems(np.concatenate(self.verts), np.concatenate(self.starts),
-                                       self.ranges, self.tol)
+        shells, dups = _batch_problems(np.concatenate(self.verts),
+                                       np.array(self.starts, dtype=np.int64), self.ranges,
+                                       self.tol)
         self.open_shells += shells
         self.duplicates += dups
         self.verts, self.starts, self.ranges, self.n = [], [], [], 0

@@ -88,25 +88,27 @@ def _plain(value: Any) -> bool:
 
     Exact types only (subclasses such as numpy scalars go to json); floats outside
     [1e-4, 1e16) are written with an exponent in a different form (``1e-08`` vs ``1e-8``),
-    and nan/inf compare false, so both go to json too. Lists of scalars are checked by one
-    C-level pass over their element types.
+    and nan/inf compare false, so both go to json too. A container whose items are all
+    scalars is checked by one C-level pass over their types.
     """
     t = type(value)
-    if t in _SCALARS:
-        return True
-    if t is float:
-        return value == 0.0 or 1e-4 <= abs(value) < 1e16
-    if t is list or t is tuple:
-        return set(map(type, value)) <= _SCALARS or all(map(_plain, value))
     if t is dict:
-        return set(map(type, value)) <= _STR and _plain(list(value.values()))
-    return False
+        if not set(map(type, value)) <= _STR:
+            return False
+        items: Any = value.values()
+    elif t is list or t is tuple:
+        items = value
+    elif t is float:
+        return value == 0.0 or 1e-4 <= abs(value) < 1e16
+    else:
+        return t in _SCALARS
+    return set(map(type, items)) <= _SCALARS or all(map(_plain, items))
 
 
 def _plain_except(mapping: dict[str, Any], skip: str | None) -> bool:
     """:func:`_plain` for a dict, leaving out the value under ``skip``."""
     return set(map(type, mapping)) <= _STR and \
-        _plain([v for k, v in mapping.items() if k != skip])
+        all(map(_plain, [v for k, v in mapping.items() if k != skip]))
 
 
 def _plain_geometry(g: dict[str, Any], get: Any) -> dict[str, Any]:
