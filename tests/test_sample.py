@@ -168,9 +168,9 @@ def test_teacher_forced_is_the_forward_pass(shipped_val):
 def test_reduced_precision_logits_close_to_fp32(shipped_val, precision, max_logit, max_tv,
                                                 agree):
     """Reduced-precision steps change the shipped model's logits on real sequences by at most
-    ``max_logit`` (measured on 8 validation sequences: bf16 / int8 ~0.05, int4 ~0.4), the
-    next-token distributions by at most ``max_tv`` in total variation (~0.012, ~0.09), and keep
-    the most likely token at ``agree`` of the positions or more (99.7 %, 98.2 %)."""
+    ``max_logit`` (measured on 8 validation sequences: bf16 / int8 ~0.06, int4 ~0.4), the
+    next-token distributions by at most ``max_tv`` in total variation (~0.015, ~0.09), and keep
+    the most likely token at ``agree`` of the positions or more (99.6 %, 98.2 %)."""
     m, seqs, plens, ims = shipped_val
     ref = torch.cat(teacher_forced(m, seqs, plens, ims))
     low = torch.cat(teacher_forced(m, seqs, plens, ims, precision=precision))

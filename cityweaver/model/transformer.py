@@ -18,8 +18,10 @@ matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step
 bytes, for one row at a time, where a step only reads weights) and ``int4`` (weight-only,
 asymmetric per group of :data:`INT4_GROUP` input channels: an eighth of the bytes) change the
 logits slightly.
-In every precision the residual stream, layer norms, the final norm and the vocabulary head stay
-fp32; the prefill runs the fp32 module path and stores its keys/values in the cache's dtype.
+The reduced ones keep the residual stream in bf16 too (an fp32 one measured the same logits
+and cost ~6 % more casts); the layer norms' statistics, the final norm and the vocabulary head
+stay fp32, and the prefill runs the fp32 module path, storing its keys/values in the cache's
+dtype.
 """
 
 from __future__ import annotations
@@ -365,19 +367,21 @@ class MeshDecoder(nn.Module):
         if start + 1 > cache.max_len:
             raise ValueError(f"sequence of {start + 1} tokens exceeds max_len {cache.max_len}")
         x = F.embedding(tokens, self.tok.weight) + self.slot.weight[slot]
+        dt = cache.blocks[0].dtype  # the step's dtype (the casts below are no-ops in fp32)
         cos_sin = None
         if self.pos is not None:
             x = x + F.embedding(positions, self.pos.weight)
         else:
             cos, sin = rope if rope is not None else self.rope_table(cache.max_len)
-            dt = cache.blocks[0].dtype  # rotated in the step's dtype (a no-op cast in fp32)
             shape = (len(positions), 1, 1, 1, cos.shape[-1])
             cos_sin = (cos.index_select(0, positions).view(shape).to(dt),
                        sin.index_select(0, positions).view(shape).to(dt), self.pair_swap)
+        x = x.to(dt)
         for p, lc in zip(cache.blocks, cache.layers, strict=True):
             x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
-        x = torch.layer_norm(x, x.shape[-1:], self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
+        x = torch.layer_norm(x.float(), x.shape[-1:], self.ln_f.weight, self.ln_f.bias,
+                             self.ln_f.eps)
         return F.linear(x, self.head.weight)
 
     def hidden(self, tokens: torch.Tensor, memory: torch.Tensor | None,
@@ -422,13 +426,13 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
                 mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
     """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode.
 
-    The residual ``x`` and the layer norms are fp32; the normed activations are cast to the
-    block's dtype (a no-op in fp32) for the linear layers and attention. ``torch.layer_norm``
-    is ``F.layer_norm`` without its Python wrapper (a third of its cost at one row).
+    ``x`` is in the block's dtype; the layer norms take fp32 weights (their statistics are fp32
+    for bf16 input too). ``torch.layer_norm`` is ``F.layer_norm`` without its Python wrapper (a
+    third of its cost at one row).
     """
     b, d = x.shape
     hd = d // n_heads
-    h = torch.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
     qkv = step_linear(h, p.qkv).view(b, 3, n_heads, 1, hd)
     if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
         qk = qkv[:, :2]
@@ -441,11 +445,11 @@ def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
     y = F.scaled_dot_product_attention(q, lc.k.narrow(2, 0, start + 1),
                                        lc.v.narrow(2, 0, start + 1), attn_mask=mask)
     x = x + step_linear(y.view(b, d), p.out)
-    h = torch.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps)
     q = step_linear(h, p.cq).view(b, n_heads, 1, hd)
     y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
     x = x + step_linear(y.view(b, d), p.cout)
-    h = torch.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps).to(p.dtype)
+    h = torch.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps)
     return x + step_linear(F.gelu(step_linear(h, p.fc1), approximate=p.gelu), p.fc2)
 
 
