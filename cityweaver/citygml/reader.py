@@ -9,11 +9,14 @@ with the file. Entities are never resolved and nothing is fetched: a DOCTYPE is 
 
 from __future__ import annotations
 
+import operator
 import re
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Generator, Iterable, Iterator
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
+from xml.sax.saxutils import quoteattr
 
 import numpy as np
 from lxml import etree
@@ -193,31 +196,79 @@ class CityGMLStream:
         if self.override is not None:
             srs = SourceCRS(f"EPSG:{self.override}", self.override, self.override)
         counter = self._counter
+        done = yield from self._split_members(source, _Walk(srs), attrs, counter)
+        if done is not None:
+            yield from self._iterparse(source, _Walk(srs, skip=done), attrs, counter)
+
+    def _iterparse(self, source: GMLSource, walk: _Walk, attrs: AttributeReader,
+                   counter: list[int]) -> Iterator[Feature]:
+        """The general reader: lxml ``iterparse`` over the whole document."""
         with source.open() as fh:
             context = etree.iterparse(
                 fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
                 load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True,
                 remove_blank_text=True)  # no whitespace nodes: less to build, walk, free
-            oriented = False  # an Orientable/TexturedSurface ended since the last member
             try:
-                for _, el in context:
-                    if el.tag in _ORIENTED:  # kept in the tree: it is inside a member
-                        oriented = True
-                        continue
-                    if _local(el.tag) == "Envelope":
-                        if srs is None and el.get("srsName"):
-                            srs = self._parse_srs(el.get("srsName"), source, el.sourceline)
-                        if self._center is None:
-                            self._center = _envelope_center(el)
-                        continue
-                    if el.tag in MEMBER_TAGS:
-                        if srs is None:
-                            srs = self._srs_in(el, source)
-                        yield from self._member(el, source, srs, attrs, counter, oriented)
-                        oriented = False
-                    _release(el)
+                yield from self._events((el for _, el in context), source, walk, attrs,
+                                        counter)
             except etree.XMLSyntaxError as e:
                 raise InputError(f"malformed XML: {e.msg}", source.name, e.lineno) from None
+
+    def _split_members(self, source: GMLSource, walk: _Walk, attrs: AttributeReader,
+                       counter: list[int]) -> Generator[Feature, None, int | None]:
+        """The fast reader: the document cut into ~1 MB runs of whole top-level elements,
+        each parsed by ``fromstring`` (libxml2 costs about half of what ``iterparse``'s
+        push parser and event machinery do), its elements walked as ``iterparse`` would.
+
+        Cuts are made after a member's end tag; a cut that is not between two top-level
+        elements (inside a nested member, a comment, CDATA) leaves a run that does not
+        parse. Any parse error or InputError (whose line numbers only the whole-document
+        parse gets right), a document that is not UTF-8 or not cut this way, returns how
+        many members were converted, and :meth:`_iterparse` goes on from there; None: the
+        document was read to its end.
+        """
+        with source.open() as fh:
+            try:
+                for root in _Batches(fh):
+                    if root is None:
+                        return walk.members
+                    flat = _top_level(root)
+                    if flat is None:
+                        events = etree.iterwalk(root, events=("end",), tag=ITER_TAGS)
+                        yield from self._events((el for _, el in events), source, walk,
+                                                attrs, counter)
+                    else:  # the run is freed whole: releasing each member costs ~15 %
+                        yield from self._events(flat, source, walk, attrs, counter, False)
+            except (etree.XMLSyntaxError, InputError):
+                return walk.members
+        return None
+
+    def _events(self, elements: Iterable[etree._Element], source: GMLSource, walk: _Walk,
+                attrs: AttributeReader, counter: list[int],
+                release: bool = True) -> Iterator[Feature]:
+        """Both readers' handling of the ``ITER_TAGS`` elements, at their end, in order;
+        ``release``: free each member (and what came before it) once it is converted."""
+        for el in elements:
+            tag = el.tag
+            if tag in _ORIENTED:  # kept in the tree: it is inside a member
+                walk.oriented = True
+                continue
+            if _local(tag) == "Envelope":
+                if walk.srs is None and el.get("srsName"):
+                    walk.srs = self._parse_srs(el.get("srsName"), source, el.sourceline)
+                if self._center is None:
+                    self._center = _envelope_center(el)
+                continue
+            if tag in MEMBER_TAGS:
+                if walk.srs is None:
+                    walk.srs = self._srs_in(el, source)
+                if walk.members >= walk.skip:
+                    yield from self._member(el, source, walk.srs, attrs, counter,
+                                            walk.oriented)
+                walk.members += 1  # after the member: one that raised is converted again
+                walk.oriented = False
+            if release:
+                _release(el)
 
     def _parse_srs(self, name: str, source: GMLSource, line: int | None) -> SourceCRS:
         try:
@@ -362,6 +413,106 @@ def _surface_prop(tag: str) -> int | str | None:
         "opening" if name == "opening" else None
     _SURFACE_PROP[tag] = kind
     return kind
+
+
+@dataclass
+class _Walk:
+    """Where one document's reading stands (see ``CityGMLStream._events``)."""
+
+    srs: SourceCRS | None
+    skip: int = 0  # members converted by the fast reader before it gave up: only released
+    members: int = 0  # member elements met so far
+    oriented: bool = False  # an Orientable/TexturedSurface ended since the last member
+
+
+_SPLIT_PARSER = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False,
+                                huge_tree=True, remove_comments=True, remove_pis=True,
+                                remove_blank_text=True)  # the options of _iterparse
+_MEMBER_START = re.compile(rb"<((?:[A-Za-z_][\w.-]*:)?)(cityObjectMember|featureMember)[\s>]")
+_ROOT_START = re.compile(rb"<([A-Za-z_][\w.:-]*)")
+_XML_SPACE = b" \t\r\n"
+
+
+class _Batches:
+    """A CityGML byte stream as parsed runs of whole top-level elements: each yielded root
+    holds the run (the first one the document's head too); None where no exact cut can be
+    made (see ``CityGMLStream._split_members``). Blocks are read as needed: flat memory."""
+
+    BLOCK = 1 << 20  # bytes read at a time, and the least bytes in a run
+    LIMIT = 64 << 20  # a longer run without a member end tag: left to iterparse
+
+    def __init__(self, fh: Any):
+        self.fh = fh
+        self.buf = b""
+        self.pos = 0
+
+    def _more(self) -> bool:
+        data = self.fh.read(self.BLOCK)
+        if not data:
+            return False
+        self.buf = self.buf[self.pos:] + data
+        self.pos = 0
+        return True
+
+    def __iter__(self) -> Iterator[etree._Element | None]:
+        while len(self.buf) < 2 * self.BLOCK and self._more():
+            pass
+        m = _MEMBER_START.search(self.buf)
+        root = _ROOT_START.search(self.buf, 0, m.start()) if m else None
+        if m is None or root is None:
+            yield None
+            return
+        end = b"</" + m.group(1) + m.group(2) + b">"
+        close = b"</" + root.group(1) + b">"
+        run = self._cut(end, close)
+        if run is None:
+            yield None
+            return
+        doc = etree.fromstring(run + close, _SPLIT_PARSER)
+        qname = f"{doc.prefix}:{etree.QName(doc).localname}" if doc.prefix else doc.tag
+        if (doc.getroottree().docinfo.encoding or "").lower() != "utf-8" or \
+                f"</{qname}>".encode() != close:
+            yield None
+            return
+        yield doc
+        prefix = (f"<{qname}" + "".join(f" xmlns{':' + p if p else ''}={quoteattr(uri)}"
+                                        for p, uri in doc.nsmap.items()) + ">").encode()
+        del doc
+        while self.pos < len(self.buf) or self._more():
+            run = self._cut(end, close)
+            if run is None:
+                yield None
+                return
+            yield etree.fromstring(prefix + run + close, _SPLIT_PARSER)
+
+    def _cut(self, end: bytes, close: bytes) -> bytes | None:
+        """The next run: up to a member end tag at least BLOCK bytes on, or the rest of the
+        document without the root's end tag; None when neither is there."""
+        stop = self.buf.find(end, self.pos + self.BLOCK)
+        while stop < 0:
+            if len(self.buf) - self.pos > self.LIMIT:
+                return None
+            if not self._more():
+                rest = self.buf[self.pos:].rstrip(_XML_SPACE)
+                self.pos = len(self.buf)
+                return rest[:-len(close)] if rest.endswith(close) else None
+            stop = self.buf.find(end, self.pos + self.BLOCK)
+        stop += len(end)
+        run = self.buf[self.pos:stop]
+        self.pos = stop
+        return run
+
+
+def _top_level(root: etree._Element) -> list[etree._Element] | None:
+    """The ``ITER_TAGS`` elements of a parsed run when they are just the root's children
+    (members, appearance members), found by one C-level ``iter``: then document order is
+    ``iterparse``'s order. None when anything is nested (the head's envelope, an Orientable
+    surface, a member in a member): ``iterwalk``'s end events give that order.
+    """
+    tagged = list(root.iter(ITER_TAGS))
+    if len(tagged) == len(root) and all(map(operator.is_, tagged, root)):
+        return tagged
+    return None
 
 
 def _release(el: etree._Element) -> None:
