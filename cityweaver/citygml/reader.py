@@ -16,7 +16,6 @@ from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
-from xml.sax.saxutils import quoteattr
 
 import numpy as np
 from lxml import etree
@@ -475,7 +474,7 @@ class _Batches:
             yield None
             return
         yield doc
-        prefix = (f"<{qname}" + "".join(f" xmlns{':' + p if p else ''}={quoteattr(uri)}"
+        prefix = (f"<{qname}" + "".join(f' xmlns{":" + p if p else ""}="{_escape(uri)}"'
                                         for p, uri in doc.nsmap.items()) + ">").encode()
         del doc
         while self.pos < len(self.buf) or self._more():
@@ -501,6 +500,11 @@ class _Batches:
         run = self.buf[self.pos:stop]
         self.pos = stop
         return run
+
+
+def _escape(value: str) -> str:
+    """An attribute value's text for double quotes (xml.sax.saxutils would import urllib)."""
+    return value.replace("&", "&amp;").replace("<", "&lt;").replace('"', "&quot;")
 
 
 def _top_level(root: etree._Element) -> list[etree._Element] | None:
