@@ -10,7 +10,6 @@ gets their coordinates and their semantics.
 
 from __future__ import annotations
 
-import re
 import warnings
 from collections.abc import Iterator
 from typing import Any
@@ -368,7 +367,7 @@ class GeometryBuilder:
         return shells, sems
 
 
-_NOT_JSON_NUMBERS = re.compile(r"[^0-9eE+\-. ,nul]")  # what ",null,".join(texts) may hold
+_JSON_NUMBER_BYTES = b"0123456789eE+-. ,nul"  # all that ",null,".join(texts) may hold
 
 
 def _json_numbers(texts: list[str]) -> np.ndarray | None:
@@ -381,8 +380,10 @@ def _json_numbers(texts: list[str]) -> np.ndarray | None:
     ``-0``, whose sign JSON drops, letters, commas) returns None: ``np.fromstring`` decides.
     """
     joined = ",null,".join([t.strip() for t in texts])
+    # bytes.translate deletes the allowed bytes in C, ~7x cheaper than a regex search for
+    # any other character (a non-ASCII one leaves its UTF-8 bytes behind)
     if joined.count("n") != len(texts) - 1 or joined.count(",") != 2 * len(texts) - 2 or \
-            _NOT_JSON_NUMBERS.search(joined):
+            joined.encode().translate(None, _JSON_NUMBER_BYTES):
         return None
     doc = "[" + joined.replace(" ", ",") + ",null]"
     if "-0," in doc:
