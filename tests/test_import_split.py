@@ -100,3 +100,12 @@ def test_lod_all_and_many_runs_agree_with_member_count(corpus: Path) -> None:
     got, stats = features(corpus / OSAKA, lod="all")
     assert stats["buildings"] == len(got) == 183
     assert all(np.isfinite(np.frombuffer(v)).all() for _, _, v in got)
+
+
+def test_root_in_the_default_namespace(osaka: tuple, tmp_path: Path) -> None:
+    data, (want, stats) = osaka
+    data = data.replace(b"<core:CityModel ", b'<CityModel xmlns="http://www.opengis.net/'
+                        b'citygml/2.0" ', 1).replace(b"</core:CityModel>", b"</CityModel>")
+    f = tmp_path / "default.gml"
+    f.write_bytes(data)
+    assert features(f) == (want, stats)

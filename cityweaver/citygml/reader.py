@@ -1,10 +1,12 @@
 """Streaming CityGML 1.0 / 2.0 building reader (PLATEAU uro ADE, AdV/NRW, Den Haag, ...).
 
-lxml ``iterparse`` hands us one ``cityObjectMember`` at a time; each is converted to a
-:class:`~cityweaver.cityjson.model.Feature` (Building + BuildingParts + BuildingInstallations),
-then the element and everything before it are removed from the tree, so memory does not grow
-with the file. Entities are never resolved and nothing is fetched: a DOCTYPE is refused outright
-(XXE and entity-expansion bombs), because CityGML never needs one.
+The document is cut into ~1 MB runs of whole top-level members, each parsed by lxml
+``fromstring`` (lxml ``iterparse`` over the whole document takes over wherever a run cannot be
+cut or parsed exactly); each ``cityObjectMember`` is converted to a
+:class:`~cityweaver.cityjson.model.Feature` (Building + BuildingParts + BuildingInstallations)
+and its run is freed, so memory does not grow with the file. Entities are never resolved and
+nothing is fetched: a DOCTYPE is refused outright (XXE and entity-expansion bombs), because
+CityGML never needs one.
 """
 
 from __future__ import annotations
@@ -468,7 +470,8 @@ class _Batches:
             yield None
             return
         doc = etree.fromstring(run + close, _SPLIT_PARSER)
-        qname = f"{doc.prefix}:{etree.QName(doc).localname}" if doc.prefix else doc.tag
+        local = etree.QName(doc).localname
+        qname = f"{doc.prefix}:{local}" if doc.prefix else local
         if (doc.getroottree().docinfo.encoding or "").lower() != "utf-8" or \
                 f"</{qname}>".encode() != close:
             yield None
