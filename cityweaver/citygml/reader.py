@@ -426,9 +426,6 @@ class _Walk:
     oriented: bool = False  # an Orientable/TexturedSurface ended since the last member
 
 
-_SPLIT_PARSER = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False,
-                                huge_tree=True, remove_comments=True, remove_pis=True,
-                                remove_blank_text=True)  # the options of _iterparse
 _MEMBER_START = re.compile(rb"<((?:[A-Za-z_][\w.-]*:)?)(cityObjectMember|featureMember)[\s>]")
 _ROOT_START = re.compile(rb"<([A-Za-z_][\w.:-]*)")
 _XML_SPACE = b" \t\r\n"
@@ -446,6 +443,11 @@ class _Batches:
         self.fh = fh
         self.buf = b""
         self.pos = 0
+        # the options of _iterparse; one parser per document (lxml parsers are not shared
+        # between threads)
+        self.parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False,
+                                      huge_tree=True, remove_comments=True, remove_pis=True,
+                                      remove_blank_text=True)
 
     def _more(self) -> bool:
         data = self.fh.read(self.BLOCK)
@@ -469,7 +471,7 @@ class _Batches:
         if run is None:
             yield None
             return
-        doc = etree.fromstring(run + close, _SPLIT_PARSER)
+        doc = etree.fromstring(run + close, self.parser)
         local = etree.QName(doc).localname
         qname = f"{doc.prefix}:{local}" if doc.prefix else local
         if (doc.getroottree().docinfo.encoding or "").lower() != "utf-8" or \
@@ -485,7 +487,7 @@ class _Batches:
             if run is None:
                 yield None
                 return
-            yield etree.fromstring(prefix + run + close, _SPLIT_PARSER)
+            yield etree.fromstring(prefix + run + close, self.parser)
 
     def _cut(self, end: bytes, close: bytes) -> bytes | None:
         """The next run: up to a member end tag at least BLOCK bytes on, or the rest of the
