@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from cityweaver.dataset import load_split
 from cityweaver.model.checkpoint import load_model
@@ -187,3 +189,21 @@ def test_cli_offers_every_precision():
 
     opt = next(o for o in generate.params if o.name == "precision")
     assert tuple(opt.type.choices) == PRECISIONS
+
+
+@settings(max_examples=200, deadline=None)
+@given(lengths=st.lists(st.integers(1, 2000), min_size=1, max_size=300),
+       batch=st.integers(1, 64))
+def test_length_batches_cover_every_row_once_with_little_padding(lengths, batch):
+    """Each row in exactly one batch of at most ``batch`` rows, whose longest prompt is within
+    PAD_RATIO x shortest + PAD_SLACK; equal lengths (one prompt's candidates) keep their order."""
+    from cityweaver.model.sample import PAD_RATIO, PAD_SLACK, length_batches
+
+    batches = length_batches(lengths, batch)
+    flat = [r for b in batches for r in b]
+    assert sorted(flat) == list(range(len(lengths)))
+    for b in batches:
+        ls = [lengths[r] for r in b]
+        assert 1 <= len(b) <= batch and max(ls) <= PAD_RATIO * min(ls) + PAD_SLACK
+        same = [r for r in b if lengths[r] == ls[0]]
+        assert same == sorted(same)

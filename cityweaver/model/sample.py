@@ -154,17 +154,39 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
     rules = _Rules(model, device)
     rows = [(i, c) for i in range(len(ps)) for c in range(n_candidates)]
     out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(rows)
-    for start in range(0, len(rows), batch_size):
-        chunk = rows[start:start + batch_size]
+    for batch in length_batches([len(ps[i]) for i, _ in rows], batch_size):
+        chunk = [rows[r] for r in batch]
         bidx = sorted({i for i, _ in chunk})
         memory = model.encode(img[bidx], has[bidx])
         where = {b: j for j, b in enumerate(bidx)}
         mem_rows = memory[torch.tensor([where[i] for i, _ in chunk], device=device)]
         seqs = _decode_chunk(model, [ps[i] for i, _ in chunk], mem_rows, rules, top_p,
                              temperature, max_faces, gen, use_cache, precision)
-        for j, s in enumerate(seqs):
-            out[start + j] = s
+        for r, s in zip(batch, seqs):
+            out[r] = s
     return out
+
+
+PAD_RATIO, PAD_SLACK = 2.0, 32  # a batch's longest prompt ≤ PAD_RATIO × its shortest + PAD_SLACK
+
+
+def length_batches(lengths: Sequence[int], batch_size: int) -> list[list[int]]:
+    """Row indices grouped into batches of similar prompt length, shortest first.
+
+    Every row of a batch is left-padded to the batch's longest prompt and attends over that
+    padding at every step: one 700-token footprint among 20-token ones (a real Osaka chunk)
+    made all 64 rows of its batch pay for 700. Rows of one prompt stay together and in order.
+    """
+    batches: list[list[int]] = []
+    cur: list[int] = []
+    for r in sorted(range(len(lengths)), key=lengths.__getitem__):  # stable
+        if cur and (len(cur) >= batch_size or lengths[r] > PAD_RATIO * lengths[cur[0]] + PAD_SLACK):
+            batches.append(cur)
+            cur = []
+        cur.append(r)
+    if cur:
+        batches.append(cur)
+    return batches
 
 
 class _Rows:
