@@ -594,7 +594,7 @@ class GenerateStream:
         if self.options.jobs > 1:
             from cityweaver.generate_workers import map_chunks
 
-            results = map_chunks(self._chunks(), self.epsg_after_first, self.options,
+            results = map_chunks(self._chunks(), lambda: self.epsg, self.options,
                                  self.runner, quiet=self.quiet)
         else:
             results = (process_chunk(self.generator, chunk, i, self.epsg, self.warn)
@@ -617,10 +617,6 @@ class GenerateStream:
                 index, chunk = index + 1, []
         if chunk:
             yield index, chunk
-
-    def epsg_after_first(self) -> int | None:
-        """The source's CRS, known once the first feature has been read (for the workers)."""
-        return self.epsg
 
     def _absorb(self, res: ChunkResult) -> None:
         """Add one processed chunk's counts to the summary and the runner's figures."""

@@ -241,7 +241,7 @@ def test_progress_lines_go_to_stderr_only(samples, tmp_path, monkeypatch):
     """Import and generate say how far they are on stderr (every building here, the interval
     set to 0), the counts rising to the total; stdout keeps only the CityJSONSeq; -q is
     silent."""
-    import cityweaver.cli.common as common
+    from cityweaver.cli import common
 
     monkeypatch.setattr(common, "PROGRESS_EVERY", 0.0)
     gml = str(samples / "52350301_bldg_6697_op.gml")

@@ -192,38 +192,15 @@ def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, 
     """The cheap pre-check of the loop is never wrong on a closed solid (procedural houses of
     every roof shape on convex and L/T/U footprints), and catches a roof with a hole."""
     from cityweaver.generate import encloses_floor
+    from cityweaver.geometry import mesh_from_geometry
+    from cityweaver.geometry_out import solid_geometry
 
     shell, _ = procedural_shell(fp, 2.0, height, RoofParams(shape=shape))
-    tris, types = _triangles_any(shell)
+    mesh = mesh_from_geometry(solid_geometry(shell), shell.vertices)  # earcut, outward
+    verts, faces, types = mesh.vertices, mesh.faces, mesh.face_type
     body = types != SURFACE_GROUND
-    verts = tris.reshape(-1, 3)
-    faces = np.arange(len(verts)).reshape(-1, 3)
     area = clean_footprint(fp).area  # the floor the shell stands on
     assert encloses_floor(verts, faces[body], area)
     roof = np.flatnonzero(types == SURFACE_ROOF)
     holed = np.delete(faces, roof[drop % len(roof)], axis=0)[np.delete(body, roof[drop % len(roof)])]
     assert not encloses_floor(verts, holed, area)
-
-
-def _triangles_any(shell) -> tuple[np.ndarray, np.ndarray]:
-    """Earcut triangles of every (possibly non-convex) polygon, outward as the polygon."""
-    import mapbox_earcut as earcut
-
-    from cityweaver.geometry_out import triangle_normals
-
-    tris, types = [], []
-    for rings, t in zip(shell.polygons, shell.types):
-        ring = np.asarray(rings[0])
-        p = shell.vertices[ring]
-        n = np.cross(p[1] - p[0], p[2] - p[0]) if len(p) == 3 else \
-            np.sum(np.cross(p - p.mean(0), np.roll(p, -1, 0) - p.mean(0)), axis=0)
-        ax = int(np.argmax(np.abs(n)))
-        uv = np.delete(p, ax, axis=1)
-        tri = earcut.triangulate_float64(uv, np.array([len(p)], np.uint32)).reshape(-1, 3)
-        cand = p[tri]
-        nn, _ = triangle_normals(cand.reshape(-1, 3), np.arange(len(tri) * 3).reshape(-1, 3))
-        flip = (nn @ n) < 0
-        cand[flip] = cand[flip][:, ::-1]
-        tris += list(cand)
-        types += [t] * len(cand)
-    return np.array(tris), np.array(types)
