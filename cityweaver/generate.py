@@ -359,6 +359,11 @@ def _fan(floor: Shell) -> np.ndarray:
 
 # --- the loop ------------------------------------------------------------------------------
 
+def warn_stderr(msg: str) -> None:
+    """A per-building warning on stderr (the default of every generator and worker)."""
+    print(f"cityweaver: warning: {msg}", file=sys.stderr, flush=True)
+
+
 class Generator:
     """Turns BuildingInputs into Outcomes with the chosen method."""
 
@@ -367,7 +372,7 @@ class Generator:
         self.options = options
         self.runner = runner
         self.scorer = scorer or Scorer()
-        self.warn: Any = lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr)
+        self.warn: Any = warn_stderr
 
     def baseline(self, b: BuildingInput, method: str) -> Outcome:
         """Procedural or LoD1 solid, scored."""
@@ -562,7 +567,7 @@ class GenerateStream:
         self.generator = Generator(options, runner)
         self.summary = Summary()
         self.metadata: dict[str, Any] = {}
-        self.warn = warn or (lambda msg: print(f"cityweaver: warning: {msg}", file=sys.stderr))
+        self.warn = warn or warn_stderr
         self.generator.warn = lambda msg: self.warn(msg)
         self.quiet = False             # no warnings (workers of a --jobs run too)
 

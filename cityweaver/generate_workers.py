@@ -11,9 +11,9 @@ in-memory objects; nothing is ever unpickled from a file.
 from __future__ import annotations
 
 import multiprocessing as mp
-import sys
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 from cityweaver.generate import (
@@ -23,6 +23,7 @@ from cityweaver.generate import (
     ModelRunner,
     _device,
     process_chunk,
+    warn_stderr,
 )
 
 _GENERATOR: Generator | None = None  # the worker process's own generator
@@ -35,8 +36,6 @@ def _init(options: GenerateOptions, model: str | None, images: str | None, seed:
     global _GENERATOR, _QUIET
     runner = None
     if options.method == "model" and model is not None:
-        from pathlib import Path
-
         runner = ModelRunner(Path(model), Path(images) if images else None, _device(options.device),
                              seed, options.threads)
     _GENERATOR, _QUIET = Generator(options, runner), quiet
@@ -44,7 +43,7 @@ def _init(options: GenerateOptions, model: str | None, images: str | None, seed:
 
 def _warn(msg: str) -> None:
     if not _QUIET:
-        print(f"cityweaver: warning: {msg}", file=sys.stderr, flush=True)
+        warn_stderr(msg)
 
 
 def _run(index: int, chunk: list, epsg: int | None) -> ChunkResult:

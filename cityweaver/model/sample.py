@@ -1,8 +1,8 @@
 """Constrained, batched top-p sampling of mesh token sequences with a KV cache.
 
 ``sample(model, prompts, images, n_candidates)`` continues each footprint prompt
-(``BOS, floor triangles, SEP``) ``n_candidates`` times, all buildings and candidates in one batch
-(in chunks of ``batch_size`` rows). Prompts of different lengths are left-padded; padding is
+(``BOS, floor triangles, SEP``) ``n_candidates`` times, all buildings and candidates batched
+(at most ``batch_size`` rows a batch). Prompts of different lengths are left-padded; padding is
 masked out of attention and positions start at each row's own first token, so a row decodes
 exactly as it would alone. Constraints applied to the logits at every step:
 
@@ -17,9 +17,10 @@ exactly as it would alone. Constraints applied to the logits at every step:
 Finished rows are dropped from the batch (and from the KV cache) as they end.
 
 ``precision`` picks the arithmetic of the one-token steps (see :data:`PRECISIONS`): ``fp32``
-(default, the model's own logits), ``int8`` (fastest at one row per step) or ``bf16`` (fastest
-for batches of rows); both reduced ones change the logits slightly, so the samples of a seed
-differ from fp32's, while every constraint above holds the same way.
+(default, the model's own logits), ``bf16`` (fastest for batches of rows), ``int8`` or ``int4``
+weight-only (fastest at one row per step); the reduced ones change the logits slightly, so the
+samples of a seed differ from fp32's, while every constraint above holds the same way.
+Rows are batched by prompt length (:func:`length_batches`), not in input order.
 """
 
 from __future__ import annotations
