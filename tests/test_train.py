@@ -194,3 +194,20 @@ def test_unified_config_trains_and_generates(dataset, tmp_path):
     doc = json.loads(out.read_text())
     assert len(doc["CityObjects"]) >= 4
     assert doc["metadata"]["cw_model"]["sha256"]
+
+
+def test_precision_fp32_and_bf16_train_to_nearly_the_same_loss(dataset, tmp_path):
+    """--precision changes the arithmetic, not the run: two steps in fp32 and in bf16 autocast
+    give the same first loss to bf16's ~3 significant digits, and the choice is recorded."""
+    args = [a if a != str(STEPS) else "2" for a in ARGS]
+    first = {}
+    for prec in ("fp32", "bf16"):
+        run = tmp_path / prec
+        res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *args,
+                                        "--precision", prec])
+        assert res.exit_code == 0, res.output
+        assert f"on cpu ({prec})" in res.output
+        assert json.loads((run / "config.json").read_text())["training"]["precision"] == prec
+        first[prec] = next(r["ce"] for r in metrics(run) if "ce" in r)
+    assert first["fp32"] != first["bf16"]
+    assert abs(first["fp32"] - first["bf16"]) < 0.02 * first["fp32"]

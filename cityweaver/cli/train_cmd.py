@@ -42,12 +42,15 @@ from cityweaver.cli.common import handle_errors
 @click.option("--no-images", is_flag=True, help="Ablation: every sample gets the no-image token.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1),
               help="CPU threads (torch.set_num_threads).")
+@click.option("--precision", default="auto", show_default=True,
+              type=click.Choice(["auto", "fp32", "bf16"]),
+              help="Autocast: auto = bf16 on CUDA and on CPUs with native bf16, else fp32.")
 @handle_errors
 def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs: float | None,
           resume: bool, device: str, seed: int, image_encoder: str, batch_size: int,
           grad_accum: int, lr: float, min_lr: float, warmup: int, eval_every: int,
           save_every: int, log_every: int, max_eval: int, max_len: int | None,
-          augment: bool, no_images: bool, threads: int) -> None:
+          augment: bool, no_images: bool, threads: int, precision: str) -> None:
     """Train the mesh generator on DATASET_DIR (from `cityweaver dataset`).
 
     \b
@@ -65,7 +68,7 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
                              max_eval=max_eval,
                              seed=seed, device=device, image_encoder=image_encoder,
                              use_images=not no_images, threads=threads, augment=augment,
-                             max_train_len=max_len)
+                             max_train_len=max_len, precision=precision)
     final = run_training(dataset_dir, run_dir, settings, resume=resume)
     if os.environ.get("RANK", "0") == "0":
         click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)
