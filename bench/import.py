@@ -8,7 +8,10 @@
                                            # (add --plateaukit-synthetic for the big file)
 
 Each timed run is a fresh ``python -m cityweaver import ... --seq`` subprocess, and its peak
-RSS and CPU time (user + sys) come from ``os.wait4`` for that child alone. The machine is shared,
+RSS and CPU time (user + sys) come from ``os.wait4`` for that child (and the children it
+reaped). Against plateaukit three ratios are printed: reader vs reader, our whole
+``import --seq`` vs plateaukit's whole CityJSONSeq export, and our whole import vs their
+reader alone. The machine is shared,
 so comparisons with plateaukit are made on CPU time (wall time is printed too, and is only
 comparable on an idle machine). The synthetic file repeats the members of the
 largest PLATEAU file (ids prefixed per copy so they stay unique) and is written to /tmp, never
@@ -53,8 +56,18 @@ def run_import(path: Path, out: Path) -> dict[str, float]:
     m = re.search(r"buildings (\d+)", err)
     buildings = int(m.group(1)) if m else 0
     mb = path.stat().st_size / 1e6
-    return {"seconds": secs, "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
+    crs = re.search(r"CRS EPSG:(\d+)", err)
+    return {"epsg": _horizontal_epsg(int(crs.group(1))) if crs else 0, "seconds": secs,
+            "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
             "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
+
+
+def _horizontal_epsg(code: int) -> int:
+    """The horizontal CRS of a compound one (10167 → 6674), what plateaukit reprojects to."""
+    from pyproj import CRS
+
+    crs = CRS.from_epsg(code)
+    return crs.sub_crs_list[0].to_epsg() if crs.is_compound else code
 
 
 def report(label: str, r: dict[str, float]) -> None:
@@ -100,6 +113,42 @@ READER_CODE = {
 }
 
 
+# plateaukit's own end-to-end conversion, what `plateaukit export-cityjson --seq` runs: its
+# reader, LoD filter, reprojection to the JGD2011 zone and its CityJSONSeq writer (in a
+# process pool). Its CLI refuses loose .gml files without a code-list folder
+# (NotImplementedError in CityGMLReader.scan_files/read_files), so the same pipeline is driven
+# here with one empty code list, which changes nothing for files whose codes are not decoded.
+PK_EXPORT_CODE = (
+    "import sys, os\n"
+    "from plateaukit.readers.citygml.reader import Readable, CityGMLReader\n"
+    "from plateaukit.transformers.filter_lod import LODFilteringTransformer\n"
+    "from plateaukit.transformers.reprojection import ReprojectionTransformer\n"
+    "from plateaukit.exporters.parallel_writer import ParallelWriter\n"
+    "from plateaukit.exporters.cityjson.writer import CityJSONWriter\n"
+    "src, out = sys.argv[1], sys.argv[2]\n"
+    "cl = os.path.join(os.path.dirname(out), 'empty-codelist.xml')\n"
+    "open(cl, 'w').write('<?xml version=\"1.0\"?><gml:Dictionary '\n"
+    "                    'xmlns:gml=\"http://www.opengis.net/gml\"/>')\n"
+    "r = Readable([src], reader_cls=CityGMLReader, codelist_infiles=[cl], zipfile=None,\n"
+    "             selection=None)\n"
+    "for t in (LODFilteringTransformer(mode='highest'),\n"
+    "          ReprojectionTransformer(target_epsg=int(sys.argv[3]))):\n"
+    "    r = t.transform(r)\n"
+    "ParallelWriter(CityJSONWriter).transform(r, out, seq=True, split=1)\n"
+    "print(sum(1 for _ in open(out)) - 1, file=sys.stderr)\n")
+
+
+def pk_export_once(python: str, path: Path, out: Path, epsg: int) -> dict[str, float] | None:
+    """One fresh process of plateaukit's CityJSONSeq export of ``path`` to ``epsg``: CPU
+    seconds (its pool workers included: they are reaped, so os.wait4 counts them), peak RSS,
+    features."""
+    _, rss, rc, err = timed([python, "-c", PK_EXPORT_CODE, str(path), str(out), str(epsg)])
+    if rc != 0:
+        print(f"plateaukit export failed: {err.strip().splitlines()[-1:]}")
+        return None
+    return {"cpu": CPU["last"], "rss_mb": rss, "features": int(err.strip().splitlines()[-1])}
+
+
 def reader_once(python: str, which: str, path: Path) -> dict[str, float] | None:
     """One fresh process iterating a reader alone (no writing): in-process CPU and wall
     seconds of the iteration (no start-up), the whole process's CPU seconds and peak RSS,
@@ -137,6 +186,7 @@ def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
     ours: list[dict[str, float]] = []
     theirs: list[dict[str, float]] = []
     whole: list[dict[str, float]] = []
+    exports: list[dict[str, float]] = []
     for _ in range(runs):
         b = reader_once(python, "plateaukit", path)
         if b is None:
@@ -147,6 +197,10 @@ def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
         theirs.append(b)
         ours.append(a)
         whole.append(run_import(path, out))
+        e = pk_export_once(python, path, out.with_name("plateaukit.city.jsonl"),
+                           whole[-1]["epsg"])
+        if e is not None:
+            exports.append(e)
     mb = path.stat().st_size / 1e6
     pk = min(theirs, key=lambda r: r["process_cpu"])
     print(f"{'plateaukit ' + path.name:<44} {mb:8.1f} MB {pk['buildings']:7.0f} bldg "
@@ -159,6 +213,14 @@ def against_plateaukit(python: str, path: Path, out: Path, runs: int) -> bool:
     print(ratio_line(f"whole process on {path.name} (cityweaver import --seq incl. start-up "
                      f"and writing, vs plateaukit's reader process)",
                      [r["cpu"] for r in whole], [r["process_cpu"] for r in theirs]), flush=True)
+    if exports:
+        pe = min(exports, key=lambda r: r["cpu"])
+        print(f"{'plateaukit export --seq ' + path.name:<44} {pe['features']:7.0f} features "
+              f"peak RSS {pe['rss_mb']:6.0f} MB | CPU {pe['cpu']:6.1f} s (best of "
+              f"{len(exports)})", flush=True)
+        print(ratio_line(f"whole conversion on {path.name} (cityweaver import --seq vs "
+                         f"plateaukit's CityJSONSeq export, both whole processes)",
+                         [r["cpu"] for r in whole], [r["cpu"] for r in exports]), flush=True)
     report(f"cityweaver import --seq {path.name} (best)", min(whole, key=lambda r: r["cpu"]))
     return True
 
