@@ -30,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from cityweaver.crs import horizontal_epsg
+
 ROOT = Path(__file__).resolve().parent.parent
 CORPUS = ROOT.parent / "shared" / "corpus"
 
@@ -56,18 +58,10 @@ def run_import(path: Path, out: Path) -> dict[str, float]:
     m = re.search(r"buildings (\d+)", err)
     buildings = int(m.group(1)) if m else 0
     mb = path.stat().st_size / 1e6
-    crs = re.search(r"CRS EPSG:(\d+)", err)
-    return {"epsg": _horizontal_epsg(int(crs.group(1))) if crs else 0, "seconds": secs,
+    crs = re.search(r"CRS EPSG:(\d+)", err)  # plateaukit reprojects to its horizontal part
+    return {"epsg": horizontal_epsg(int(crs.group(1))) if crs else 0, "seconds": secs,
             "cpu": CPU["last"], "rss_mb": rss, "buildings": buildings, "mb": mb,
             "buildings_per_s": buildings / secs, "mb_per_s": mb / secs}
-
-
-def _horizontal_epsg(code: int) -> int:
-    """The horizontal CRS of a compound one (10167 → 6674), what plateaukit reprojects to."""
-    from pyproj import CRS
-
-    crs = CRS.from_epsg(code)
-    return crs.sub_crs_list[0].to_epsg() if crs.is_compound else code
 
 
 def report(label: str, r: dict[str, float]) -> None:

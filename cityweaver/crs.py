@@ -110,7 +110,7 @@ def _crs_info(epsg: int) -> tuple[bool, bool]:
 
 
 @lru_cache(maxsize=64)
-def _horizontal(code: int) -> int:
+def horizontal_epsg(code: int) -> int:
     """The horizontal part of a compound EPSG code (the code itself otherwise), cached."""
     from pyproj import CRS
 
@@ -174,7 +174,7 @@ def parse_srs_name(name: str, path: str | None = None) -> SourceCRS:
     else:
         code = _single_epsg(text)
         if code is not None and _known(code):
-            return SourceCRS(text, code, _horizontal(code))
+            return SourceCRS(text, code, horizontal_epsg(code))
     raise InputError(f"unknown srsName {name!r}; give the CRS with --crs-override EPSG:N", path)
 
 
