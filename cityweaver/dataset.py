@@ -728,27 +728,36 @@ class ShardData:
         tokens, pl, image, has_image, box, sid, n_faces = self.raw(int(i))
         if self.augment:
             angle = float(torch.rand(()) * 2 * np.pi)
+            mirror = bool(torch.rand(()) < 0.5)
             tokens, pl, image, box = rotate_sample(self.tokenizer, tokens, box, image,
-                                                   has_image, n_faces, angle, self.margin)
+                                                   has_image, n_faces, angle, self.margin,
+                                                   mirror)
         return Sample(torch.from_numpy(np.ascontiguousarray(tokens)), pl,
                       torch.from_numpy(np.array(image)), has_image,
                       torch.from_numpy(np.asarray(box, dtype=np.float64)), sid)
 
 
 def rotate_sample(tok: MeshTokenizer, tokens: np.ndarray, box: np.ndarray, image: np.ndarray,
-                  has_image: bool, n_faces: np.ndarray, angle: float, margin: float = 0.1
-                  ) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
-    """Rotate a sample by ``angle`` (radians, counter-clockwise) about the box centre.
+                  has_image: bool, n_faces: np.ndarray, angle: float, margin: float = 0.1,
+                  mirror: bool = False) -> tuple[np.ndarray, int, np.ndarray, np.ndarray]:
+    """Rotate a sample by ``angle`` (radians, counter-clockwise) about the box centre, after
+    mirroring it (x → -x about the centre) when ``mirror``.
 
-    The mesh is decoded, rotated and re-encoded (new box from the rotated floor); the image is
-    rotated by the same angle about its centre and shifted so its centre is the new box
-    centre, keeping its original scale (metres per pixel).
+    The mesh is decoded, transformed and re-encoded (new box from the transformed floor); the
+    image is mirrored and rotated the same way about its centre and shifted so its centre is
+    the new box centre, keeping its original scale (metres per pixel). Mirroring doubles the
+    distinct shapes the model sees (rotation alone left it memorising the training
+    buildings); triangles are re-wound so that faces still point outwards.
     """
     nb = NormBox.from_array(box)
     dec = tok.decode(tokens, nb)
     cx, cy = nb.center_xy
     c, s = np.cos(angle), np.sin(angle)
     t = dec.triangles.copy()
+    if mirror:
+        t[..., 0] = 2 * cx - t[..., 0]
+        t = t[:, [0, 2, 1]]
+        image = np.ascontiguousarray(image[:, ::-1]) if has_image else image
     x, y = t[..., 0] - cx, t[..., 1] - cy
     t[..., 0], t[..., 1] = cx + c * x - s * y, cy + s * x + c * y
     nf, nw, nr, no = (int(v) for v in n_faces)

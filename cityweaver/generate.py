@@ -9,7 +9,10 @@ For each Building / BuildingPart the footprint, ground and height are read from 
   with BMQI and the LoD2.0 validator; a building is done at its first candidate with
   BMQI >= threshold and no validator error, else the best candidate after ``max_rounds`` is
   kept, and if no round produced a closed solid at all the procedural baseline is used and
-  recorded (``cw_method = "procedural"``, ``cw_fallback = true``).
+  recorded (``cw_method = "procedural"``, ``cw_fallback = true``). A building none of whose
+  candidates closed a solid in ``patience`` rounds in a row is given up to that fallback
+  early: the model has not learned it, and more draws rarely change that (on 40 validation
+  buildings, rounds 2-10 closed a candidate for none of the 24 that round 1 did not).
 - ``procedural``: hip / gable / flat roofs from the straight skeleton (:mod:`cityweaver.procedural`).
 - ``lod1``: plain extrusion.
 
@@ -64,6 +67,7 @@ class GenerateOptions:
 
     method: str = "model"
     max_rounds: int = 10
+    patience: int = 1                 # rounds in a row without a closed candidate; 0 = off
     candidates: int = 4
     bmqi_threshold: float = 0.95
     top_p: float = 0.95
@@ -247,7 +251,8 @@ class ModelRunner:
         t0 = time.perf_counter()
         seqs = self.sample_fn(self.model, prompts, images, n_candidates=options.candidates,
                               top_p=options.top_p, temperature=options.temperature, seed=seed,
-                              max_faces=options.max_faces, precision=options.precision)
+                              max_faces=options.max_faces, precision=options.precision,
+                              area_balance=SAMPLE_AREA_SLACK)
         self.sampling_seconds += time.perf_counter() - t0
         out = []
         for k, box in enumerate(boxes):
@@ -318,6 +323,9 @@ def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -
 
 
 FLUX_TOL = 1e-6  # relative; closed dataset decodes stay below 5e-11
+# the sampler's early end (model.sample, area_balance): token-space areas are quantised, so
+# the slack is wider than FLUX_TOL; 99.4 % of training buildings stay within it at every prefix
+SAMPLE_AREA_SLACK = 0.01
 
 
 def encloses_floor(vertices: np.ndarray, faces: np.ndarray, floor_area: float) -> bool:
@@ -406,7 +414,8 @@ class Generator:
         images = self.runner.crops(epsg, inputs, self.warn)
         best: list[Outcome | None] = [None] * len(inputs)
         done = np.zeros(len(inputs), dtype=bool)
-        ran = 0
+        ran = np.zeros(len(inputs), dtype=int)  # rounds each building took part in
+        dry = np.zeros(len(inputs), dtype=int)  # rounds in a row without a closed candidate
         for rnd in range(1, opts.max_rounds + 1):
             todo = np.flatnonzero(~done)
             if not len(todo):
@@ -417,14 +426,18 @@ class Generator:
                 self.warn(f"sampling failed in round {rnd} ({type(e).__name__}: {e}); "
                           "the procedural baseline is used")
                 break
-            ran = rnd
+            ran[todo] = rnd
             for i, cs in zip(todo, cands):
-                done[i] = self._take_best(inputs[i], cs, rnd, best, i)
-        return [self._finish(b, o, ran) for b, o in zip(inputs, best)]
+                passed, closed = self._take_best(inputs[i], cs, rnd, best, i)
+                dry[i] = 0 if closed else dry[i] + 1
+                done[i] = passed or (opts.patience > 0 and dry[i] >= opts.patience)
+        return [self._finish(b, o, int(r)) for b, o, r in zip(inputs, best, ran)]
 
-    def _take_best(self, b: BuildingInput, cands: list, rnd: int, best: list, i: int) -> bool:
-        """Score a round's candidates for one building; True when one passes."""
+    def _take_best(self, b: BuildingInput, cands: list, rnd: int, best: list,
+                   i: int) -> tuple[bool, bool]:
+        """Score a round's candidates for one building: (one passes, one closed a solid)."""
         step = self._quantum(b)
+        closed = False
         for cand in cands:
             try:
                 shell = shell_from_candidate(cand, b, step)
@@ -432,6 +445,7 @@ class Generator:
                 continue
             if shell is None or len(shell.polygons) < 4 or not is_closed(shell):
                 continue  # cannot pass validation (302/303): spare the BMQI and validator
+            closed = True
             result, errors = self._safe_score(shell, b)
             value = getattr(result, "bmqi", 0.0) if result is not None else 0.0
             current = best[i]
@@ -440,10 +454,10 @@ class Generator:
                 best[i] = Outcome(shell, "model", rnd, result, errors)
             if not errors and value >= self.options.bmqi_threshold:
                 best[i].rounds = rnd
-                return True
+                return True, True
         if best[i] is not None:
             best[i].rounds = rnd
-        return False
+        return False, closed
 
     def _quantum(self, b: BuildingInput) -> np.ndarray:
         """Size of one coordinate bin per axis at this building (the snapping tolerance)."""
@@ -645,6 +659,7 @@ class GenerateStream:
     def _metadata(self) -> dict[str, Any]:
         meta: dict[str, Any] = {"cw_generate": {
             "method": self.options.method, "max_rounds": self.options.max_rounds,
+            "patience": self.options.patience,
             "candidates": self.options.candidates, "bmqi_threshold": self.options.bmqi_threshold,
             "top_p": self.options.top_p, "temperature": self.options.temperature,
             "roof": asdict(self.options.roof)}}

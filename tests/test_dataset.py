@@ -181,9 +181,11 @@ def _floor_mask(tok, tokens, box, side) -> np.ndarray:
     return footprint_mask(poly, CropWindow(*nb.center_xy, side), 64)
 
 
-def test_rotated_images_stay_aligned_with_rotated_meshes(sample_dataset) -> None:
-    """For any angle, the rotated image's roof pixels match the rotated floor as well as the
-    unrotated ones did (same scale: the window keeps the original side)."""
+@pytest.mark.parametrize("mirror", [False, True])
+def test_rotated_images_stay_aligned_with_rotated_meshes(sample_dataset, mirror) -> None:
+    """For any angle, mirrored or not, the transformed image's roof pixels match the
+    transformed floor as well as the untouched ones did (same scale: the window keeps the
+    original side)."""
     data = load_split(sample_dataset, "train")
     tok = data.tokenizer
     before, after = [], []
@@ -193,13 +195,46 @@ def test_rotated_images_stay_aligned_with_rotated_meshes(sample_dataset) -> None
         side = max(nb.xmax - nb.xmin, nb.ymax - nb.ymin) * 1.2
         m0, r0 = _floor_mask(tok, tokens, box, side), _roof_mask(img)
         for angle in (0.65, 2.0, 4.1):
-            t2, _pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, angle)
+            t2, _pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, angle,
+                                                 mirror=mirror)
             m1, r1 = _floor_mask(tok, t2, box2, side), _roof_mask(img2)
             before.append((m0 & r0).sum() / (m0 | r0).sum())
             after.append((m1 & r1).sum() / (m1 | r1).sum())
     before, after = np.array(before), np.array(after)
     assert np.median(after) >= np.median(before) - 0.03
     assert np.mean(after >= before - 0.1) >= 0.95
+
+
+def _signed_volume(tok, tokens, box) -> float:
+    t = tok.decode(tokens, NormBox.from_array(box)).triangles
+    return float(np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6)
+
+
+def test_mirrored_sample_is_the_mirror_image_and_still_faces_out(sample_dataset) -> None:
+    """Mirroring (angle 0) maps every floor vertex to x → 2·cx - x, flips the image's columns,
+    and re-winds the triangles: a closed solid keeps its positive signed volume."""
+    data = load_split(sample_dataset, "train")
+    tok = data.tokenizer
+    checked = 0
+    for i in range(0, len(data), 3):
+        tokens, _pl, img, has, box, _sid, n_faces = data.raw(i)
+        t2, _pl2, img2, box2 = rotate_sample(tok, tokens, box, img, has, n_faces, 0.0,
+                                             mirror=True)
+        nb, nb2 = NormBox.from_array(box), NormBox.from_array(box2)
+        v0, v1 = _signed_volume(tok, tokens, box), _signed_volume(tok, t2, box2)
+        assert v0 > 0 and v1 == pytest.approx(v0, rel=0.05)
+        cx = nb.center_xy[0]
+        f0 = tok.decode(tokens, nb).triangles[:n_faces[0]].reshape(-1, 3)
+        d2 = tok.decode(t2, nb2)
+        f1 = d2.triangles[d2.part == PART_FLOOR].reshape(-1, 3)
+        want = np.stack([2 * cx - f0[:, 0], f0[:, 1], f0[:, 2]], axis=1)
+        tol = tok.half_bin(nb).max() + tok.half_bin(nb2).max() + 1e-6
+        assert (np.abs(f1[:, None] - want[None]).max(axis=2).min(axis=1) <= tol).all()
+        if has and abs((nb.xmax - nb.xmin) - (nb2.xmax - nb2.xmin)) < 1e-6:
+            diff = np.abs(img2.astype(int) - img[:, ::-1].astype(int))[4:-4, 4:-4]
+            assert np.median(diff) <= 8
+        checked += 1
+    assert checked >= 3
 
 
 def test_same_building_twice_in_one_area_is_kept_once(tmp_path, samples) -> None:

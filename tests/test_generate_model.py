@@ -120,6 +120,22 @@ def test_untrained_model_runs_the_loop_and_falls_back_recorded(tmp_path, random_
     assert "tokens/s" in res.output and "no-image input" in res.output
 
 
+@pytest.mark.parametrize(("patience", "rounds"), [(1, 1), (2, 2), (0, 3)])
+def test_patience_gives_up_a_building_that_never_closes(tmp_path, random_model, patience,
+                                                        rounds):
+    """The untrained model closes nothing: with --patience N the building falls back after N
+    rounds, with 0 after all --max-rounds, and cw_rounds says which."""
+    out = tmp_path / "out.city.json"
+    res = CliRunner().invoke(main, ["generate", _one_building(tmp_path), "--model",
+                                    str(random_model), "--max-rounds", "3", "--candidates", "2",
+                                    "--max-faces", "4", "--patience", str(patience),
+                                    "-o", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0, res.output
+    attrs = json.loads(out.read_text())["CityObjects"]["b1"]["attributes"]
+    assert attrs["cw_method"] == "procedural" and attrs["cw_fallback"] is True
+    assert attrs["cw_rounds"] == rounds
+
+
 def _tile(folder, name: str, x0: float, y0: float, data: bytes | None = None) -> None:
     """A 64x64 PNG with a world file, 0.3125 m pixels, upper-left corner at (x0, y0)."""
     from PIL import Image
@@ -175,9 +191,9 @@ def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     b = BuildingInput("b", fp, 3.2, 8.0)
     gen = Generator(GenerateOptions(method="model"), ModelRunner(DEFAULT_MODEL))  # 128 bins
     best = [None]
-    assert not gen._take_best(b, [roof_only], 1, best, 0)
+    assert gen._take_best(b, [roof_only], 1, best, 0) == (False, False)
     assert best[0] is None  # open: never scored, never kept
-    assert gen._take_best(b, [roof_only, house], 2, best, 0)
+    assert gen._take_best(b, [roof_only, house], 2, best, 0) == (True, True)
     o = best[0]
     assert o.method == "model" and o.rounds == 2 and o.errors == [] and o.bmqi.bmqi >= 0.95
     assert gen._finish(b, o, 2) is o

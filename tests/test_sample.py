@@ -208,3 +208,33 @@ def test_length_batches_cover_every_row_once_with_little_padding(lengths, batch)
         assert 1 <= len(b) <= batch and max(ls) <= PAD_RATIO * min(ls) + PAD_SLACK
         same = [r for r in b if lengths[r] == ls[0]]
         assert same == sorted(same)
+
+
+def _twice_areas(faces: np.ndarray) -> np.ndarray:
+    x, y = faces[:, 0::3], faces[:, 1::3]
+    return (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0])
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_area_balance_ends_rows_that_overshoot_the_floor(model, prompts, precision):
+    """With area_balance, no row goes on past a face boundary at which its faces' projected
+    area exceeds the floor's by more than the tolerance, nor past its face budget; rows that
+    stay under it run as without the rule, and every other constraint still holds."""
+    from cityweaver.model.sample import face_budget
+
+    ps, ims = prompts
+    tol, cap = 0.01, 40
+    out = sample(model, ps, ims, n_candidates=4, max_faces=cap, seed=2, precision=precision,
+                 area_balance=tol)
+    ended_over = 0
+    for k, seq in enumerate(out):
+        p = ps[k // 4]
+        check_sequence(seq, p, cap)
+        floor = p[1:-1].reshape(-1, 9)
+        need = -_twice_areas(floor).sum()
+        faces = seq[len(p):-1].reshape(-1, 9)
+        acc = np.cumsum(_twice_areas(faces))
+        assert len(faces) <= min(cap, face_budget(len(floor)))
+        assert (acc[:-1] - need <= tol * abs(need)).all()  # went on only while not over
+        ended_over += bool(len(acc)) and acc[-1] - need > tol * abs(need) and len(faces) < cap
+    assert ended_over > 0  # the untrained model overshoots: the rule fired

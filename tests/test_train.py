@@ -211,3 +211,27 @@ def test_precision_fp32_and_bf16_train_to_nearly_the_same_loss(dataset, tmp_path
         first[prec] = next(r["ce"] for r in metrics(run) if "ce" in r)
     assert first["fp32"] != first["bf16"]
     assert abs(first["fp32"] - first["bf16"]) < 0.02 * first["fp32"]
+
+
+def test_init_starts_from_a_trained_models_weights(dataset, tmp_path):
+    """--init: step 0 of the new run evaluates exactly as the trained model did at its end (same
+    weights, same validation samples), with a fresh schedule; another architecture is a
+    one-line error."""
+    first, run = tmp_path / "first", tmp_path / "second"
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(first), *ARGS,
+                                    "--steps", "6"])  # the last --steps counts
+    assert res.exit_code == 0, res.output
+    args = [*ARGS, "--steps", "2"]
+    res = CliRunner().invoke(main, ["train", str(dataset), "-o", str(run), *args,
+                                    "--init", str(first)])
+    assert res.exit_code == 0, res.output
+    end = [r for r in metrics(first) if "val_loss" in r][-1]
+    start = [r for r in metrics(run) if "val_loss" in r][0]
+    assert end["step"] == 6 and start["step"] == 0
+    assert start["val_loss"] == pytest.approx(end["val_loss"], rel=1e-5)
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["training"]["init"] == str(first) and cfg["step"] == 2
+    other = CliRunner().invoke(main, ["train", str(dataset), "-o", str(tmp_path / "o"),
+                                      *[a if a != "tiny" else "small" for a in args],
+                                      "--init", str(first)])
+    assert other.exit_code == 2 and "another architecture" in other.output

@@ -21,6 +21,10 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
               help="model (default when a model is available), procedural or lod1.")
 @click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True,
               help="Sampling rounds per building before keeping the best candidate.")
+@click.option("--patience", type=click.IntRange(0, 100), default=1, show_default=True,
+              help="Give a building up to the procedural fallback after this many rounds in a "
+                   "row in which none of its candidates closed a solid (0 = always run "
+                   "--max-rounds).")
 @click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True,
               help="Candidates sampled per building and round (one batch).")
 @click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True,
@@ -51,7 +55,7 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
                    "cores.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress lines or per-building warnings.")
 @handle_errors
-def generate(inputs, images, model_path, output, seq, method, max_rounds, candidates,
+def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, candidates,
              bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
              threads, max_faces, precision, jobs, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
@@ -77,7 +81,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, candid
     from cityweaver.procedural import RoofParams
     from cityweaver.sources import open_buildings
 
-    options = GenerateOptions(max_rounds=max_rounds, candidates=candidates,
+    options = GenerateOptions(max_rounds=max_rounds, patience=patience, candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
                               max_faces=max_faces, threads=threads or None, jobs=jobs,

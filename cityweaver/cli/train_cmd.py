@@ -19,6 +19,9 @@ from cityweaver.cli.common import handle_errors
 @click.option("--steps", type=click.IntRange(min=1), help="Optimizer steps (default: one epoch).")
 @click.option("--epochs", type=click.FloatRange(min=0, min_open=True), help="Epochs instead of steps.")
 @click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR exactly.")
+@click.option("--init", "init", type=click.Path(exists=True),
+              help="Start from this trained model's weights (same --config), with a fresh "
+                   "optimizer and schedule: a second, longer run.")
 @click.option("--device", default="auto", show_default=True,
               type=click.Choice(["auto", "cpu", "cuda"]))
 @click.option("--seed", default=0, show_default=True, type=int)
@@ -50,13 +53,15 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
           resume: bool, device: str, seed: int, image_encoder: str, batch_size: int,
           grad_accum: int, lr: float, min_lr: float, warmup: int, eval_every: int,
           save_every: int, log_every: int, max_eval: int, max_len: int | None,
-          augment: bool, no_images: bool, threads: int, precision: str) -> None:
+          augment: bool, no_images: bool, threads: int, precision: str,
+          init: str | None) -> None:
     """Train the mesh generator on DATASET_DIR (from `cityweaver dataset`).
 
     \b
     Examples:
       cityweaver train data/ds -o runs/tiny --config tiny --steps 2000 --lr 1e-3
       cityweaver train data/ds -o runs/tiny --resume          # continue after a kill
+      cityweaver train data/ds -o runs/tiny2 --init runs/tiny --steps 3000 --lr 3e-4
       torchrun --nproc_per_node 4 -m cityweaver train data/ds -o runs/base --config base
     """
     from cityweaver.model.train import TrainSettings
@@ -68,7 +73,7 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
                              max_eval=max_eval,
                              seed=seed, device=device, image_encoder=image_encoder,
                              use_images=not no_images, threads=threads, augment=augment,
-                             max_train_len=max_len, precision=precision)
+                             max_train_len=max_len, precision=precision, init=init)
     final = run_training(dataset_dir, run_dir, settings, resume=resume)
     if os.environ.get("RANK", "0") == "0":
         click.echo(f"cityweaver train: done, {json.dumps(final)}", err=True)

@@ -12,15 +12,16 @@ exactly as it would alone. Constraints applied to the logits at every step:
 - no face with a repeated vertex: the z of vertex 2 (3) is banned when its x, y equal those of an
   earlier vertex of the face and that z would complete the duplicate;
 - a length cap: after ``max_faces`` faces (or when the model's ``max_len`` is reached) EOS is
-  forced, so every returned sequence ends with EOS.
-
-Finished rows are dropped from the batch (and from the KV cache) as they end.
-
-``precision`` picks the arithmetic of the one-token steps (see :data:`PRECISIONS`): ``fp32``
-(default, the model's own logits), ``bf16`` (fastest for batches of rows), ``int8`` or ``int4``
-weight-only (fastest at one row per step); the reduced ones change the logits slightly, so the
-samples of a seed differ from fp32's, while every constraint above holds the same way.
-Rows are batched by prompt length (:func:`length_batches`), not in input order.
+  forced, so every returned sequence ends with EOS;
+- with ``area_balance`` (a relative tolerance), an early end for rows that cannot close a
+  solid: over a closed surface the signed areas projected on the xy plane cancel, so the
+  generated faces' projected area must come to the floor's (the prompt's, facing down). A row
+  whose faces already exceed it by more than the tolerance, or that has written
+  :func:`face_budget` faces, is ended at the next face boundary, since it could only fail the
+  generator's closure check. On the training buildings, 99.4 % never exceed their floor's area
+  by 1 % at any prefix and 99.8 % fit the budget. (Banning EOS while a row is short of the
+  area was tried too: on 40 validation buildings it doubled the tokens and closed one more
+  candidate of 160, so it is not done.)
 """
 
 from __future__ import annotations
@@ -133,14 +134,15 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
            images: Sequence[np.ndarray | None] | None = None, n_candidates: int = 1,
            top_p: float = 0.95, temperature: float = 1.0, max_faces: int = 200,
            seed: int | None = 0, batch_size: int = 64, use_cache: bool = True,
-           precision: str = "fp32") -> list[np.ndarray]:
+           precision: str = "fp32", area_balance: float | None = None) -> list[np.ndarray]:
     """Sample ``n_candidates`` continuations of every prompt.
 
     Returns ``len(prompts) * n_candidates`` full sequences (prompt, generated tokens, EOS) as
     int64 arrays, building-major: candidate c of prompt i is at ``i * n_candidates + c``.
     ``images[i]`` is an (S, S, 3) uint8 crop or None. ``seed`` makes the draw reproducible.
     ``use_cache=False`` recomputes the whole prefix every step (for benchmarks and tests; fp32
-    only). ``precision`` is that of the cached one-token steps (module docstring).
+    only). ``precision`` is that of the cached one-token steps, ``area_balance`` the closure
+    constraint's relative tolerance (module docstring; None = off).
     """
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
@@ -162,7 +164,7 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
         where = {b: j for j, b in enumerate(bidx)}
         mem_rows = memory[torch.tensor([where[i] for i, _ in chunk], device=device)]
         seqs = _decode_chunk(model, [ps[i] for i, _ in chunk], mem_rows, rules, top_p,
-                             temperature, max_faces, gen, use_cache, precision)
+                             temperature, max_faces, gen, use_cache, precision, area_balance)
         for r, s in zip(batch, seqs):
             out[r] = s
     return out
@@ -188,6 +190,48 @@ def length_batches(lengths: Sequence[int], batch_size: int) -> list[list[int]]:
     if cur:
         batches.append(cur)
     return batches
+
+
+def face_budget(floor_faces: int) -> int:
+    """Faces a building over ``floor_faces`` floor triangles may take under ``area_balance``:
+    8 per floor triangle + 48 covers 99.8 % of the 7,595 training buildings."""
+    return 8 * int(floor_faces) + 48
+
+
+def _flux2(faces: torch.Tensor) -> torch.Tensor:
+    """Twice the signed xy area of faces given as token ids (B, 9), exact in int64.
+
+    Coordinate ids of one axis share one offset, which differences cancel, so the ids are used
+    as they are."""
+    x, y = faces[:, 0::3], faces[:, 1::3]
+    return ((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
+            - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0]))
+
+
+class _Balance:
+    """Per-row state of the ``area_balance`` constraint: the floor's twice-area to match, the
+    generated faces' running sum, and the face budget, in the rows' current order."""
+
+    def __init__(self, prompts: list[np.ndarray], tolerance: float, max_faces: int,
+                 device: torch.device) -> None:
+        floors = [torch.from_numpy(p[1:-1].reshape(-1, 9)) for p in prompts]
+        self.need = torch.stack([-_flux2(f).sum() for f in floors]).to(device)
+        self.slack = (self.need.double().abs() * tolerance).to(device)
+        self.budget = torch.tensor([9 * min(max_faces, face_budget(len(f))) for f in floors],
+                                   device=device)
+        self.acc = torch.zeros_like(self.need)
+
+    def add_face(self, face: torch.Tensor) -> None:
+        self.acc += _flux2(face)
+
+    def ban(self, banned: torch.Tensor, k: int, rules: _Rules) -> torch.Tensor:
+        """At face boundary k: EOS forced for rows over the floor's area or out of budget."""
+        end = ((self.acc - self.need).double() > self.slack) | (k >= self.budget)
+        return torch.where(end[:, None], rules.not_eos[None], banned)
+
+    def keep(self, index: torch.Tensor) -> None:
+        self.need, self.slack = self.need[index], self.slack[index]
+        self.budget, self.acc = self.budget[index], self.acc[index]
 
 
 class _Rows:
@@ -240,7 +284,7 @@ class _Rows:
 def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch.Tensor,
                   rules: _Rules, top_p: float, temperature: float, max_faces: int,
                   gen: torch.Generator, use_cache: bool, precision: str = "fp32",
-                  ) -> list[np.ndarray]:
+                  area_balance: float | None = None) -> list[np.ndarray]:
     """Decode one batch of rows to EOS; returns each row's full sequence."""
     device = memory.device
     dec = model.decoder
@@ -253,11 +297,17 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
     active = torch.arange(b, device=device)
     results: list[np.ndarray | None] = [None] * b
     gen_toks = torch.zeros((b, cap + 1), dtype=torch.long, device=device)  # filled column-wise
+    balance = None if area_balance is None else \
+        _Balance(prompts, area_balance, max_faces, device)
     logits = rows.logits
     for k in range(cap + 1):
         banned = rules.banned(k, cap, gen_toks[:, :k])
+        if balance is not None and k % 9 == 0 and 0 < k < cap:
+            banned = balance.ban(banned, k, rules)
         nxt = _top_p(logits.float().masked_fill(banned, float("-inf")), top_p, temperature, gen)
         gen_toks[:, k] = nxt
+        if balance is not None and k % 9 == 8:
+            balance.add_face(gen_toks[:, k - 8:k + 1])
         done = nxt == EOS
         if bool(done.any()):
             for r in torch.nonzero(done).flatten().tolist():
@@ -268,6 +318,8 @@ def _decode_chunk(model: MeshGenerator, prompts: list[np.ndarray], memory: torch
                 break
             active, gen_toks, nxt = active[keep], gen_toks[keep], nxt[keep]
             rows.keep(keep)
+            if balance is not None:
+                balance.keep(keep)
         logits = rows.step(nxt, k)
     return [r if r is not None else np.zeros(0, np.int64) for r in results]
 

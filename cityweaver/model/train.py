@@ -79,6 +79,7 @@ class TrainSettings:
     max_train_len: int | None = None
     threads: int = 2
     precision: str = "auto"
+    init: str | None = None  # a trained model directory to start from (fresh optimizer)
     overrides: dict[str, Any] = field(default_factory=dict)
 
 
@@ -396,6 +397,8 @@ class Trainer:
         self.step = 0
         if self.resume_from is not None:
             self._load_checkpoint(self.resume_from)
+        elif s.init:
+            self._load_init(Path(s.init))
         self.net = self.model
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
@@ -458,7 +461,7 @@ class Trainer:
     def _check_resume_settings(self) -> None:
         saved = read_config(self.resume_from)["training"]
         keys = ("config", "steps", "epochs", "batch_size", "grad_accum", "seed", "lr", "min_lr",
-                "warmup", "use_images", "image_encoder", "augment", "max_train_len")
+                "warmup", "use_images", "image_encoder", "augment", "max_train_len", "init")
         diff = [k for k in keys if saved.get(k) != asdict(self.s).get(k)]
         if diff:
             raise InputError(f"--resume with settings that differ from the run's: {diff}",
@@ -493,6 +496,21 @@ class Trainer:
         for old in (self.run_dir / "ckpt").glob("step-*"):
             if old.name != d.name:
                 shutil.rmtree(old, ignore_errors=True)
+
+    def _load_init(self, d: Path) -> None:
+        """Start from a trained model's weights (``--init``): a longer or second schedule on
+        the same architecture, with a fresh optimizer, step count and learning-rate schedule."""
+        from cityweaver.model.checkpoint import load_model
+
+        init = load_model(d, device=self.device)
+        if init.cfg.to_dict() != self.cfg.to_dict():
+            theirs, ours = init.cfg.to_dict(), self.cfg.to_dict()
+            diff = sorted(k for k in ours if theirs.get(k) != ours[k])
+            raise InputError(f"--init model has another architecture than --config ({diff})",
+                             path=str(d))
+        self.model.load_state_dict(init.state_dict())
+        _log(f"cityweaver train: starting from the weights of {d} "
+             f"(its step {init.meta.get('step', '?')})")
 
     def _load_checkpoint(self, d: Path) -> None:
         from safetensors.torch import load_file
