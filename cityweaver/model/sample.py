@@ -22,6 +22,14 @@ exactly as it would alone. Constraints applied to the logits at every step:
   by 1 % at any prefix and 99.8 % fit the budget. (Banning EOS while a row is short of the
   area was tried too: on 40 validation buildings it doubled the tokens and closed one more
   candidate of 160, so it is not done.)
+
+Finished rows are dropped from the batch (and from the KV cache) as they end.
+
+``precision`` picks the arithmetic of the one-token steps (see :data:`PRECISIONS`): ``fp32``
+(default, the model's own logits), ``bf16`` (fastest for batches of rows), ``int8`` or ``int4``
+weight-only (fastest at one row per step); the reduced ones change the logits slightly, so the
+samples of a seed differ from fp32's, while every constraint above holds the same way.
+Rows are batched by prompt length (:func:`length_batches`), not in input order.
 """
 
 from __future__ import annotations
