@@ -93,6 +93,7 @@ def run_one(path: Path, args) -> dict:
 
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,
                            patience=args.patience, precision=args.precision,
+                           simplify=args.simplify,
                            candidates=args.candidates, roof=RoofParams(pitch_deg=args.pitch),
                            device=args.device, max_faces=args.max_faces,
                            threads=args.threads, jobs=args.jobs)
@@ -146,6 +147,7 @@ def main() -> None:
     ap.add_argument("--patience", type=int, default=1,
                     help="generate --patience (0 = always --max-rounds)")
     ap.add_argument("--precision", default="fp32", help="generate --precision")
+    ap.add_argument("--simplify", type=float, default=1.0, help="generate --simplify")
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--pitch", type=float, default=30.0)
     ap.add_argument("--device", default="cpu")

@@ -22,6 +22,7 @@ number of buildings. The output keeps every input attribute and LoD unless ``rep
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import math
 import sys
@@ -68,6 +69,7 @@ class GenerateOptions:
     method: str = "model"
     max_rounds: int = 10
     patience: int = 1                 # rounds in a row without a closed candidate; 0 = off
+    simplify: float = 1.0             # footprint corners within this many bins of a line: dropped
     candidates: int = 4
     bmqi_threshold: float = 0.95
     top_p: float = 0.95
@@ -412,6 +414,7 @@ class Generator:
     def _model_loop(self, inputs: list[BuildingInput], epsg: int | None) -> list[Outcome]:
         opts = self.options
         images = self.runner.crops(epsg, inputs, self.warn)
+        seen = [self._model_input(b) for b in inputs]
         best: list[Outcome | None] = [None] * len(inputs)
         done = np.zeros(len(inputs), dtype=bool)
         ran = np.zeros(len(inputs), dtype=int)  # rounds each building took part in
@@ -421,21 +424,44 @@ class Generator:
             if not len(todo):
                 break
             try:
-                cands = self.runner.round([inputs[i] for i in todo], [images[i] for i in todo], opts)
+                cands = self.runner.round([seen[i] for i in todo], [images[i] for i in todo], opts)
             except Exception as e:  # noqa: BLE001 - the fallback below still builds every building
                 self.warn(f"sampling failed in round {rnd} ({type(e).__name__}: {e}); "
                           "the procedural baseline is used")
                 break
             ran[todo] = rnd
             for i, cs in zip(todo, cands):
-                passed, closed = self._take_best(inputs[i], cs, rnd, best, i)
+                passed, closed = self._take_best(seen[i], cs, rnd, best, i, inputs[i])
                 dry[i] = 0 if closed else dry[i] + 1
                 done[i] = passed or (opts.patience > 0 and dry[i] >= opts.patience)
         return [self._finish(b, o, int(r)) for b, o, r in zip(inputs, best, ran)]
 
+    def _model_input(self, b: BuildingInput) -> BuildingInput:
+        """The building as the model is given it: footprint corners within ``simplify``
+        quantisation steps (of the finer axis) of the line through their neighbours dropped.
+
+        The tokens cannot tell such a corner from that line, and the model closes
+        four-cornered footprints far more often than any other (on 40 validation buildings,
+        all 16 quadrilaterals and none of the 24 others). Measured with 1 step: 17 → 24 of
+        those 40 made by the model, 22 → 32 of the 84 buildings of the Dutch validation files;
+        18 of the 42 held-out PLATEAU ones either way. The solid's floor is then this
+        footprint, within that distance of the input's; it is still scored against the
+        input's.
+        """
+        if self.options.simplify <= 0 or b.footprint is None:
+            return b
+        x0, y0, x1, y1 = b.footprint.bounds
+        step = min(x1 - x0, y1 - y0) * 2.0 / (1.9 * (self.runner.tokenizer.bins - 1))
+        try:
+            fp = clean_footprint(b.footprint, tol=max(0.01, self.options.simplify * step))
+        except FootprintError:
+            return b
+        return dataclasses.replace(b, footprint=fp)
+
     def _take_best(self, b: BuildingInput, cands: list, rnd: int, best: list,
-                   i: int) -> tuple[bool, bool]:
-        """Score a round's candidates for one building: (one passes, one closed a solid)."""
+                   i: int, scored: BuildingInput | None = None) -> tuple[bool, bool]:
+        """Score a round's candidates for one building ``b`` (as the model saw it; scored
+        against ``scored``, default ``b``): (one passes, one closed a solid)."""
         step = self._quantum(b)
         closed = False
         for cand in cands:
@@ -446,7 +472,7 @@ class Generator:
             if shell is None or len(shell.polygons) < 4 or not is_closed(shell):
                 continue  # cannot pass validation (302/303): spare the BMQI and validator
             closed = True
-            result, errors = self._safe_score(shell, b)
+            result, errors = self._safe_score(shell, scored or b)
             value = getattr(result, "bmqi", 0.0) if result is not None else 0.0
             current = best[i]
             cur_value = getattr(current.bmqi, "bmqi", -1.0) if current and current.bmqi else -1.0
@@ -659,7 +685,7 @@ class GenerateStream:
     def _metadata(self) -> dict[str, Any]:
         meta: dict[str, Any] = {"cw_generate": {
             "method": self.options.method, "max_rounds": self.options.max_rounds,
-            "patience": self.options.patience,
+            "patience": self.options.patience, "simplify": self.options.simplify,
             "candidates": self.options.candidates, "bmqi_threshold": self.options.bmqi_threshold,
             "top_p": self.options.top_p, "temperature": self.options.temperature,
             "roof": asdict(self.options.roof)}}

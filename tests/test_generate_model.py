@@ -136,6 +136,32 @@ def test_patience_gives_up_a_building_that_never_closes(tmp_path, random_model, 
     assert attrs["cw_rounds"] == rounds
 
 
+@settings(max_examples=30, deadline=None)
+@given(w=st.floats(6, 40), h=st.floats(6, 40), t=st.floats(0.05, 0.95),
+       off=st.floats(-0.4, 0.4))
+def test_simplify_drops_corners_the_tokens_cannot_see(w, h, t, off):
+    """A rectangle with an extra corner ``off`` quantisation steps from one side: at
+    ``simplify`` 1 the model is given the rectangle (4 corners, within one step of the
+    input), at 0 the five corners; a corner 3 steps out is kept either way."""
+    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions, Generator, ModelRunner
+
+    runner = ModelRunner(DEFAULT_MODEL)
+    step = min(w, h) * 2.0 / (1.9 * (runner.tokenizer.bins - 1))
+
+    def given_to_model(bump: float, simplify: float):
+        fp = Polygon([(0, 0), (t * w, bump * step), (w, 0), (w, h), (0, h)])
+        gen = Generator(GenerateOptions(method="model", simplify=simplify), runner)
+        b = BuildingInput("b", fp, 3.0, 8.0)
+        return fp, gen._model_input(b).footprint
+
+    fp, seen = given_to_model(off, 1.0)
+    assert len(seen.exterior.coords) - 1 == 4
+    assert seen.hausdorff_distance(fp) <= step + 1e-9
+    if abs(off) * step > 0.02:  # clean_footprint's own 1 cm always applies
+        assert len(given_to_model(off, 0.0)[1].exterior.coords) - 1 == 5
+    assert len(given_to_model(3.0, 1.0)[1].exterior.coords) - 1 == 5
+
+
 def _tile(folder, name: str, x0: float, y0: float, data: bytes | None = None) -> None:
     """A 64x64 PNG with a world file, 0.3125 m pixels, upper-left corner at (x0, y0)."""
     from PIL import Image

@@ -226,7 +226,7 @@ def test_init_starts_from_a_trained_models_weights(dataset, tmp_path):
                                     "--init", str(first)])
     assert res.exit_code == 0, res.output
     end = [r for r in metrics(first) if "val_loss" in r][-1]
-    start = [r for r in metrics(run) if "val_loss" in r][0]
+    start = next(r for r in metrics(run) if "val_loss" in r)
     assert end["step"] == 6 and start["step"] == 0
     assert start["val_loss"] == pytest.approx(end["val_loss"], rel=1e-5)
     cfg = json.loads((run / "config.json").read_text())

@@ -25,6 +25,10 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
               help="Give a building up to the procedural fallback after this many rounds in a "
                    "row in which none of its candidates closed a solid (0 = always run "
                    "--max-rounds).")
+@click.option("--simplify", type=click.FloatRange(0, 10), default=1.0, show_default=True,
+              help="Footprint corners closer than this many quantisation steps to the line "
+                   "through their neighbours are dropped before the model sees the footprint "
+                   "(0 = off); the model's solid stands on that footprint.")
 @click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True,
               help="Candidates sampled per building and round (one batch).")
 @click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True,
@@ -55,9 +59,9 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
                    "cores.")
 @click.option("--quiet", "-q", is_flag=True, help="No progress lines or per-building warnings.")
 @handle_errors
-def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, candidates,
-             bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device, seed,
-             threads, max_faces, precision, jobs, quiet) -> None:
+def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, simplify,
+             candidates, bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device,
+             seed, threads, max_faces, precision, jobs, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
@@ -81,7 +85,8 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
     from cityweaver.procedural import RoofParams
     from cityweaver.sources import open_buildings
 
-    options = GenerateOptions(max_rounds=max_rounds, patience=patience, candidates=candidates,
+    options = GenerateOptions(max_rounds=max_rounds, patience=patience, simplify=simplify,
+                              candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
