@@ -166,14 +166,15 @@ def test_teacher_forced_is_the_forward_pass(shipped_val):
 
 
 @pytest.mark.parametrize("precision,max_logit,max_tv,agree", [
-    ("bf16", 0.25, 0.04, 0.99), ("int8", 0.3, 0.05, 0.99), ("int4", 2.5, 0.35, 0.97)])
+    ("bf16", 0.35, 0.05, 0.99), ("int8", 0.45, 0.08, 0.99), ("int4", 2.5, 0.5, 0.97)])
 def test_reduced_precision_logits_close_to_fp32(shipped_val, precision, max_logit, max_tv,
                                                 agree):
     """Reduced-precision steps change the shipped model's logits on real sequences by at most
-    ``max_logit`` (measured for the step-4,500 model: bf16 0.12, int8 0.16, int4 1.57: its
-    logits are sharper than the step-500 model's, 0.06 / 0.06 / 0.4), the next-token
-    distributions by at most ``max_tv`` in total variation (0.019, 0.024, 0.24), and keep the
-    most likely token at ``agree`` of the positions or more (99.7 %, 99.4 %, 98.4 %)."""
+    ``max_logit`` (measured for the step-6,500 model: bf16 0.22, int8 0.30, int4 1.34; the
+    sharper a model's logits, the larger: step 4,500 gave 0.12 / 0.16 / 1.57, step 500
+    0.06 / 0.06 / 0.4), the next-token distributions by at most ``max_tv`` in total variation
+    (0.031, 0.052, 0.36), and keep the most likely token at ``agree`` of the positions or
+    more (100 %, 100 %, 98.9 %)."""
     m, seqs, plens, ims = shipped_val
     ref = torch.cat(teacher_forced(m, seqs, plens, ims))
     low = torch.cat(teacher_forced(m, seqs, plens, ims, precision=precision))
