@@ -13,6 +13,8 @@ For each Building / BuildingPart the footprint, ground and height are read from 
   candidates closed a solid in ``patience`` rounds in a row is given up to that fallback
   early: the model has not learned it, and more draws rarely change that (on 40 validation
   buildings, rounds 2-10 closed a candidate for none of the 24 that round 1 did not).
+  The model is given the footprint with its near-collinear corners dropped (``simplify``, see
+  :meth:`Generator._model_input`), and its solid stands on that footprint.
 - ``procedural``: hip / gable / flat roofs from the straight skeleton (:mod:`cityweaver.procedural`).
 - ``lod1``: plain extrusion.
 
@@ -443,7 +445,7 @@ class Generator:
         The tokens cannot tell such a corner from that line, and the model closes
         four-cornered footprints far more often than any other (on 40 validation buildings,
         all 16 quadrilaterals and none of the 24 others). Measured with 1 step: 17 → 24 of
-        those 40 made by the model, 22 → 32 of the 84 buildings of the Dutch validation files;
+        those 40 made by the model, 22 → 32 of the 84 buildings of the Dutch validation files (the stage-1 model);
         18 of the 42 held-out PLATEAU ones either way. The solid's floor is then this
         footprint, within that distance of the input's; it is still scored against the
         input's.
