@@ -24,7 +24,6 @@ number of buildings. The output keeps every input attribute and LoD unless ``rep
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import math
 import sys
@@ -32,7 +31,7 @@ import time
 import warnings
 from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -445,20 +444,23 @@ class Generator:
         The tokens cannot tell such a corner from that line, and the model closes
         four-cornered footprints far more often than any other (on 40 validation buildings,
         all 16 quadrilaterals and none of the 24 others). Measured with 1 step: 17 → 24 of
-        those 40 made by the model, 22 → 32 of the 84 buildings of the Dutch validation files (the stage-1 model);
-        18 of the 42 held-out PLATEAU ones either way. The solid's floor is then this
-        footprint, within that distance of the input's; it is still scored against the
-        input's.
+        those 40 made by the model, 22 → 32 of the 84 buildings of the Dutch validation files
+        (the stage-1 model); 18 of the 42 held-out PLATEAU ones either way. The solid's floor
+        is then this footprint, within that distance of the input's; it is still scored
+        against the input's.
         """
         if self.options.simplify <= 0 or b.footprint is None:
             return b
+        from cityweaver.model.tokenizer import NormBox
+
         x0, y0, x1, y1 = b.footprint.bounds
-        step = min(x1 - x0, y1 - y0) * 2.0 / (1.9 * (self.runner.tokenizer.bins - 1))
+        box = NormBox.from_footprint(np.array([[x0, y0], [x1, y1]]), 0.0, 1.0)
+        step = 2.0 * float(self.runner.tokenizer.half_bin(box)[:2].min())  # the prompt's bins
         try:
             fp = clean_footprint(b.footprint, tol=max(0.01, self.options.simplify * step))
         except FootprintError:
             return b
-        return dataclasses.replace(b, footprint=fp)
+        return replace(b, footprint=fp)
 
     def _take_best(self, b: BuildingInput, cands: list, rnd: int, best: list,
                    i: int, scored: BuildingInput | None = None) -> tuple[bool, bool]:

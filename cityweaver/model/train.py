@@ -503,8 +503,8 @@ class Trainer:
         from cityweaver.model.checkpoint import load_model
 
         init = load_model(d, device=self.device)
-        if init.cfg.to_dict() != self.cfg.to_dict():
-            theirs, ours = init.cfg.to_dict(), self.cfg.to_dict()
+        theirs, ours = init.cfg.to_dict(), self.cfg.to_dict()
+        if theirs != ours:
             diff = sorted(k for k in ours if theirs.get(k) != ours[k])
             raise InputError(f"--init model has another architecture than --config ({diff})",
                              path=str(d))
