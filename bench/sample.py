@@ -23,13 +23,16 @@ training code's ``evaluate`` (the full fp32 forward pass).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from cityweaver.model import step, transformer
 from cityweaver.model.checkpoint import config_by_name, load_model
 from cityweaver.model.sample import sample, teacher_forced
 from cityweaver.model.tokenizer import MeshTokenizer
@@ -73,8 +76,20 @@ def run(model, prompts, n_cand, faces, use_cache, repeat,
     return cpu, wall, gen
 
 
+@contextlib.contextmanager
+def python_step() -> Iterator[None]:
+    """Run the one-token step's blocks as plain Python instead of TorchScript (the reference
+    of the TorchScript figures)."""
+    saved = transformer.compiled_layers_step
+    transformer.compiled_layers_step = lambda: step.layers_step
+    try:
+        yield
+    finally:
+        transformer.compiled_layers_step = saved
+
+
 def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:
-    print(f"{label:32s} {fig[0]:8.0f} tokens/CPU-s {fig[1]:8.0f} tokens/wall-s "
+    print(f"{label:40s} {fig[0]:8.0f} tokens/CPU-s {fig[1]:8.0f} tokens/wall-s "
           f"({fig[2]} tokens){extra}", flush=True)
 
 
@@ -135,11 +150,15 @@ def main() -> None:
     first = None  # the first precision's figures, the reference of the ratios
     base = args.precision[0]
     for prec in args.precision:
+        with python_step():
+            b1p = run(model, prompts[:1], 1, args.faces, True, args.repeat, prec)
+        _report(f"batch 1, KV cache, {prec}, Python step:", b1p)
         b1 = run(model, prompts[:1], 1, args.faces, True, args.repeat, prec)
         bb = run(model, prompts, args.candidates, args.faces, True, args.repeat, prec)
         first = first or (b1, bb)
         _report(f"batch 1, KV cache, {prec}:", b1, f"  -> x{b1[0] / b1n[0]:.1f} over no cache, "
-                f"x{b1[0] / first[0][0]:.2f} over {base} (CPU)")
+                f"x{b1[0] / first[0][0]:.2f} over {base}, x{b1[0] / b1p[0]:.2f} over the "
+                "Python step (CPU)")
         _report(f"batch {len(prompts)}x{args.candidates}, KV cache, {prec}:", bb,
                 f"  -> x{bb[0] / b1[0]:.1f} over batch 1, x{bb[0] / first[1][0]:.2f} over {base}")
     print(f"load average after: {os.getloadavg()[0]:.1f}")

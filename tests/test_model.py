@@ -212,7 +212,7 @@ def test_reduced_precision_step(precision, tol):
     """A reduced-precision cache keeps its keys/values in bf16 and gives logits within
     quantisation error ``tol`` of the fp32 step (random weights of std 0.02); the prepared
     weights follow an in-place change of the parameters, and unknown precisions are refused."""
-    from cityweaver.model.transformer import _prepare_linear, step_linear
+    from cityweaver.model.step import prepare_linear, step_linear
 
     torch.manual_seed(2)
     m = MeshGenerator(small_cfg(positions="rope")).eval()
@@ -232,7 +232,7 @@ def test_reduced_precision_step(precision, tol):
         assert 0 < diff < tol, diff
         lin = m.decoder.blocks[0].mlp[0]
         x = torch.randn(3, lin.in_features)
-        prep = _prepare_linear(lin.weight, lin.bias, precision)
+        prep = prepare_linear(lin.weight, lin.bias, precision)
         exact = x @ lin.weight.T + lin.bias
         assert (step_linear(x.bfloat16(), prep).float() - exact).abs().max() < tol
         before = [t.clone() for t in m.decoder.new_cache(16, precision).blocks[0].fc1[:3]
@@ -242,3 +242,39 @@ def test_reduced_precision_step(precision, tol):
         assert not all(torch.equal(a, b) for a, b in zip(before, after, strict=True))
     with pytest.raises(ValueError, match="precision must be one of"):
         m.decoder.new_cache(16, "fp16")
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16", "int8", "int4"])
+def test_scripted_step_is_the_plain_step(precision):
+    """The one-token step runs compiled by TorchScript on the pinned torch, and the compiled
+    blocks compute exactly what the plain Python function does, cache writes included (the
+    shipped model's weights, padded rows masked, after TorchScript's profiling runs)."""
+    from cityweaver.generate import DEFAULT_MODEL
+    from cityweaver.model.step import compiled_layers_step, layers_step
+
+    assert isinstance(compiled_layers_step(), torch.jit.ScriptFunction)
+    torch.manual_seed(3)
+    m = load_model(DEFAULT_MODEL)
+    toks = torch.randint(4, m.cfg.vocab_size, (3, 10))
+    img = torch.randint(0, 255, (3, 64, 64, 3), dtype=torch.uint8)
+    mask = torch.ones(3, 1, 1, 10, dtype=torch.bool)
+    mask[0, ..., :2] = False
+    with torch.inference_mode():
+        mem = m.encode(img, torch.tensor([True, False, True]))
+        c = m.decoder.new_cache(16, precision)
+        m.decoder(toks[:, :9], mem, cache=c, slots=token_slots(toks)[:, :9])
+        dt = c.blocks[0].dtype
+        x = torch.randn(3, m.cfg.d_model).to(dt)
+        cos, sin = m.decoder.rope_table(16)
+        rope = (cos[9].view(1, 1, 1, 1, -1).to(dt), sin[9].view(1, 1, 1, 1, -1).to(dt),
+                m.decoder.pair_swap)
+        out, keys = [], []
+        for fn in (layers_step, compiled_layers_step()):
+            for _ in range(3):
+                b = [[lc.k.clone(), lc.v.clone(), lc.cross_k, lc.cross_v] for lc in c.layers]
+                y = fn(x, c.blocks, b, 9, rope, mask, m.cfg.n_heads)
+            out.append(y)
+            keys.append(torch.stack([bl[0][:, :, :10] for bl in b]))
+    assert torch.equal(out[0], out[1])
+    assert torch.equal(keys[0], keys[1])
+    assert keys[0][:, :, :, 9].abs().sum() > 0  # the new key was written at position 9

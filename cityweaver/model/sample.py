@@ -93,29 +93,39 @@ class _Rules:
         base = self.not_x_or_eos if (slot == 0 and k > 0) else self.not_axis[slot % 3]
         banned = base.expand(gen.shape[0], -1)
         if slot in (5, 8):  # the z completing a vertex equal to an earlier one of the face
-            banned = banned.clone()
+            n = slot // 3  # earlier vertices of the face
             face = gen[:, k - slot:]  # (B, slot) tokens of the current face
-            xy = face[:, slot - 2:slot]
-            for prev in range(slot // 3):
-                same = (face[:, 3 * prev:3 * prev + 2] == xy).all(1, keepdim=True)
-                z = face[:, 3 * prev + 2:3 * prev + 3]
-                banned.scatter_(1, z, banned.gather(1, z) | same)
+            prev = face[:, :3 * n].view(-1, n, 3)
+            same = (prev[:, :, :2] == face[:, None, slot - 2:slot]).all(-1)
+            # PAD, banned at every coordinate slot, stands in for the vertices that differ
+            banned = banned.clone().scatter_(1, torch.where(same, prev[:, :, 2], PAD), True)
         return banned
 
 
 def _top_p(logits: torch.Tensor, top_p: float, temperature: float,
            gen: torch.Generator) -> torch.Tensor:
-    """Sample one token per row from the nucleus (greedy when temperature <= 0)."""
+    """Sample one token per row from the nucleus (greedy when temperature <= 0).
+
+    The nucleus is the most likely tokens up to the first whose cumulative probability exceeds
+    ``top_p``; one uniform draw per row, scaled to the nucleus' mass, is looked up in the
+    cumulative probabilities (inverse CDF). This is ``multinomial`` over the renormalised
+    nucleus in a third of its time at one row, where a step's sampling is a tenth of its cost.
+    """
     if temperature <= 0:
         return logits.argmax(-1)
     probs = torch.softmax(logits / temperature if temperature != 1.0 else logits, dim=-1)
-    if top_p < 1.0:
-        sp, si = probs.sort(-1, descending=True)
-        drop = (sp.cumsum(-1) - sp) > top_p  # keeps at least the most likely token
-        sp = sp.masked_fill(drop, 0.0)
-        pick = torch.multinomial(sp, 1, generator=gen)
-        return si.gather(-1, pick).squeeze(-1)
-    return torch.multinomial(probs, 1, generator=gen).squeeze(-1)
+    sp, si = probs.sort(-1, descending=True)
+    cdf = sp.cumsum(-1)
+    if top_p < 1.0:  # the nucleus' mass: the first cumulative value above top_p
+        last = torch.searchsorted(cdf, cdf.new_full((len(cdf), 1), top_p), right=True)
+        mass = cdf.gather(-1, last.clamp_max_(cdf.shape[-1] - 1))
+    else:
+        mass = cdf[:, -1:]
+    u = torch.rand(mass.shape, generator=gen, device=mass.device).mul_(mass)
+    # the first index whose cumulative value exceeds u has a non-zero probability, and lies
+    # in the nucleus because u < mass; min guards the top rounding of the sum
+    pick = torch.searchsorted(cdf, u, right=True).clamp_max_(cdf.shape[-1] - 1)
+    return si.gather(-1, pick).squeeze(-1)
 
 
 def _images_tensor(images: Sequence[np.ndarray | None] | None, n: int,

@@ -7,16 +7,17 @@ Incremental decoding keeps a :class:`KVCache`: the self-attention keys/values gr
 position per step into preallocated buffers; the cross-attention keys/values of the image tokens
 are computed once per sequence and reused at every step. :meth:`MeshDecoder.decode_step` is
 the one-token step the sampler runs: the same arithmetic as :meth:`MeshDecoder.hidden`, but
-written with plain functional calls on tensors gathered once per cache (at batch 1 the per-step
-cost of ``nn.Module`` dispatch, dropout no-ops and per-call position tables is as large as the
-matrix-vector products themselves).
+written with plain functional calls on tensors gathered once per cache and run by TorchScript
+(:mod:`cityweaver.model.step`: at batch 1 the per-step cost of ``nn.Module`` dispatch, dropout
+no-ops, per-call position tables and Python calls is as large as the matrix-vector products
+themselves).
 
 The step runs in one of :data:`PRECISIONS`, chosen per cache (``new_cache(length, precision)``):
 ``fp32`` is the module path's arithmetic; ``bf16`` (bf16 weights and activations in the
 matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
 (weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
 bytes, for one row at a time, where a step only reads weights) and ``int4`` (weight-only,
-asymmetric per group of :data:`INT4_GROUP` input channels: an eighth of the bytes) change the
+asymmetric per group of :data:`~cityweaver.model.step.INT4_GROUP` input channels: an eighth of the bytes) change the
 logits slightly.
 The reduced ones keep the residual stream in bf16 too (an fp32 one measured the same logits
 and cost ~6 % more casts); the layer norms' statistics, the final norm and the vocabulary head
@@ -28,17 +29,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, NamedTuple
+from typing import Any
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
+from cityweaver.model.step import (
+    BlockTensors,
+    StepLinear,
+    compiled_layers_step,
+    prepare_linear,
+)
 from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
 PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
-INT4_GROUP = 32  # input channels sharing one int4 scale / zero point
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
@@ -116,55 +122,6 @@ class LayerCache:
         self.v: torch.Tensor | None = None
         self.cross_k: torch.Tensor | None = None
         self.cross_v: torch.Tensor | None = None
-
-
-class StepLinear(NamedTuple):
-    """A linear layer prepared for one-token steps (see :meth:`MeshDecoder.prepared`).
-
-    fp32 / bf16: ``weight`` is a contiguous (in, out) copy in that dtype and ``scale`` None;
-    int8: ``weight`` is the (out, in) int8 matrix and ``scale`` its per-output-channel bf16
-    scale; int4: ``weight`` is torch's packed int4 layout and ``scale`` the bf16 (in / group,
-    out, 2) scales and zero points of groups of ``group`` input channels. ``bias`` is in the
-    step's activation dtype.
-    """
-
-    weight: torch.Tensor
-    bias: torch.Tensor
-    scale: torch.Tensor | None
-    group: int = 0  # int4 only
-
-
-def step_linear(x: torch.Tensor, lin: StepLinear) -> torch.Tensor:
-    """``x @ W.T + b`` for (B, in) activations of the step's dtype."""
-    if lin.scale is None:
-        return torch.addmm(lin.bias, x, lin.weight)
-    if lin.group:
-        y = torch.ops.aten._weight_int4pack_mm_for_cpu(x, lin.weight, lin.group, lin.scale)
-    else:
-        y = torch.ops.aten._weight_int8pack_mm(x, lin.weight, lin.scale)
-    return y.add_(lin.bias)
-
-
-class BlockTensors(NamedTuple):
-    """One block's parameters for :meth:`MeshDecoder.decode_step`: norms are the (fp32)
-    parameters themselves, linear layers :class:`StepLinear` in the cache's precision, whose
-    activation dtype is ``dtype``."""
-
-    ln1_w: torch.Tensor
-    ln1_b: torch.Tensor
-    qkv: StepLinear
-    out: StepLinear
-    ln2_w: torch.Tensor
-    ln2_b: torch.Tensor
-    cq: StepLinear
-    cout: StepLinear
-    ln3_w: torch.Tensor
-    ln3_b: torch.Tensor
-    fc1: StepLinear
-    fc2: StepLinear
-    eps: float
-    dtype: torch.dtype
-    gelu: str  # "none" (erf, the trained one) in fp32; "tanh" in bf16, see _block_tensors
 
 
 class KVCache:
@@ -327,7 +284,7 @@ class MeshDecoder(nn.Module):
         hit = self._prepared.get((id(w), precision))
         if hit is None or hit[0] != key:
             with torch.inference_mode(False), torch.no_grad():
-                hit = (key, _prepare_linear(w.detach(), b.detach(), precision))
+                hit = (key, prepare_linear(w.detach(), b.detach(), precision))
             self._prepared[(id(w), precision)] = hit
         return hit[1]
 
@@ -376,9 +333,9 @@ class MeshDecoder(nn.Module):
             shape = (len(positions), 1, 1, 1, cos.shape[-1])
             cos_sin = (cos.index_select(0, positions).view(shape).to(dt),
                        sin.index_select(0, positions).view(shape).to(dt), self.pair_swap)
-        x = x.to(dt)
-        for p, lc in zip(cache.blocks, cache.layers, strict=True):
-            x = _block_step(x, p, lc, start, cos_sin, mask, self.cfg.n_heads)
+        buffers = [[lc.k, lc.v, lc.cross_k, lc.cross_v] for lc in cache.layers]
+        x = compiled_layers_step()(x.to(dt), cache.blocks, buffers, start, cos_sin, mask,
+                                   self.cfg.n_heads)
         cache.length = start + 1
         x = torch.layer_norm(x.float(), x.shape[-1:], self.ln_f.weight, self.ln_f.bias,
                              self.ln_f.eps)
@@ -419,69 +376,6 @@ class MeshDecoder(nn.Module):
     def forward(self, tokens, memory, positions=None, mask=None, cache=None,
                 slots=None) -> torch.Tensor:
         return self.head(self.hidden(tokens, memory, positions, mask, cache, slots))
-
-
-def _block_step(x: torch.Tensor, p: BlockTensors, lc: LayerCache, start: int,
-                cos_sin: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
-                mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
-    """One block on one token per row (B, D): :meth:`Block.forward` at t = 1, eval mode.
-
-    ``x`` is in the block's dtype; the layer norms take fp32 weights (their statistics are fp32
-    for bf16 input too). ``torch.layer_norm`` is ``F.layer_norm`` without its Python wrapper (a
-    third of its cost at one row).
-    """
-    b, d = x.shape
-    hd = d // n_heads
-    h = torch.layer_norm(x, (d,), p.ln1_w, p.ln1_b, p.eps)
-    qkv = step_linear(h, p.qkv).view(b, 3, n_heads, 1, hd)
-    if cos_sin is not None:  # q and k rotated together (see MeshDecoder.rope_table)
-        qk = qkv[:, :2]
-        swapped = qk.index_select(-1, cos_sin[2])
-        q, k = (qk * cos_sin[0] + swapped * cos_sin[1]).unbind(1)
-    else:
-        q, k = qkv[:, 0], qkv[:, 1]
-    lc.k.narrow(2, start, 1).copy_(k)
-    lc.v.narrow(2, start, 1).copy_(qkv[:, 2])
-    y = F.scaled_dot_product_attention(q, lc.k.narrow(2, 0, start + 1),
-                                       lc.v.narrow(2, 0, start + 1), attn_mask=mask)
-    x = x + step_linear(y.view(b, d), p.out)
-    h = torch.layer_norm(x, (d,), p.ln2_w, p.ln2_b, p.eps)
-    q = step_linear(h, p.cq).view(b, n_heads, 1, hd)
-    y = F.scaled_dot_product_attention(q, lc.cross_k, lc.cross_v)
-    x = x + step_linear(y.view(b, d), p.cout)
-    h = torch.layer_norm(x, (d,), p.ln3_w, p.ln3_b, p.eps)
-    return x + step_linear(F.gelu(step_linear(h, p.fc1), approximate=p.gelu), p.fc2)
-
-
-def _prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLinear:
-    """The step copy of one linear layer (weight ``w`` (out, in), bias ``b``) in ``precision``.
-
-    int8 is symmetric per output channel, int4 asymmetric per group of input channels (the
-    kernel's ``(q - 8) * scale + zero``). Scales and zero points are rounded to bf16 first (the
-    kernels' dtype) and the weights quantised against the rounded values, so that the
-    dequantised weight is the one the kernel multiplies by.
-    """
-    if precision == "fp32":
-        return StepLinear(w.t().contiguous(), b, None)
-    if precision == "bf16":
-        return StepLinear(w.t().contiguous().bfloat16(), b.bfloat16(), None)
-    if precision == "int8":
-        scale = (w.abs().amax(1) / 127).clamp_min(1e-12).bfloat16()
-        q = (w / scale.float()[:, None]).round().clamp(-127, 127).to(torch.int8).contiguous()
-        return StepLinear(q, b.bfloat16(), scale)
-    n, k = w.shape
-    if k % INT4_GROUP or n % 16:  # the packing kernel's tiles
-        raise ValueError(f"int4 needs input sizes that are multiples of {INT4_GROUP} and output "
-                         f"sizes that are multiples of 16, not {k} and {n}")
-    wg = w.float().reshape(n, k // INT4_GROUP, INT4_GROUP)
-    lo, hi = wg.amin(-1), wg.amax(-1)
-    scale = ((hi - lo) / 15).clamp_min(1e-12).bfloat16()
-    zero = (lo + 8 * scale.float()).bfloat16()
-    q = ((wg - zero.float()[..., None]) / scale.float()[..., None]).round().add(8).clamp(0, 15)
-    packed = torch.ops.aten._convert_weight_to_int4pack_for_cpu(
-        q.to(torch.int32).reshape(n, k), 1)
-    sz = torch.stack((scale, zero), -1).transpose(0, 1).contiguous()
-    return StepLinear(packed, b.bfloat16(), sz, INT4_GROUP)
 
 
 def _init_weights(m: nn.Module) -> None:
