@@ -10,13 +10,13 @@ batch 1 in int4, the step takes ~16 % less time than the same function run by Py
 function is only a cache of the plain one, bit for bit (see :func:`step_linear`): where scripting
 fails, the plain function runs.
 
-This module has no ``from __future__ import annotations`` and spells types with ``typing``:
-TorchScript reads the annotations of :class:`StepLinear` and :class:`BlockTensors` as types.
+This module has no ``from __future__ import annotations``: TorchScript reads the annotations
+of :class:`StepLinear` and :class:`BlockTensors` as types, not strings.
 """
 
 import functools
 import warnings
-from typing import List, NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -36,7 +36,7 @@ class StepLinear(NamedTuple):
 
     weight: torch.Tensor
     bias: torch.Tensor
-    scale: Optional[torch.Tensor]
+    scale: torch.Tensor | None
     group: int = 0  # int4 only
 
 
@@ -77,9 +77,9 @@ def step_linear(x: torch.Tensor, lin: StepLinear) -> torch.Tensor:
     return y.add_(lin.bias)
 
 
-def block_step(x: torch.Tensor, p: BlockTensors, cache: List[torch.Tensor], start: int,
-               rope: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-               mask: Optional[torch.Tensor], n_heads: int) -> torch.Tensor:
+def block_step(x: torch.Tensor, p: BlockTensors, cache: list[torch.Tensor], start: int,
+               rope: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+               mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
     """One block on one token per row (B, D): ``Block.forward`` at t = 1, eval mode.
 
     ``cache`` is the block's [self K, self V, cross K, cross V]; the new key and value are
@@ -111,9 +111,9 @@ def block_step(x: torch.Tensor, p: BlockTensors, cache: List[torch.Tensor], star
     return x + step_linear(F.gelu(step_linear(h, p.fc1), approximate=p.gelu), p.fc2)
 
 
-def layers_step(x: torch.Tensor, blocks: List[BlockTensors], caches: List[List[torch.Tensor]],
-                start: int, rope: Optional[Tuple[torch.Tensor, torch.Tensor, torch.Tensor]],
-                mask: Optional[torch.Tensor], n_heads: int) -> torch.Tensor:
+def layers_step(x: torch.Tensor, blocks: list[BlockTensors], caches: list[list[torch.Tensor]],
+                start: int, rope: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+                mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
     """All blocks, in order, on one token per row (see :func:`block_step`)."""
     for i in range(len(blocks)):
         x = block_step(x, blocks[i], caches[i], start, rope, mask, n_heads)
