@@ -123,7 +123,7 @@ def _top_p(logits: torch.Tensor, top_p: float, temperature: float,
         mass = cdf[:, -1:]
     u = torch.rand(mass.shape, generator=gen, device=mass.device).mul_(mass)
     # the first index whose cumulative value exceeds u has a non-zero probability, and lies
-    # in the nucleus because u < mass; min guards the top rounding of the sum
+    # in the nucleus because u < mass; the clamp guards the rounding of the sum
     pick = torch.searchsorted(cdf, u, right=True).clamp_max_(cdf.shape[-1] - 1)
     return si.gather(-1, pick).squeeze(-1)
 

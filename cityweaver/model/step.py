@@ -6,9 +6,9 @@ block, each a Python call into the dispatcher. :func:`compiled_layers_step` runs
 through TorchScript, which drops the Python part of each call: on the 20 M ``small`` config at
 batch 1 in int4, the step takes ~16 % less time than the same function run by Python (3.1 vs
 3.7 ms, same process, one thread). ``torch.compile`` of the same function measured no gain
-(4.5-4.8 ms against 4.7 ms plain, after a minute of compiling). TorchScript is deprecated upstream, so the compiled
-function is only a cache of the plain one, bit for bit (see :func:`step_linear`): where scripting
-fails, the plain function runs.
+(4.5-4.8 ms against 4.7 ms plain, after a minute of compiling). TorchScript is deprecated
+upstream, so the compiled function is only a cache of the plain one, bit for bit (see
+:func:`step_linear`): where scripting fails, the plain function runs.
 
 This module has no ``from __future__ import annotations``: TorchScript reads the annotations
 of :class:`StepLinear` and :class:`BlockTensors` as types, not strings.
@@ -16,6 +16,7 @@ of :class:`StepLinear` and :class:`BlockTensors` as types, not strings.
 
 import functools
 import warnings
+from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -58,7 +59,7 @@ class BlockTensors(NamedTuple):
     fc2: StepLinear
     eps: float
     dtype: torch.dtype
-    gelu: str  # "none" (erf, the trained one) in fp32; "tanh" in bf16, see _block_tensors
+    gelu: str  # "none" (erf, the trained one) in fp32, else "tanh" (MeshDecoder._block_tensors)
 
 
 def step_linear(x: torch.Tensor, lin: StepLinear) -> torch.Tensor:
@@ -121,7 +122,7 @@ def layers_step(x: torch.Tensor, blocks: list[BlockTensors], caches: list[list[t
 
 
 @functools.cache
-def compiled_layers_step():
+def compiled_layers_step() -> Callable[..., torch.Tensor]:
     """:func:`layers_step` compiled by TorchScript once per process, or the plain function where
     this torch cannot script it (same arithmetic, only slower at batch 1)."""
     try:

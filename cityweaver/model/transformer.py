@@ -17,8 +17,8 @@ The step runs in one of :data:`PRECISIONS`, chosen per cache (``new_cache(length
 matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
 (weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
 bytes, for one row at a time, where a step only reads weights) and ``int4`` (weight-only,
-asymmetric per group of :data:`~cityweaver.model.step.INT4_GROUP` input channels: an eighth of the bytes) change the
-logits slightly.
+asymmetric per group of :data:`~cityweaver.model.step.INT4_GROUP` input channels: an eighth of
+the bytes) change the logits slightly.
 The reduced ones keep the residual stream in bf16 too (an fp32 one measured the same logits
 and cost ~6 % more casts); the layer norms' statistics, the final norm and the vocabulary head
 stay fp32, and the prefill runs the fp32 module path, storing its keys/values in the cache's
@@ -35,13 +35,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-# the token ids are the tokenizer's; re-exported here for the sampler and the tests
 from cityweaver.model.step import (
     BlockTensors,
     StepLinear,
     compiled_layers_step,
     prepare_linear,
 )
+
+# the token ids are the tokenizer's; re-exported here for the sampler and the tests
 from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
 PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
