@@ -112,6 +112,27 @@ def test_seed_and_top_p(model, prompts):
     assert all(np.array_equal(x, y) for x, y in zip(greedy, nucleus, strict=True))
 
 
+@pytest.mark.parametrize("top_p,expected", [
+    (0.8, [0.4 / 0.9, 0.3 / 0.9, 0.2 / 0.9, 0, 0, 0]),  # the nucleus: 0.4 + 0.3 + 0.2 >= 0.8
+    (0.5, [0.4 / 0.7, 0.3 / 0.7, 0, 0, 0, 0]),
+    (0.35, [1, 0, 0, 0, 0, 0]),  # the most likely token alone exceeds top_p
+    (1.0, [0.4, 0.3, 0.2, 0.06, 0.04, 0]),
+])
+def test_top_p_draws_the_renormalised_nucleus(top_p, expected):
+    """The inverse-CDF draw follows the nucleus' renormalised probabilities, never a token
+    outside it nor a banned (-inf) one, for rows in any order of their vocabulary."""
+    from cityweaver.model.sample import _top_p
+
+    probs = torch.tensor([0.4, 0.3, 0.2, 0.06, 0.04, 0.0])
+    perm = torch.randperm(6, generator=torch.Generator().manual_seed(0))
+    logits = probs[perm].log().expand(40_000, -1)  # token i: probability probs[perm[i]]
+    picks = _top_p(logits, top_p, 1.0, torch.Generator().manual_seed(1))
+    freq = torch.bincount(picks, minlength=6).double() / len(picks)
+    want = torch.tensor(expected, dtype=torch.float64)[perm]
+    assert (freq - want).abs().max() < 0.01, (freq, want)
+    assert bool((freq[want == 0] == 0).all())
+
+
 def test_prompt_forms_and_errors(model, prompts):
     ps, _ = prompts
     bare = ps[0][1:-1]  # floor tokens only: BOS and SEP are added
