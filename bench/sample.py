@@ -80,12 +80,12 @@ def run(model, prompts, n_cand, faces, use_cache, repeat,
 def python_step() -> Iterator[None]:
     """Run the one-token step's blocks as plain Python instead of TorchScript (the reference
     of the TorchScript figures)."""
-    saved = transformer.compiled_layers_step
-    transformer.compiled_layers_step = lambda: step.layers_step
+    saved = transformer.compiled_blocks
+    transformer.compiled_blocks = step.StepBlocks
     try:
         yield
     finally:
-        transformer.compiled_layers_step = saved
+        transformer.compiled_blocks = saved
 
 
 def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:

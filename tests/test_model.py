@@ -250,9 +250,8 @@ def test_scripted_step_is_the_plain_step(precision):
     blocks compute exactly what the plain Python function does, cache writes included (the
     shipped model's weights, padded rows masked, after TorchScript's profiling runs)."""
     from cityweaver.generate import DEFAULT_MODEL
-    from cityweaver.model.step import compiled_layers_step, layers_step
+    from cityweaver.model.step import StepBlocks
 
-    assert isinstance(compiled_layers_step(), torch.jit.ScriptFunction)
     torch.manual_seed(3)
     m = load_model(DEFAULT_MODEL)
     toks = torch.randint(4, m.cfg.vocab_size, (3, 10))
@@ -262,6 +261,7 @@ def test_scripted_step_is_the_plain_step(precision):
     with torch.inference_mode():
         mem = m.encode(img, torch.tensor([True, False, True]))
         c = m.decoder.new_cache(16, precision)
+        assert isinstance(c.step, torch.jit.ScriptModule)  # what decode_step runs
         m.decoder(toks[:, :9], mem, cache=c, slots=token_slots(toks)[:, :9])
         dt = c.blocks[0].dtype
         x = torch.randn(3, m.cfg.d_model).to(dt)
@@ -269,10 +269,10 @@ def test_scripted_step_is_the_plain_step(precision):
         rope = (cos[9].view(1, 1, 1, 1, -1).to(dt), sin[9].view(1, 1, 1, 1, -1).to(dt),
                 m.decoder.pair_swap)
         out, keys = [], []
-        for fn in (layers_step, compiled_layers_step()):
+        for fn in (StepBlocks(c.blocks), c.step):
             for _ in range(3):
                 b = [[lc.k.clone(), lc.v.clone(), lc.cross_k, lc.cross_v] for lc in c.layers]
-                y = fn(x, c.blocks, b, 9, rope, mask, m.cfg.n_heads)
+                y = fn(x, b, 9, rope, mask, m.cfg.n_heads)
             out.append(y)
             keys.append(torch.stack([bl[0][:, :, :10] for bl in b]))
     assert torch.equal(out[0], out[1])

@@ -2,7 +2,7 @@
 linear layers prepared per precision, and the blocks' arithmetic on one token per row.
 
 At one row per step the cost is not the arithmetic but the ~40 small tensor operations of a
-block, each a Python call into the dispatcher. :func:`compiled_layers_step` runs all blocks
+block, each a Python call into the dispatcher. :func:`compiled_blocks` runs all blocks
 through TorchScript, which drops the Python part of each call: on the 20 M ``small`` config at
 batch 1 in int4, the step takes ~16 % less time than the same function run by Python (3.1 vs
 3.7 ms, same process, one thread). ``torch.compile`` of the same function measured no gain
@@ -121,16 +121,47 @@ def layers_step(x: torch.Tensor, blocks: list[BlockTensors], caches: list[list[t
     return x
 
 
+class StepBlocks(torch.nn.Module):
+    """A cache's blocks as a module whose ``forward`` is :func:`layers_step` over them.
+
+    The blocks are an attribute, not an argument: passing them to a TorchScript function
+    converts their ~200 tensors and tuples at every call (~0.1 ms a token on the 20 M config),
+    an attribute of a scripted module converts them once."""
+
+    blocks: list[BlockTensors]
+
+    def __init__(self, blocks: list[BlockTensors]) -> None:
+        super().__init__()
+        self.blocks = blocks
+
+    def forward(self, x: torch.Tensor, caches: list[list[torch.Tensor]], start: int,
+                rope: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None,
+                mask: torch.Tensor | None, n_heads: int) -> torch.Tensor:
+        return layers_step(x, self.blocks, caches, start, rope, mask, n_heads)
+
+
+def compiled_blocks(blocks: list[BlockTensors]) -> Callable[..., torch.Tensor]:
+    """:class:`StepBlocks` of ``blocks`` compiled by TorchScript (~5 ms, once per cache: the
+    compiled type is reused), or the plain module where this torch cannot script it (the same
+    arithmetic, only slower at batch 1)."""
+    plain = StepBlocks(blocks)
+    if not _scripting_works():
+        return plain
+    with warnings.catch_warnings():  # its deprecation notice is for whole-model export
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.script(plain)
+
+
 @functools.cache
-def compiled_layers_step() -> Callable[..., torch.Tensor]:
-    """:func:`layers_step` compiled by TorchScript once per process, or the plain function where
-    this torch cannot script it (same arithmetic, only slower at batch 1)."""
+def _scripting_works() -> bool:
+    """Whether this torch scripts :class:`StepBlocks`, tried once per process."""
     try:
-        with warnings.catch_warnings():  # its deprecation notice is for whole-model export
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            return torch.jit.script(layers_step)
-    except Exception:  # noqa: BLE001 - any scripting failure leaves the plain function
-        return layers_step
+            torch.jit.script(StepBlocks([]))
+    except Exception:  # noqa: BLE001 - any scripting failure leaves the plain module
+        return False
+    return True
 
 
 def prepare_linear(w: torch.Tensor, b: torch.Tensor, precision: str) -> StepLinear:

@@ -28,6 +28,7 @@ dtype.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -38,7 +39,7 @@ from torch import nn
 from cityweaver.model.step import (
     BlockTensors,
     StepLinear,
-    compiled_layers_step,
+    compiled_blocks,
     prepare_linear,
 )
 
@@ -133,6 +134,7 @@ class KVCache:
         self.max_len = max_len
         self.length = 0
         self.blocks: list[BlockTensors] = []  # filled by MeshDecoder.new_cache for decode_step
+        self.step: Callable[..., torch.Tensor] | None = None  # their compiled_blocks, likewise
 
     def reorder(self, index: torch.Tensor) -> None:
         """Keep only the rows in ``index`` (drop finished sequences from the batch).
@@ -270,6 +272,7 @@ class MeshDecoder(nn.Module):
         cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len),
                         dtype)
         cache.blocks = [self._block_tensors(blk, precision) for blk in self.blocks]
+        cache.step = compiled_blocks(cache.blocks)
         return cache
 
     def prepared(self, lin: nn.Linear, precision: str) -> StepLinear:
@@ -335,8 +338,7 @@ class MeshDecoder(nn.Module):
             cos_sin = (cos.index_select(0, positions).view(shape).to(dt),
                        sin.index_select(0, positions).view(shape).to(dt), self.pair_swap)
         buffers = [[lc.k, lc.v, lc.cross_k, lc.cross_v] for lc in cache.layers]
-        x = compiled_layers_step()(x.to(dt), cache.blocks, buffers, start, cos_sin, mask,
-                                   self.cfg.n_heads)
+        x = cache.step(x.to(dt), buffers, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
         x = torch.layer_norm(x.float(), x.shape[-1:], self.ln_f.weight, self.ln_f.bias,
                              self.ln_f.eps)
