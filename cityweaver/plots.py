@@ -8,8 +8,8 @@
 * ``renders-<method>.png``: ground truth beside generated for the best, median and worst
   building by RMSE.
 
-matplotlib is an optional extra (``pip install 'cityweaver[plots]'``) imported only here, and
-only through its object API with the Agg canvas (no pyplot state, no display needed). Figure
+matplotlib is a dependency, imported only here and only when a figure is drawn (so other
+commands do not pay for its import), through its object API with the Agg canvas (no pyplot state, no display needed). Figure
 sizes are fixed (``SIZES``, pixels) so that reports lay out the same every time.
 """
 
@@ -36,7 +36,8 @@ def _matplotlib() -> Any:
         matplotlib.use("Agg", force=False)
         from matplotlib.figure import Figure
     except ImportError:
-        raise InputError("--plots needs matplotlib: pip install 'cityweaver[plots]'") from None
+        raise InputError("--plots: matplotlib is missing from this environment "
+                         "(it is a cityweaver dependency: reinstall cityweaver)") from None
     return Figure
 
 

@@ -19,7 +19,7 @@ from cityweaver.evaluate import SAMPLES, SEED
 @click.option("--json", "json_path", default=None, metavar="R.json",
               help="Write the JSON report (summary per area and every building's metrics).")
 @click.option("--plots", "plots_dir", default=None, metavar="DIR",
-              help="Write PNG figures here (needs matplotlib: pip install 'cityweaver[plots]').")
+              help="Write PNG figures here.")
 @click.option("--samples", type=click.IntRange(16, 1_000_000), default=SAMPLES,
               show_default=True, help="Points sampled per surface (each direction).")
 @click.option("--seed", type=int, default=SEED, show_default=True,
