@@ -18,10 +18,10 @@ from collections import Counter
 
 import numpy as np
 
-from cityweaver.dataset import read_manifest, read_shard
+from cityweaver.data.dataset import read_manifest, read_shard
 from cityweaver.geometry import mesh_from_feature
-from cityweaver.model.tokenizer import MeshTokenizer, NormBox
-from cityweaver.sources import open_buildings
+from cityweaver.data.tokenizer import MeshTokenizer, NormBox
+from cityweaver.io.inputs import open_buildings
 
 
 def shard_counts(d: str, m: dict) -> tuple[Counter, dict[str, list]]:

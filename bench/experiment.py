@@ -29,7 +29,7 @@ buildings within budget, is measured on those k and counts the rest as missing.
 Held-out areas: the validation areas of the dataset manifest given with ``--dataset``, else of
 the dataset the model was trained on (its ``config.json`` records the path and manifest
 sha256) when that dataset is here and unchanged; otherwise the split ``cityweaver dataset``
-makes by default (``cityweaver.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
+makes by default (``cityweaver.data.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
 code or source file) over the corpus's LoD2 folders. From those, every PLATEAU area and the
 first area of each other source are used (conformance fixtures excluded), ``--max-buildings``
 buildings with LoD2 per area (file order).
@@ -60,8 +60,8 @@ sys.path.insert(0, str(ROOT))
 import numpy as np
 
 from cityweaver import evaluate as ev
-from cityweaver.cityjson import write_stream
-from cityweaver.cityjson.model import Feature, ListStream
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.features import Feature, ListStream
 from cityweaver.errors import InputError
 
 CORPUS = ROOT.parent / "shared" / "corpus"
@@ -135,7 +135,7 @@ def training_manifest(model: Path) -> tuple[Path | None, str]:
 
 def val_files_default(corpus: Path) -> list[str]:
     """The validation files of ``cityweaver dataset``'s default split over the corpus."""
-    from cityweaver.dataset import area_of, assign_splits, expand_inputs
+    from cityweaver.data.dataset import area_of, assign_splits, expand_inputs
 
     files = expand_inputs([corpus / f for f in LOD2_FOLDERS if (corpus / f).is_dir()])
     splits = assign_splits(files, TRAIN_SHARE)
@@ -144,7 +144,7 @@ def val_files_default(corpus: Path) -> list[str]:
 
 def pick_areas(files: list[str], max_areas: int | None) -> list[str]:
     """Every PLATEAU file, then the first file of every other source (conformance excluded)."""
-    from cityweaver.dataset import source_label
+    from cityweaver.data.dataset import source_label
 
     chosen, seen = [], set()
     for f in files:
@@ -273,7 +273,7 @@ def write_pieces(name: str, stripped: list[Feature], epsg: int | None, out: Path
 def prepare_area(path: str, out: Path, max_buildings: int, chunk: int = 8) -> Area | None:
     """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy, on disk
     (whole, and in pieces of ``chunk`` buildings for generation)."""
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     name = ev.area_name(path)
     stream = open_buildings([path])
@@ -405,7 +405,7 @@ def generate_piece(piece: Piece, settings: dict[str, Any], target: Path, deadlin
     generated features, how many objects fell back to the procedural baseline, the model id."""
     import subprocess
 
-    from cityweaver.cityjson.reader import CityJSONStream
+    from cityweaver.io.cityjson.reader import CityJSONStream
 
     left = deadline - time.perf_counter()
     if left <= 0:
@@ -761,7 +761,7 @@ def main(argv: list[str] | None = None) -> int:
     figures: list[str] = []
     done = {n: r.evaluation for n, r in runs.items() if not isinstance(r.evaluation, str)}
     if done and not args.no_figures:
-        from cityweaver import plots
+        from cityweaver.evaluate import plots
 
         first = next(iter(done))
         figures = plots.evaluation_figures(done, out / "figures", maps_for=[first])

@@ -53,7 +53,7 @@ DEFAULT_SETS = [
 
 def _had_lod2(feature) -> set[str]:
     """Buildings / parts to generate that carry LoD2 geometry in the input."""
-    from cityweaver.generate_inputs import generation_targets
+    from cityweaver.generate.targets import generation_targets
 
     return {oid for oid in generation_targets(feature)
             if any(str(g.get("lod", "")).startswith("2")
@@ -85,11 +85,11 @@ def run_one(path: Path, args) -> dict:
     """Generate one input with LoD2 stripped; the figures of that run."""
     import json
 
-    from cityweaver.cityjson import write_stream
-    from cityweaver.cityjson.schema import validate_file
+    from cityweaver.io.cityjson import write_stream
+    from cityweaver.io.cityjson.schema import validate_file
     from cityweaver.generate import GenerateOptions, generate_stream
-    from cityweaver.procedural import RoofParams
-    from cityweaver.sources import open_buildings
+    from cityweaver.generate.baselines import RoofParams
+    from cityweaver.io.inputs import open_buildings
 
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,
                            patience=args.patience, precision=args.precision,

@@ -30,7 +30,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from cityweaver.crs import horizontal_epsg
+from cityweaver.geo.crs import horizontal_epsg
 
 ROOT = Path(__file__).resolve().parent.parent
 CORPUS = ROOT.parent / "shared" / "corpus"
@@ -89,7 +89,7 @@ def synthetic(source: Path, target_mb: float, dest: Path) -> Path:
 
 READER_CODE = {
     "cityweaver": ("import sys, time\n"
-                   "from cityweaver.citygml import read_citygml\n"
+                   "from cityweaver.io.citygml import read_citygml\n"
                    "import pyproj\n"
                    "t, w = time.process_time(), time.perf_counter()\n"
                    "n = sum(1 for _ in read_citygml([sys.argv[1]]))\n"
@@ -223,9 +223,9 @@ def corpus_check(corpus: Path, tmp: Path) -> bool:
     """Every CityGML 1.0/2.0 file of the corpus: schema-valid, counts equal to the GML's."""
     from lxml import etree
 
-    from cityweaver.citygml import read_citygml
-    from cityweaver.cityjson import write_stream
-    from cityweaver.cityjson.schema import validate_file
+    from cityweaver.io.citygml import read_citygml
+    from cityweaver.io.cityjson import write_stream
+    from cityweaver.io.cityjson.schema import validate_file
 
     files = [f for f in sorted((corpus / "plateau").rglob("*.gml")) if "citygml3" not in f.parts]
     files += sorted((corpus / "citygml-de").rglob("*.gml"))

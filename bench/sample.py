@@ -35,7 +35,7 @@ import torch
 from cityweaver.model import step, transformer
 from cityweaver.model.checkpoint import config_by_name, load_model
 from cityweaver.model.sample import sample, teacher_forced
-from cityweaver.model.tokenizer import MeshTokenizer
+from cityweaver.data.tokenizer import MeshTokenizer
 from cityweaver.model.transformer import PRECISIONS, MeshGenerator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -46,7 +46,7 @@ def footprint_prompts(n: int) -> list[np.ndarray]:
     """Prompts from real building footprints (the sample Osaka file)."""
     from cityweaver.geometry.footprint import footprint
     from cityweaver.geometry.mesh import mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     tok, out = MeshTokenizer(), []
     for f in open_buildings([str(PLATEAU)]):
@@ -95,7 +95,7 @@ def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:
 
 def quality(model: MeshGenerator, dataset: Path, n: int, precisions: list[str]) -> None:
     """Validation CE / accuracy of the sampler's logits per precision, and ``evaluate``'s."""
-    from cityweaver.model.train import TrainSettings, evaluate, load_split, usable_indices
+    from cityweaver.train.trainer import TrainSettings, evaluate, load_split, usable_indices
 
     ds = load_split(dataset, "val")
     idx = usable_indices(ds, model.cfg.max_len)[0][:n]

@@ -15,11 +15,11 @@ from collections import defaultdict
 
 import numpy as np
 
-from cityweaver.dataset import expand_inputs, source_label
+from cityweaver.data.dataset import expand_inputs, source_label
 from cityweaver.errors import InputError
 from cityweaver.geometry import mesh_from_feature
-from cityweaver.model.tokenizer import MeshTokenizer
-from cityweaver.sources import open_buildings
+from cityweaver.data.tokenizer import MeshTokenizer
+from cityweaver.io.inputs import open_buildings
 
 
 def worst_error(tok: MeshTokenizer, mesh) -> tuple[float, bool, int, int]:

@@ -27,7 +27,7 @@ from typing import Any
 
 from cityweaver.quality.calibration import SOURCES, source_files
 from cityweaver.quality.validate import BATCH, FeatureReport, validate_features
-from cityweaver.sources import open_buildings
+from cityweaver.io.inputs import open_buildings
 
 TOL = 1e-9
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from cityweaver.cityjson import ListStream, read_cityjson, write_stream
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson import ListStream, read_cityjson, write_stream
+from cityweaver.io.cityjson.schema import validate_file
 
 REAL = [
     "cityjson/rotterdam/3-20-DELFSHAVEN.city.json",

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pyproj import Transformer
 
-from cityweaver.crs import (
+from cityweaver.geo.crs import (
     ADV_CRS,
     Reprojector,
     choose_target,
@@ -126,7 +126,7 @@ def test_keep_gives_lon_lat() -> None:
 @pytest.mark.parametrize("zone", range(1, 20))
 def test_zone_pipeline_is_bit_identical_to_pyproj_from_crs(zone: int) -> None:
     """The prebuilt JGD2011 → zone pipeline gives exactly what pyproj's own choice gives."""
-    from cityweaver.crs import JGD2011_ZONES, SourceCRS
+    from cityweaver.geo.crs import JGD2011_ZONES, SourceCRS
 
     lat0, lon0 = JGD2011_ZONES[zone][:2]
     rng = np.random.default_rng(zone)

@@ -16,13 +16,13 @@ from click.testing import CliRunner
 from PIL import Image
 from scipy.stats import spearmanr
 
-from cityweaver.cityjson import write_stream
-from cityweaver.cityjson.model import Feature, ListStream
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.features import Feature, ListStream
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 from cityweaver.evaluate import area_name, lod1_extrusion
 from cityweaver.geometry import footprint, mesh_from_feature
-from cityweaver.sources import open_buildings
+from cityweaver.io.inputs import open_buildings
 
 DELFSHAVEN = "cityjson/rotterdam/3-20-DELFSHAVEN.city.json"
 OSAKA = "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"
@@ -143,7 +143,7 @@ def test_plateau_lod1_by_mesh_code(corpus: Path, tmp_path: Path) -> None:
 
 def test_missing_buildings_are_counted_and_plots_written(delfshaven: dict, tmp_path: Path
                                                          ) -> None:
-    from cityweaver.plots import SIZES
+    from cityweaver.evaluate.plots import SIZES
 
     lod1 = lod1_of(delfshaven["features"])
     extra = lod1[0]

@@ -21,8 +21,8 @@ def load_experiment():
 
 
 def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
-    from cityweaver.cityjson.schema import validate_file
-    from cityweaver.plots import SIZES
+    from cityweaver.io.cityjson.schema import validate_file
+    from cityweaver.evaluate.plots import SIZES
 
     exp = load_experiment()
     area = corpus / "cityjson" / "3dbag" / "tile_901_trimmed.jsonl"
@@ -59,7 +59,7 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
 
 
 def test_held_out_areas_come_from_the_dataset_split(samples: Path, tmp_path: Path) -> None:
-    from cityweaver.dataset import BuildOptions, build_dataset
+    from cityweaver.data.dataset import BuildOptions, build_dataset
 
     exp = load_experiment()
     files = [samples / "51357382_bldg_6697_op.gml", samples / "52397519_bldg_6697_op.gml"]

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cityweaver.cityjson import read_cityjson
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson import read_cityjson
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 from cityweaver.generate import GenerateOptions, generate_stream
-from cityweaver.generate_inputs import building_input, generation_targets
-from cityweaver.sources import open_buildings
+from cityweaver.generate.targets import building_input, generation_targets
+from cityweaver.io.inputs import open_buildings
 
 MINATO = "cityjson/plateau/13103_minato-ku/japanese.city.json"
 CW_KEYS = {"cw_method", "cw_rounds", "cw_bmqi", "cw_r_aa", "cw_r_fv", "cw_r_oe", "cw_errors"}

@@ -13,15 +13,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 from cityweaver.generate import shell_from_candidate
-from cityweaver.generate_inputs import BuildingInput
-from cityweaver.geometry_out import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
-from cityweaver.procedural import RoofParams, clean_footprint, procedural_shell
+from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.shell import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
+from cityweaver.generate.baselines import RoofParams, clean_footprint, procedural_shell
 from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
 
-tokenizer = pytest.importorskip("cityweaver.model.tokenizer")
+tokenizer = pytest.importorskip("cityweaver.data.tokenizer")
 
 
 def _triangles(shell) -> tuple[np.ndarray, np.ndarray]:
@@ -235,7 +235,7 @@ def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, 
     every roof shape on convex and L/T/U footprints), and catches a roof with a hole."""
     from cityweaver.generate import encloses_floor
     from cityweaver.geometry import mesh_from_geometry
-    from cityweaver.geometry_out import solid_geometry
+    from cityweaver.geometry.shell import solid_geometry
 
     shell, _ = procedural_shell(fp, 2.0, height, RoofParams(shape=shape))
     mesh = mesh_from_geometry(solid_geometry(shell), shell.vertices)  # earcut, outward

@@ -10,7 +10,7 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.cityjson import read_cityjson
+from cityweaver.io.cityjson import read_cityjson
 from cityweaver.geometry import (
     SNAP_TOLERANCE,
     SURFACE_GROUND,

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from PIL import Image
 
-from cityweaver import meshcode
+from cityweaver.geo import meshcode
 from cityweaver.imagery.crop import CropWindow, building_crop, crop
 from cityweaver.imagery.render import zbuffer
 from cityweaver.imagery.tiles import TileIndex, open_tile, read_world_file, world_file_text

@@ -16,7 +16,7 @@ OSAKA = "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"
 def _true_footprints(path, tile, index) -> np.ndarray:
     """The buildings' footprints drawn into the tile's pixel grid (independently of render)."""
     from cityweaver.geometry import footprint, mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     stream = open_buildings([path])
     mask = Image.new("1", (tile.width, tile.height), 0)

@@ -15,9 +15,9 @@ from click.testing import CliRunner
 from lxml import etree
 from pyproj import Transformer
 
-from cityweaver.citygml import read_citygml
-from cityweaver.cityjson import read_cityjson, write_stream
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.citygml import read_citygml
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 
 XLINK = "{http://www.w3.org/1999/xlink}href"
@@ -240,7 +240,7 @@ def test_cjio_reads_the_seq_output(samples: Path, tmp_path: Path) -> None:
 
 def test_several_inputs_share_the_first_inputs_crs(samples: Path, tmp_path: Path) -> None:
     """Osaka (zone VI) then Yokosuka: one output CRS for all, chosen from the first input."""
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     stream = open_buildings([str(samples / "51357382_bldg_6697_op.gml"),
                              str(samples / "52397519_bldg_6697_op.gml")], lod="2")

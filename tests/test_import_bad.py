@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 
 

@@ -10,9 +10,9 @@ import pytest
 from lxml import etree
 from pyproj import Transformer
 
-from cityweaver.citygml import read_citygml
-from cityweaver.cityjson import read_cityjson, write_stream
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.citygml import read_citygml
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.cityjson.schema import validate_file
 
 GML = "http://www.opengis.net/gml"
 # a small, a mid-sized and a part-rich NRW tile; the whole folder is in bench/import.py

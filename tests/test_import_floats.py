@@ -1,6 +1,6 @@
 """posList numbers read through orjson are the very doubles ``np.fromstring`` (strtod) gives.
 
-The reader's fast path (:func:`cityweaver.citygml.geometry._json_numbers`) hands plain
+The reader's fast path (:func:`cityweaver.io.citygml.geometry._json_numbers`) hands plain
 single-space-separated numbers to orjson and declines everything JSON would read differently;
 these tests compare it bit for bit with ``np.fromstring`` on real coordinates and on
 hypothesis-made texts in every spelling GML allows (signs, ``-0``, ``.5``, ``1.``, exponents,
@@ -16,7 +16,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.citygml.geometry import _json_numbers, _parse_all
+from cityweaver.io.citygml.geometry import _json_numbers, _parse_all
 
 
 def reference(texts: list[str]) -> np.ndarray:

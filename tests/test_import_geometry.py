@@ -8,7 +8,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.citygml import read_citygml
+from cityweaver.io.citygml import read_citygml
 
 HEAD = """<?xml version="1.0" encoding="UTF-8"?>
 <core:CityModel xmlns:core="http://www.opengis.net/citygml/2.0"
@@ -118,7 +118,7 @@ def test_ring_coordinates_round_trip(tmp_path_factory, pts) -> None:
 
 def test_shell_checker_batches_count_like_one_by_one(corpus: Path) -> None:
     """Counting open shells per batch of buildings gives the per-building answer."""
-    from cityweaver.citygml import reader
+    from cityweaver.io.citygml import reader
 
     path = str(corpus / "citygml-de/nrw/LoD2_32_326_5726_1_NW.gml")
     counts = []

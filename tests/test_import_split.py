@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cityweaver.citygml import read_citygml
+from cityweaver.io.citygml import read_citygml
 from cityweaver.errors import InputError
 
 OSAKA = "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"  # 4 MB: four runs, appearance

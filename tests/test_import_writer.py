@@ -17,10 +17,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.citygml import read_citygml
-from cityweaver.cityjson import CityJSONWriter, write_stream
-from cityweaver.cityjson.model import Feature
-from cityweaver.cityjson.writer import unique_rows
+from cityweaver.io.citygml import read_citygml
+from cityweaver.io.cityjson import CityJSONWriter, write_stream
+from cityweaver.io.features import Feature
+from cityweaver.io.cityjson.writer import unique_rows
 
 
 def dumps(value: object) -> str:

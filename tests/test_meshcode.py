@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver import meshcode
+from cityweaver.geo import meshcode
 from cityweaver.errors import InputError
 
 

@@ -175,7 +175,7 @@ def test_clip_encoder_from_local_dir(tmp_path):
 
 
 def test_vocab_matches_tokenizer():
-    from cityweaver.model.tokenizer import MeshTokenizer
+    from cityweaver.data.tokenizer import MeshTokenizer
 
     for mode in ("axis", "unified"):
         assert ModelConfig(tokenizer_mode=mode).vocab_size == MeshTokenizer(mode=mode).vocab_size
@@ -187,7 +187,7 @@ def test_shipped_default_model_loads_and_samples(sample_dataset):
     real footprint prompt with EOS on its own."""
     from pathlib import Path
 
-    from cityweaver.dataset import load_split
+    from cityweaver.data.dataset import load_split
     from cityweaver.model.sample import sample
 
     d = Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default"

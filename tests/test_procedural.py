@@ -12,10 +12,10 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
-from cityweaver.cityjson import ListStream, write_stream
-from cityweaver.cityjson.model import Feature
-from cityweaver.cityjson.schema import validate_file
-from cityweaver.geometry_out import (
+from cityweaver.io.cityjson import ListStream, write_stream
+from cityweaver.io.features import Feature
+from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.geometry.shell import (
     SURFACE_GROUND,
     SURFACE_ROOF,
     SURFACE_WALL,
@@ -24,7 +24,7 @@ from cityweaver.geometry_out import (
     shell_from_triangles,
     solid_geometry,
 )
-from cityweaver.procedural import (
+from cityweaver.generate.baselines import (
     FootprintError,
     RoofParams,
     choose_shape,
@@ -187,9 +187,9 @@ def test_an_l_shape_gets_the_textbook_skeleton_roof():
 def _non_convex_roofs(paths: list[str]) -> list[str]:
     """Roof shapes the non-convex, courtyard-free footprints of real files get; each solid
     is checked with the validator on the way."""
-    from cityweaver.generate_inputs import building_input, generation_targets
-    from cityweaver.procedural import _ring, is_convex
-    from cityweaver.sources import open_buildings
+    from cityweaver.generate.targets import building_input, generation_targets
+    from cityweaver.generate.baselines import _ring, is_convex
+    from cityweaver.io.inputs import open_buildings
 
     params, shapes = RoofParams(), []
     for f in open_buildings(paths):

@@ -144,9 +144,9 @@ def test_nrw_buildings_with_t_junctions_are_repaired(corpus) -> None:
     """NRW LoD2 solids with open shells (302): most are T-junctions. Repaired, the validator
     finds them closed; vertices are not moved, the enclosed volume stays, and buildings that
     were valid are left as they were."""
-    from cityweaver.dataset import fatal_codes, validation_codes, volume_ratio
+    from cityweaver.data.dataset import fatal_codes, validation_codes, volume_ratio
     from cityweaver.geometry import mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     fixed = tried = 0
     for f in open_buildings([corpus / NRW_FILE]):
@@ -176,9 +176,9 @@ def test_nrw_sliver_openings_are_filled(corpus) -> None:
     """DENW37AL1000sf1M (NRW 364_5646): two parts each have a sliver opening along a roof
     edge (a vertex 1 mm+ off its neighbour's edge) besides T-junctions; each is closed by one
     wall polygon, after which the validator finds no error and the volume stays."""
-    from cityweaver.dataset import validation_errors, volume_ratio
+    from cityweaver.data.dataset import validation_errors, volume_ratio
     from cityweaver.geometry import mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     f = next(b for b in open_buildings([corpus / "citygml-de/nrw/LoD2_32_364_5646_1_NW.gml"])
              if b.id == "DENW37AL1000sf1M")

@@ -8,10 +8,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.dataset import load_split
+from cityweaver.data.dataset import load_split
 from cityweaver.model.checkpoint import load_model
 from cityweaver.model.sample import sample, teacher_forced
-from cityweaver.model.tokenizer import MeshTokenizer
+from cityweaver.data.tokenizer import MeshTokenizer
 from cityweaver.model.transformer import BOS, EOS, PRECISIONS, SEP, MeshGenerator, ModelConfig
 
 torch.set_num_threads(1)

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from cityweaver.model.tokenizer import (
+from cityweaver.data.tokenizer import (
     BOS,
     EOS,
     GROUND,
@@ -168,7 +168,7 @@ def test_axis_ranges(mesh, bins: int) -> None:
 def test_corpus_lod2_roundtrip(corpus) -> None:
     """Every LoD2 building of a sample of corpus files decodes within half a bin per axis."""
     from cityweaver.geometry import mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     files = ["cityjson/rotterdam/rotterdam_subset.json", "cityjson/denhaag/DH_01_subs.city.json",
              "cityjson/3dbag/tile_901_trimmed.jsonl",

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 from safetensors.numpy import load_file
 
 from cityweaver.cli import main
-from cityweaver.model.tokenizer import MeshTokenizer
-from cityweaver.model.train import axis_to_unified, load_split
+from cityweaver.data.tokenizer import MeshTokenizer
+from cityweaver.train.trainer import axis_to_unified, load_split
 
 SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
 

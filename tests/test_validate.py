@@ -12,13 +12,13 @@ import sys
 import numpy as np
 import pytest
 
-from cityweaver.cityjson import read_cityjson, write_stream
-from cityweaver.cityjson.model import Feature, ListStream
-from cityweaver.cityjson.schema import validate_file
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.features import Feature, ListStream
+from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.geometry import SURFACE_WALL, flatten_geometry, footprint, mesh_from_feature
 from cityweaver.quality.breakage import _outer_walls, _wall_frame
 from cityweaver.quality.validate import validate_feature, validate_features
-from cityweaver.sources import open_buildings
+from cityweaver.io.inputs import open_buildings
 
 OSAKA = "52350301_bldg_6697_op.gml"
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from val3dity_io import solids
 
-from cityweaver.cityjson import read_cityjson
+from cityweaver.io.cityjson import read_cityjson
 from cityweaver.quality.checks import IMPLEMENTED, check_geometries, check_geometry
 
 # cases our reader cannot express as val3dity does, with the reason

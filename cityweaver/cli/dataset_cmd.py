@@ -53,7 +53,7 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
     """
     import warnings
 
-    from cityweaver.dataset import BuildOptions, build_dataset
+    from cityweaver.data.dataset import BuildOptions, build_dataset
 
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
                         max_len=max_len, split=split, bins=bins, mode=mode,

@@ -49,7 +49,7 @@ def evaluate(generated, ground_truth, report, json_path, plots_dir, samples, see
                          seed=seed)
     figures: list[str] = []
     if plots_dir:
-        from cityweaver import plots
+        from cityweaver.evaluate import plots
 
         figures = plots.evaluation_figures({ev.method: ev}, plots_dir)
     text = ev_mod.markdown_report(ev, figures)

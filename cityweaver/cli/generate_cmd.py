@@ -76,14 +76,14 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
     Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
     (procedural used instead), 2 bad input or an unusable --model.
     """
-    from cityweaver.cityjson import write_stream
+    from cityweaver.io.cityjson import write_stream
     from cityweaver.generate import (
         GenerateOptions,
         ModelUnavailable,
         generate_stream,
     )
-    from cityweaver.procedural import RoofParams
-    from cityweaver.sources import open_buildings
+    from cityweaver.generate.baselines import RoofParams
+    from cityweaver.io.inputs import open_buildings
 
     options = GenerateOptions(max_rounds=max_rounds, patience=patience, simplify=simplify,
                               candidates=candidates,

@@ -75,8 +75,8 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
       cityweaver import 13100_tokyo23-ku_2022_citygml_1_op.zip --seq > tokyo.city.jsonl
       cityweaver import LoD2_32_360_5641_1_NW.gml --lod 2 -o nrw.city.json
     """
-    from cityweaver.citygml import read_citygml
-    from cityweaver.cityjson import write_stream
+    from cityweaver.io.citygml import read_citygml
+    from cityweaver.io.cityjson import write_stream
 
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)

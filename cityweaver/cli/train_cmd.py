@@ -1,4 +1,4 @@
-"""``cityweaver train``: parse options, run :func:`cityweaver.model.train.train`, report."""
+"""``cityweaver train``: parse options, run :func:`cityweaver.train.trainer.train`, report."""
 
 from __future__ import annotations
 
@@ -64,8 +64,8 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
       cityweaver train data/ds -o runs/tiny2 --init runs/tiny --steps 3000 --lr 3e-4
       torchrun --nproc_per_node 4 -m cityweaver train data/ds -o runs/base --config base
     """
-    from cityweaver.model.train import TrainSettings
-    from cityweaver.model.train import train as run_training
+    from cityweaver.train.trainer import TrainSettings
+    from cityweaver.train.trainer import train as run_training
 
     settings = TrainSettings(config=config, steps=steps, epochs=epochs, batch_size=batch_size,
                              grad_accum=grad_accum, lr=lr, min_lr=min_lr, warmup=warmup,

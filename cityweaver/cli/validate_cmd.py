@@ -77,8 +77,8 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
 
     Exit codes: 0 all valid, 1 some building invalid, 2 bad input.
     """
-    from cityweaver.atomic import atomic_output
-    from cityweaver.cityjson import CityJSONWriter
+    from cityweaver.io.atomic import atomic_output
+    from cityweaver.io.cityjson import CityJSONWriter
     from cityweaver.quality import bmqi
     from cityweaver.quality.validate import (
         annotate_feature,
@@ -86,7 +86,7 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
         parameters,
         validate_stream,
     )
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     start = time.perf_counter()
     stream = open_buildings([input_], lod="all")

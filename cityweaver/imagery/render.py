@@ -33,8 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver import meshcode
-from cityweaver.atomic import atomic_output
+from cityweaver.geo import meshcode
+from cityweaver.io.atomic import atomic_output
 from cityweaver.errors import InputError
 from cityweaver.imagery.tiles import MESH_CRS, parse_crs, world_file_text
 
@@ -110,9 +110,9 @@ def shade(tris: np.ndarray, building_id: str, geographic: bool = False
 
 def collect_scenes(inputs: Sequence[str | Path], progress: bool = False) -> list[Scene]:
     """Read every building of ``inputs`` (one scene per CRS) as visible coloured triangles."""
-    from cityweaver.dataset import expand_inputs
+    from cityweaver.data.dataset import expand_inputs
     from cityweaver.geometry import SURFACE_GROUND, mesh_from_feature
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     scenes: dict[int | None, Scene] = {}
     failed: list[str] = []

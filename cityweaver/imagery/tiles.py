@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver import meshcode
+from cityweaver.geo import meshcode
 from cityweaver.errors import InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")

@@ -1,4 +1,4 @@
 """Tokenizer, transformer, image encoders, training loop and sampler.
 
-Kept free of imports so that ``cityweaver.model.tokenizer`` (numpy only) loads without torch.
+Kept free of imports so that ``cityweaver.data.tokenizer`` (numpy only) loads without torch.
 """

@@ -44,7 +44,7 @@ from cityweaver.model.step import (
 )
 
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
-from cityweaver.model.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
+from cityweaver.data.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
 PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"

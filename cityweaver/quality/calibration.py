@@ -14,7 +14,7 @@ import numpy as np
 from cityweaver.geometry import BuildingMesh, footprint, mesh_from_feature
 from cityweaver.quality import bmqi
 from cityweaver.quality.breakage import BREAKAGES
-from cityweaver.sources import open_buildings
+from cityweaver.io.inputs import open_buildings
 
 # source name -> glob patterns under the corpus folder
 SOURCES: dict[str, list[str]] = {

@@ -16,7 +16,7 @@ from typing import Any
 
 from lxml import etree
 
-from cityweaver.citygml.codelists import CodelistResolver
+from cityweaver.io.citygml.codelists import CodelistResolver
 
 GEN_TYPES = {"stringAttribute": str, "intAttribute": int, "doubleAttribute": float,
              "measureAttribute": float, "dateAttribute": str, "uriAttribute": str}

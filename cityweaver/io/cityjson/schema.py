@@ -9,7 +9,7 @@ from typing import Any
 
 import jsonschema_rs
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas" / "cityjson-2.0.2"
+SCHEMA_DIR = Path(__file__).resolve().parents[2] / "schemas" / "cityjson-2.0.2"
 
 
 @lru_cache(maxsize=2)

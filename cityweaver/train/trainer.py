@@ -46,7 +46,7 @@ from cityweaver.model.checkpoint import (
     write_json,
 )
 from cityweaver.model.encoders import parse_encoder_option
-from cityweaver.model.tokenizer import N_SPECIAL, MeshTokenizer
+from cityweaver.data.tokenizer import N_SPECIAL, MeshTokenizer
 from cityweaver.model.transformer import PAD, MeshGenerator, ModelConfig
 
 
@@ -111,7 +111,7 @@ def load_split(dataset_dir: Path, split: str, augment: bool = False,
     """The dataset module's split. Augmentation (random z rotation) draws from the torch RNG,
     which the checkpoint saves, so a resumed run still repeats the same rotations.
     ``unified_bins``: the split of an axis-mode dataset seen through :class:`UnifiedView`."""
-    from cityweaver.dataset import load_split as ds_load
+    from cityweaver.data.dataset import load_split as ds_load
 
     ds = ds_load(dataset_dir, split, augment=augment)
     return ds if unified_bins is None else UnifiedView(ds, unified_bins)

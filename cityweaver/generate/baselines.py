@@ -25,7 +25,7 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
-from cityweaver.geometry_out import (
+from cityweaver.geometry.shell import (
     SURFACE_GROUND,
     SURFACE_ROOF,
     SURFACE_WALL,

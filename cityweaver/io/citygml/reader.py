@@ -3,7 +3,7 @@
 The document is cut into ~1 MB runs of whole top-level members, each parsed by lxml
 ``fromstring`` (lxml ``iterparse`` over the whole document takes over wherever a run cannot be
 cut or parsed exactly); each ``cityObjectMember`` is converted to a
-:class:`~cityweaver.cityjson.model.Feature` (Building + BuildingParts + BuildingInstallations)
+:class:`~cityweaver.io.features.Feature` (Building + BuildingParts + BuildingInstallations)
 and its run is freed, so memory does not grow with the file. Entities are never resolved and
 nothing is fetched: a DOCTYPE is refused outright (XXE and entity-expansion bombs), because
 CityGML never needs one.
@@ -22,8 +22,8 @@ from typing import Any
 import numpy as np
 from lxml import etree
 
-from cityweaver.citygml.attributes import ELEMENTS, AttributeReader, address_text, is_uro
-from cityweaver.citygml.geometry import (
+from cityweaver.io.citygml.attributes import ELEMENTS, AttributeReader, address_text, is_uro
+from cityweaver.io.citygml.geometry import (
     GML,
     GML_ID,
     ORIENTED_TAGS,
@@ -34,9 +34,9 @@ from cityweaver.citygml.geometry import (
     ShellChecker,
     semantics,
 )
-from cityweaver.citygml.sources import GMLSource, expand_inputs
-from cityweaver.cityjson.model import Feature
-from cityweaver.crs import (
+from cityweaver.io.citygml.documents import GMLSource, expand_inputs
+from cityweaver.io.features import Feature
+from cityweaver.geo.crs import (
     Reprojector,
     SourceCRS,
     choose_target,

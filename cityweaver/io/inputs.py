@@ -11,8 +11,8 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from cityweaver.cityjson.model import Feature
-from cityweaver.cityjson.reader import CityJSONStream, is_cityjson_path
+from cityweaver.io.features import Feature
+from cityweaver.io.cityjson.reader import CityJSONStream, is_cityjson_path
 from cityweaver.errors import InputError
 
 
@@ -68,7 +68,7 @@ def open_buildings(inputs: Sequence[str | Path], **citygml_options: Any) -> Chai
         else:
             gml.append(p)
     if gml:
-        from cityweaver.citygml import read_citygml
+        from cityweaver.io.citygml import read_citygml
 
         streams.insert(0, read_citygml(gml, **citygml_options))
     return ChainStream(streams)

@@ -43,9 +43,9 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver import meshcode
+from cityweaver.geo import meshcode
 from cityweaver.errors import InputError
-from cityweaver.model.tokenizer import GROUND, OTHER, PAD, ROOF, WALL, MeshTokenizer, NormBox
+from cityweaver.data.tokenizer import GROUND, OTHER, PAD, ROOF, WALL, MeshTokenizer, NormBox
 
 CITYWEAVER_DATASET_VERSION = 1
 SHARD_SIZE = 512
@@ -373,7 +373,7 @@ class _Build:
             self.skip_examples.append({"id": fid, "file": path, "reason": reason})
 
     def run_file(self, path: str) -> None:
-        from cityweaver.sources import open_buildings
+        from cityweaver.io.inputs import open_buildings
 
         src, area = source_label(path), area_of(path)
         split = self.splits.get(area, "train")

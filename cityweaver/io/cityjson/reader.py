@@ -17,8 +17,8 @@ from typing import IO, Any
 
 import numpy as np
 
-from cityweaver.cityjson.model import Feature, epsg_from_url
-from cityweaver.cityjson.writer import map_boundaries
+from cityweaver.io.features import Feature, epsg_from_url
+from cityweaver.io.cityjson.writer import map_boundaries
 from cityweaver.errors import InputError
 
 SUPPORTED_VERSIONS = ("1.0", "1.1", "2.0")

@@ -22,8 +22,8 @@ from typing import IO, Any, Self
 import numpy as np
 import orjson
 
-from cityweaver.atomic import atomic_output
-from cityweaver.cityjson.model import Feature, FeatureStream, crs_url
+from cityweaver.io.atomic import atomic_output
+from cityweaver.io.features import Feature, FeatureStream, crs_url
 
 CITYJSON_VERSION = "2.0"
 METRIC_SCALE = 0.001

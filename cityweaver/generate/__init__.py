@@ -1,7 +1,7 @@
 """``cityweaver generate``: a LoD2.0 solid for every building of a stream (paper §3.2.3).
 
 For each Building / BuildingPart the footprint, ground and height are read from the input
-(:mod:`cityweaver.generate_inputs`), then one of three methods builds the solid:
+(:mod:`cityweaver.generate.targets`), then one of three methods builds the solid:
 
 - ``model``: the recurrent BMQI-guided loop. Each round samples ``candidates`` sequences per
   building (many buildings in one batch), decodes them to metres at the building's place,
@@ -15,7 +15,7 @@ For each Building / BuildingPart the footprint, ground and height are read from 
   buildings, rounds 2-10 closed a candidate for none of the 24 that round 1 did not).
   The model is given the footprint with its near-collinear corners dropped (``simplify``, see
   :meth:`Generator._model_input`), and its solid stands on that footprint.
-- ``procedural``: hip / gable / flat roofs from the straight skeleton (:mod:`cityweaver.procedural`).
+- ``procedural``: hip / gable / flat roofs from the straight skeleton (:mod:`cityweaver.generate.baselines`).
 - ``lod1``: plain extrusion.
 
 Features stream through in chunks (``chunk`` buildings at a time) so memory stays flat in the
@@ -37,10 +37,10 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.cityjson.model import Feature
+from cityweaver.io.features import Feature
 from cityweaver.errors import InputError
-from cityweaver.generate_inputs import BuildingInput, building_input, generation_targets
-from cityweaver.geometry_out import (
+from cityweaver.generate.targets import BuildingInput, building_input, generation_targets
+from cityweaver.geometry.shell import (
     SURFACE_GROUND,
     Shell,
     compact,
@@ -50,7 +50,7 @@ from cityweaver.geometry_out import (
     snap_to_footprint,
     solid_geometry,
 )
-from cityweaver.procedural import (
+from cityweaver.generate.baselines import (
     FootprintError,
     RoofParams,
     clean_footprint,
@@ -59,7 +59,7 @@ from cityweaver.procedural import (
 )
 
 METHODS = ("model", "procedural", "lod1")
-DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default"
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default"
 BMQI_BINS = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0000001)
 
 
@@ -176,7 +176,7 @@ class ModelRunner:
         try:
             from cityweaver.model.checkpoint import load_model
             from cityweaver.model.sample import sample
-            from cityweaver.model.tokenizer import MeshTokenizer
+            from cityweaver.data.tokenizer import MeshTokenizer
         except ImportError as e:
             raise ModelUnavailable(f"the model code is not available ({e}); "
                                    "use --method procedural") from e
@@ -241,7 +241,7 @@ class ModelRunner:
     def round(self, inputs: list[BuildingInput], images: list[Any], options: GenerateOptions,
               ) -> list[list[np.ndarray]]:
         """One sampling round: per building, ``candidates`` decoded triangle arrays (k, 3, 3)."""
-        from cityweaver.model.tokenizer import PART_GENERATED
+        from cityweaver.data.tokenizer import PART_GENERATED
 
         prompts, boxes = [], []
         for b in inputs:
@@ -347,7 +347,7 @@ def encloses_floor(vertices: np.ndarray, faces: np.ndarray, floor_area: float) -
 
 def extrude_floor(poly: Any, ground_z: float) -> Shell:
     """The footprint as one downward-facing ground polygon (with its holes)."""
-    from cityweaver.procedural import extrude
+    from cityweaver.generate.baselines import extrude
 
     box = extrude(poly, ground_z, ground_z + 1.0)
     ground = box.types.index(SURFACE_GROUND)
@@ -451,7 +451,7 @@ class Generator:
         """
         if self.options.simplify <= 0 or b.footprint is None:
             return b
-        from cityweaver.model.tokenizer import NormBox
+        from cityweaver.data.tokenizer import NormBox
 
         x0, y0, x1, y1 = b.footprint.bounds
         box = NormBox.from_footprint(np.array([[x0, y0], [x1, y1]]), 0.0, 1.0)
@@ -641,7 +641,7 @@ class GenerateStream:
 
     def __iter__(self) -> Iterator[Feature]:
         if self.options.jobs > 1:
-            from cityweaver.generate_workers import map_chunks
+            from cityweaver.generate.workers import map_chunks
 
             results = map_chunks(self._chunks(), lambda: self.epsg, self.options,
                                  self.runner, quiet=self.quiet)

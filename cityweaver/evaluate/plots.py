@@ -48,7 +48,7 @@ def _figure(kind: str) -> Any:
 
 def _save(fig: Any, path: Path) -> str:
     """Save atomically at the fixed size (no tight bounding box: sizes stay as declared)."""
-    from cityweaver.atomic import atomic_output
+    from cityweaver.io.atomic import atomic_output
 
     with atomic_output(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=DPI)

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from cityweaver.citygml.codelists import CodelistResolver, folder_resolver, zip_resolver
+from cityweaver.io.citygml.codelists import CodelistResolver, folder_resolver, zip_resolver
 from cityweaver.errors import InputError
 
 

@@ -387,7 +387,7 @@ def expand_inputs(inputs: Sequence[str | Path]) -> list[str]:
 def read_with_areas(inputs: Sequence[str | Path], **options: Any
                     ) -> Iterator[tuple[str, Any, int | None]]:
     """(area, Feature, epsg) for every building of every input, one file (= area) at a time."""
-    from cityweaver.sources import open_buildings
+    from cityweaver.io.inputs import open_buildings
 
     for path in expand_inputs(inputs):
         stream = open_buildings([path], **options)
@@ -774,7 +774,7 @@ def json_report(ev: Evaluation) -> dict[str, Any]:
 
 def write_text(path: str | Path, text: str) -> None:
     """Write a report atomically (temporary file beside the target, then rename)."""
-    from cityweaver.atomic import atomic_output
+    from cityweaver.io.atomic import atomic_output
 
     with atomic_output(path) as fh:
         fh.write(text)
@@ -860,7 +860,7 @@ def lod1_extrusion(feature_id: str, footprint: Any, z0: float, z1: float) -> Any
     This is the LoD1 baseline of the experiment and the tests (footprint plus maximum height,
     nothing else); a multi-part footprint becomes a CompositeSolid of one prism per part.
     """
-    from cityweaver.cityjson.model import Feature
+    from cityweaver.io.features import Feature
 
     parts = [p for p in _polygons(footprint) if p.area > 0]
     if not parts:

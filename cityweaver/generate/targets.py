@@ -24,7 +24,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon
 
-from cityweaver.cityjson.model import Feature
+from cityweaver.io.features import Feature
 
 BUILDING_TYPES = ("Building", "BuildingPart")
 

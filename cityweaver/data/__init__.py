@@ -1,0 +1,1 @@
+"""Training data: the mesh tokenizer, the dataset build and its shards."""
