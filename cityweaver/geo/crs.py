@@ -120,9 +120,14 @@ def horizontal_epsg(code: int) -> int:
     return code
 
 
-def crs_is_geographic(epsg: int) -> bool:
-    """Whether an EPSG code (or a compound's horizontal part) is geographic (degrees)."""
-    return _crs_info(epsg)[0]
+def is_geographic(epsg: int | None) -> bool:
+    """Whether an EPSG code (or a compound's horizontal part) is geographic, in degrees.
+
+    The one answer to the question for the whole package: the writer's quantisation, the
+    reader's tolerances, the renderer's shading and generate's "needs metres" guard all ask
+    here. None (no CRS) and codes pyproj does not know count as projected metres.
+    """
+    return epsg is not None and _crs_info(int(epsg))[0]
 
 
 def _known(epsg: int) -> bool:
@@ -288,6 +293,8 @@ __all__ = [
     "Reprojector",
     "SourceCRS",
     "choose_target",
+    "horizontal_epsg",
+    "is_geographic",
     "jgd2011_zone",
     "parse_epsg_option",
     "parse_srs_name",

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import math
 import os
-import sys
 import time
 import zlib
 from collections.abc import Sequence
@@ -33,10 +32,15 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geo import meshcode
-from cityweaver.io.atomic import atomic_output
+from cityweaver import log
 from cityweaver.errors import InputError
+from cityweaver.geo import meshcode
+from cityweaver.geo.crs import is_geographic
+from cityweaver.geometry import SURFACE_GROUND, mesh_from_feature
 from cityweaver.imagery.tiles import MESH_CRS, parse_crs, world_file_text
+from cityweaver.io.atomic import atomic_output
+from cityweaver.io.files import expand_inputs
+from cityweaver.io.inputs import open_buildings
 
 SUN_AZIMUTH_DEG = 135.0  # from north, clockwise: the sun in the south-east (a morning flight)
 SUN_ELEVATION_DEG = 45.0
@@ -110,27 +114,22 @@ def shade(tris: np.ndarray, building_id: str, geographic: bool = False
 
 def collect_scenes(inputs: Sequence[str | Path], progress: bool = False) -> list[Scene]:
     """Read every building of ``inputs`` (one scene per CRS) as visible coloured triangles."""
-    from cityweaver.data.dataset import expand_inputs
-    from cityweaver.geometry import SURFACE_GROUND, mesh_from_feature
-    from cityweaver.io.inputs import open_buildings
-
     scenes: dict[int | None, Scene] = {}
     failed: list[str] = []
     for path in expand_inputs(inputs):
         try:
-            _collect_file(path, scenes, mesh_from_feature, SURFACE_GROUND, open_buildings)
+            _collect_file(path, scenes)
         except InputError as e:  # one bad file in a folder does not stop the others
             failed.append(str(e))
-            print(f"cityweaver: warning: skipped {e}", file=sys.stderr)
+            log.warn(f"skipped {e}")
         if progress:
-            print(f"render-ortho: read {path}", file=sys.stderr)
+            log.info(f"render-ortho: read {path}")
     out = list(scenes.values()) or [Scene(None)]
     out[0].failed = failed
     return out
 
 
-def _collect_file(path: str, scenes: dict[int | None, Scene], mesh_from_feature: Any,
-                  ground: int, open_buildings: Any) -> None:
+def _collect_file(path: str, scenes: dict[int | None, Scene]) -> None:
     stream = open_buildings([path])
     for feature in stream:
         scene = scenes.setdefault(stream.epsg, Scene(stream.epsg))
@@ -138,17 +137,12 @@ def _collect_file(path: str, scenes: dict[int | None, Scene], mesh_from_feature:
         if mesh is None or not len(mesh.faces):
             scene.no_geometry += 1
             continue
-        keep = np.asarray(mesh.face_type) != ground
+        keep = np.asarray(mesh.face_type) != SURFACE_GROUND
         tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[keep]]
-        visible, rgb = shade(tris, feature.id, _is_geographic(stream.epsg))
+        visible, rgb = shade(tris, feature.id, is_geographic(stream.epsg))
         scene.tris.append(tris[visible])
         scene.rgb.append(rgb[visible])
         scene.buildings += 1
-
-
-def _is_geographic(epsg: int | None) -> bool:
-    crs = parse_crs(epsg)
-    return bool(crs is not None and crs.is_geographic)
 
 
 # ----- tiling ---------------------------------------------------------------------------
@@ -214,7 +208,7 @@ def plan_tiles(tris: np.ndarray, epsg: int | None, gsd: float
         iy = np.floor(xy[..., 1] / _CELL_LAT).astype(np.int64)
         make = lambda j, i: _mesh_tile(int(j), int(i), gsd)
     else:
-        if _is_geographic(epsg):
+        if is_geographic(epsg):
             raise InputError(f"render-ortho outside Japan needs a projected CRS, not EPSG:{epsg}")
         xy = tris[..., :2]
         ix = np.floor(xy[..., 0] / GRID_TILE_M).astype(np.int64)

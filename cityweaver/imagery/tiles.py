@@ -16,7 +16,6 @@ Every tile is described by a pixel-centre affine ``x = a*col + b*row + c, y = d*
 from __future__ import annotations
 
 import collections
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geo import meshcode
+from cityweaver import log
 from cityweaver.errors import InputError
+from cityweaver.geo import meshcode
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
 WORLD_SUFFIXES = {".png": (".pgw", ".pngw"), ".jpg": (".jgw", ".jpgw"),
@@ -216,12 +216,14 @@ class TileIndex:
     """Every placed image under a folder, grouped by CRS, with a small cache of pixels.
 
     ``crs`` is the CRS of world-file images that have no ``.prj``; a tile whose CRS stays
-    unknown is assumed to be in the buildings' CRS.
+    unknown is assumed to be in the buildings' CRS. ``warn``: say on stderr how many images
+    are unreadable or unplaced (a caller that reports each one itself turns it off).
     """
 
     root: Path
     crs: Any = None
     cache_size: int = 4
+    warn: bool = True
     tiles: list[Tile] = field(default_factory=list)
     unplaced: list[Path] = field(default_factory=list)
     unreadable: list[str] = field(default_factory=list)  # one message per broken image
@@ -239,12 +241,12 @@ class TileIndex:
                     self.unreadable.append(str(e))
                     continue
                 (self.tiles.append(tile) if tile else self.unplaced.append(p))
-        if self.unreadable:
-            warnings.warn(f"{len(self.unreadable)} unreadable image(s) in {self.root} are "
-                          f"ignored, e.g. {self.unreadable[0]}", stacklevel=2)
-        if self.unplaced:
-            warnings.warn(f"{len(self.unplaced)} image(s) in {self.root} have no world file, "
-                          f"GeoTIFF tags or mesh-code name and are ignored", stacklevel=2)
+        if self.unreadable and self.warn:
+            log.warn(f"{len(self.unreadable)} unreadable image(s) in {self.root} are ignored, "
+                     f"e.g. {self.unreadable[0]}")
+        if self.unplaced and self.warn:
+            log.warn(f"{len(self.unplaced)} image(s) in {self.root} have no world file, "
+                     f"GeoTIFF tags or mesh-code name and are ignored")
         self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {}
         for i, t in enumerate(self.tiles):
             key = _crs_key(t.crs)

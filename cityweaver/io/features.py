@@ -15,11 +15,13 @@ feature before they write a header.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
+
+from cityweaver.errors import InputError
 
 
 @dataclass
@@ -62,14 +64,36 @@ class ListStream:
         return iter(self.features)
 
 
-def crs_url(epsg: int) -> str:
-    """The CityJSON 2.0 form of a CRS reference."""
-    return f"https://www.opengis.net/def/crs/EPSG/0/{epsg}"
+class ChainStream:
+    """Features of several streams in turn; the CRS is the first stream's.
 
+    A later stream in another CRS is an error rather than silently mixed coordinates.
+    """
 
-def epsg_from_url(url: str | None) -> int | None:
-    """Parse the EPSG code out of a CityJSON referenceSystem (1.x urn or 2.0 url forms)."""
-    if not url:
-        return None
-    tail = url.rstrip("/").replace("::", ":").split("/")[-1].split(":")[-1]
-    return int(tail) if tail.isdigit() else None
+    def __init__(self, streams: Sequence[Any]):
+        self.streams = list(streams)
+        self.epsg: int | None = None
+        self.metadata: dict[str, Any] = {}
+        self.stats: dict[str, Any] = {}
+
+    def __iter__(self) -> Iterator[Feature]:
+        for stream in self.streams:
+            for i, feature in enumerate(stream):
+                if i == 0:
+                    self._adopt(stream)
+                yield feature
+            self._merge_stats(stream)
+
+    def _adopt(self, stream: Any) -> None:
+        if self.epsg is None:
+            self.epsg = stream.epsg
+            self.metadata = dict(stream.metadata)
+        elif stream.epsg is not None and stream.epsg != self.epsg:
+            raise InputError(f"CRS EPSG:{stream.epsg} differs from the first input's "
+                             f"EPSG:{self.epsg}; convert the inputs separately",
+                             getattr(stream, "path", None))
+
+    def _merge_stats(self, stream: Any) -> None:
+        for k, v in getattr(stream, "stats", {}).items():
+            if isinstance(v, (int, float)):
+                self.stats[k] = self.stats.get(k, 0) + v

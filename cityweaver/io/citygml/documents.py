@@ -13,8 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-from cityweaver.io.citygml.codelists import CodelistResolver, folder_resolver, zip_resolver
 from cityweaver.errors import InputError
+from cityweaver.io.citygml.codelists import CodelistResolver, folder_resolver, zip_resolver
+from cityweaver.io.files import folder_files
 
 
 @dataclass
@@ -26,7 +27,6 @@ class GMLSource:
     size: int
     codelists: Callable[[], CodelistResolver]
     found: bool = False  # found by walking a folder (not named by the user)
-
 
 
 def _prefer_bldg(names: list[str]) -> list[str]:
@@ -54,17 +54,21 @@ def _zip_sources(path: Path) -> list[GMLSource]:
                       (lambda n=n: zip_resolver(zf, n))) for n in names]
 
 
-def expand_inputs(inputs: list[str]) -> list[GMLSource]:
-    """Files, folders (recursively, ``udx/bldg/*.gml`` when present) and zips → sources."""
+def documents(inputs: list[str]) -> list[GMLSource]:
+    """Files, folders (recursively, ``udx/bldg/*.gml`` when present) and zips → sources.
+
+    Folders are searched by :func:`cityweaver.io.files.folder_files`: their ``.gml`` files
+    first (in path order), then the members of their zips, zip by zip.
+    """
     out: list[GMLSource] = []
     for raw in inputs:
         p = Path(raw)
         if not p.exists():
             raise InputError("no such file or folder", raw)
         if p.is_dir():
-            files = sorted(str(f) for f in p.rglob("*") if f.is_file()
-                           and f.suffix.lower() == ".gml")
-            zips = sorted(f for f in p.rglob("*.zip") if f.is_file())
+            found = folder_files(p, (".gml", ".zip"))
+            files = [f for f in found if f.lower().endswith(".gml")]
+            zips = sorted(Path(f) for f in found if f.lower().endswith(".zip"))
             if not files and not zips:
                 raise InputError("folder has no CityGML (.gml) or zip file", raw)
             out += [_file_source(Path(f), found=True) for f in _prefer_bldg(files)]

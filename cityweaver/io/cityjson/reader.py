@@ -17,11 +17,19 @@ from typing import IO, Any
 
 import numpy as np
 
-from cityweaver.io.features import Feature, epsg_from_url
+from cityweaver.io.features import Feature
 from cityweaver.io.cityjson.writer import map_boundaries
 from cityweaver.errors import InputError
 
 SUPPORTED_VERSIONS = ("1.0", "1.1", "2.0")
+
+
+def epsg_from_url(url: str | None) -> int | None:
+    """Parse the EPSG code out of a CityJSON referenceSystem (1.x urn or 2.0 url forms)."""
+    if not url:
+        return None
+    tail = url.rstrip("/").replace("::", ":").split("/")[-1].split(":")[-1]
+    return int(tail) if tail.isdigit() else None
 
 
 def _collect_indices(boundaries: Any, out: list[int]) -> None:

@@ -22,24 +22,13 @@ from typing import IO, Any, Self
 import numpy as np
 import orjson
 
+from cityweaver.geo.crs import is_geographic
 from cityweaver.io.atomic import atomic_output
-from cityweaver.io.features import Feature, FeatureStream, crs_url
+from cityweaver.io.features import Feature, FeatureStream
 
 CITYJSON_VERSION = "2.0"
 METRIC_SCALE = 0.001
 GEOGRAPHIC_SCALE = (1e-8, 1e-8, 0.001)
-
-
-def _is_geographic(epsg: int | None) -> bool:
-    if epsg is None:
-        return False
-    from pyproj import CRS
-    from pyproj.exceptions import CRSError
-
-    try:
-        return CRS.from_epsg(epsg).is_geographic
-    except CRSError:  # unknown code: treat as projected metres
-        return False
 
 
 def map_boundaries(boundaries: Any, index: np.ndarray) -> Any:
@@ -49,6 +38,11 @@ def map_boundaries(boundaries: Any, index: np.ndarray) -> Any:
             return index[np.asarray(boundaries, dtype=np.int64)].tolist()
         return [map_boundaries(b, index) for b in boundaries]
     return boundaries
+
+
+def crs_url(epsg: int) -> str:
+    """The CityJSON 2.0 form of a CRS reference."""
+    return f"https://www.opengis.net/def/crs/EPSG/0/{epsg}"
 
 
 class _NotPlain(Exception):
@@ -295,7 +289,7 @@ class CityJSONWriter:
         return out
 
     def _start(self, first_vertices: np.ndarray) -> None:
-        geographic = _is_geographic(self.epsg)
+        geographic = is_geographic(self.epsg)
         self._scale = np.array(GEOGRAPHIC_SCALE if geographic else (METRIC_SCALE,) * 3)
         if len(first_vertices):
             step = 1.0 if geographic else 1000.0
