@@ -158,7 +158,8 @@ def vertex_components(n: int, edges: np.ndarray) -> np.ndarray:
 
 
 # construction --------------------------------------------------------------------------------
-def _snap(vertices: np.ndarray, used: np.ndarray, snap: float) -> tuple[np.ndarray, np.ndarray]:
+def snap_points(vertices: np.ndarray, used: np.ndarray, snap: float
+                ) -> tuple[np.ndarray, np.ndarray]:
     """Merge the used vertices on a ``snap`` grid; returns (new vertices, old → new index)."""
     remap = np.full(len(vertices), -1, np.int64)
     if len(used) == 0:
@@ -291,7 +292,7 @@ def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_
     """Mesh of an already flattened SurfaceSet (indices into ``vertices``)."""
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
     used = np.unique(ss.ring_verts) if len(ss.ring_verts) else np.zeros(0, np.int64)
-    mesh_v, remap = _snap(vertices, used, snap)
+    mesh_v, remap = snap_points(vertices, used, snap)
     clean = clean_rings(ss, remap)
     faces, fpoly = triangulate_rings(mesh_v, clean.ring_verts, clean.ring_len, clean.ring_poly,
                                      ss.n_polys)

@@ -31,14 +31,21 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geometry.mesh import BUILDING_TYPES, CLASSIFY, SNAP_TOLERANCE, _snap, lod_value
+from cityweaver.geometry.mesh import BUILDING_TYPES, CLASSIFY, SNAP_TOLERANCE, lod_value, snap_points
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES
+from cityweaver.geometry.tjunctions import (
+    T_JUNCTION_TOL,
+    Splits,
+    edge_splits,
+    ring_edges,
+    split_rings,
+)
 from cityweaver.geometry.triangulate import newell_normals
 
-# m: a vertex this close to an unpaired edge, and at least this far from its ends, lies on it.
-# val3dity's snap tolerance: inserting such a vertex moves the polygon by no more than the
-# snapping of vertices does; a vertex farther off leaves a sliver opening, which is filled.
-T_JUNCTION_TOL = SNAP_TOLERANCE
+# T_JUNCTION_TOL (m): a vertex this close to an unpaired edge, and at least this far from its
+# ends, lies on it. val3dity's snap tolerance: inserting such a vertex moves the polygon by no
+# more than the snapping of vertices does; a vertex farther off leaves a sliver opening, which
+# is filled.
 Polygon = list[np.ndarray]  # exterior ring first, then holes; vertex ids, no closing repeat
 
 
@@ -56,14 +63,6 @@ class ShellRepair:
         return bool(self.t_junctions or self.filled)
 
 
-def ring_edges(polygons: list[Polygon]) -> np.ndarray:
-    """Directed edges (k, 2) of every ring, each ring closed (last → first)."""
-    rings = [r for p in polygons for r in p if len(r) >= 2]
-    if not rings:
-        return np.zeros((0, 2), np.int64)
-    return np.concatenate([np.stack([r, np.roll(r, -1)], axis=1) for r in rings]).astype(np.int64)
-
-
 def unpaired_edges(edges: np.ndarray) -> np.ndarray:
     """The directed edges whose undirected edge occurs once (boundary of an opening)."""
     if len(edges) == 0:
@@ -74,41 +73,13 @@ def unpaired_edges(edges: np.ndarray) -> np.ndarray:
 
 
 def t_junction_splits(points: np.ndarray, edges: np.ndarray, tol: float = T_JUNCTION_TOL
-                      ) -> dict[tuple[int, int], np.ndarray]:
+                      ) -> Splits:
     """(a, b) → the vertices to insert between a and b, in order from a, for every unpaired
-    edge that has endpoints of other unpaired edges lying on it (within ``tol`` of its
-    interior). Only such vertices count: a T-junction leaves both sides unpaired."""
+    edge that has endpoints of other unpaired edges lying on it (the rule of
+    :mod:`cityweaver.geometry.tjunctions`). Only such vertices count: a T-junction leaves
+    both sides unpaired."""
     open_e = unpaired_edges(edges)
-    if len(open_e) == 0:
-        return {}
-    cand = np.unique(open_e)
-    a, b = points[open_e[:, 0]], points[open_e[:, 1]]
-    ab = b - a
-    ln2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-18)
-    rel = points[cand][None, :, :] - a[:, None, :]                     # (k, c, 3)
-    t = np.einsum("kcj,kj->kc", rel, ab) / ln2[:, None]
-    dist = np.linalg.norm(rel - t[..., None] * ab[:, None, :], axis=2)
-    inner = tol / np.sqrt(ln2)[:, None]  # closer to an end it would have been snapped to it
-    on = (dist <= tol) & (t > inner) & (t < 1 - inner)
-    on &= (cand[None, :] != open_e[:, :1]) & (cand[None, :] != open_e[:, 1:])
-    out: dict[tuple[int, int], np.ndarray] = {}
-    for k in np.flatnonzero(on.any(axis=1)).tolist():
-        sel = np.flatnonzero(on[k])
-        out[(int(open_e[k, 0]), int(open_e[k, 1]))] = cand[sel[np.argsort(t[k, sel])]]
-    return out
-
-
-def _insert(ring: np.ndarray, splits: dict[tuple[int, int], np.ndarray]) -> np.ndarray:
-    """The ring with the split vertices inserted; none the ring has already (it would touch
-    itself there)."""
-    have = set(ring.tolist())
-    parts = []
-    for a, b in zip(ring.tolist(), np.roll(ring, -1).tolist()):
-        parts.append([a])
-        new = [v for v in splits.get((a, b), ()) if v not in have]
-        parts.append(new)
-        have.update(new)
-    return np.array([v for p in parts for v in p], np.int64)
+    return edge_splits(points, open_e, np.unique(open_e), tol)
 
 
 def split_t_junctions(points: np.ndarray, polygons: list[Polygon], tol: float = T_JUNCTION_TOL,
@@ -118,12 +89,8 @@ def split_t_junctions(points: np.ndarray, polygons: list[Polygon], tol: float = 
     until nothing changes, at most ``rounds`` times."""
     inserted = 0
     for _ in range(rounds):
-        splits = t_junction_splits(points, ring_edges(polygons), tol)
-        if not splits:
-            break
-        before = sum(len(r) for p in polygons for r in p)
-        polygons = [[_insert(r, splits) for r in p] for p in polygons]
-        added = sum(len(r) for p in polygons for r in p) - before
+        open_e = unpaired_edges(ring_edges(polygons))
+        polygons, added = split_rings(points, polygons, open_e, np.unique(open_e), tol)
         if added == 0:
             break
         inserted += added
@@ -254,7 +221,7 @@ def repair_geometry(geometry: dict[str, Any], vertices: np.ndarray, snap: float 
     used = np.unique(np.array([v for sh in shells for s in sh for r in s for v in r], np.int64))
     if len(used) == 0:
         return g, 0, []
-    pts, remap = _snap(np.asarray(vertices, np.float64), used, snap)
+    pts, remap = snap_points(np.asarray(vertices, np.float64), used, snap)
     original = np.zeros(len(pts), np.int64)
     original[remap[used[::-1]]] = used[::-1]  # the first original vertex of each snapped one
     values = _shell_values(g)

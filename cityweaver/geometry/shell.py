@@ -1,12 +1,13 @@
-"""Turn generated surfaces back into a CityJSON ``Solid`` with Roof/Wall/Ground semantics.
+"""Solids as planar polygons with a surface type (:class:`Shell`), and their CityJSON form.
 
 Both generators end here: the procedural baselines hand over planar polygons directly, the
-model hands over triangles (decoded tokens). Triangles are snapped to the building's footprint
-and ground (the model's floor is quantised; the input footprint is exact), welded, and
-coplanar neighbours of the same surface type are merged back into one polygon wherever the
-merged region is bounded by a single loop, so the output keeps the look of a hand-made LoD2.0
-model (a roof plane is one polygon, not dozens of triangles) without ever producing a polygon
-that would make the solid invalid (holes and pinched regions stay triangulated).
+model hands over triangles (decoded tokens, already snapped to the footprint by
+:mod:`cityweaver.generate.candidates`). Triangles are welded, and coplanar neighbours of the
+same surface type are merged back into one polygon wherever the merged region is bounded by a
+single loop, so the output keeps the look of a hand-made LoD2.0 model (a roof plane is one
+polygon, not dozens of triangles) without ever producing a polygon that would make the solid
+invalid (holes and pinched regions stay triangulated). :func:`solid_geometry` writes a shell
+as a CityJSON ``Solid`` with Roof/Wall/Ground semantics.
 """
 
 from __future__ import annotations
@@ -19,10 +20,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-# The values fixed by docs/ARCHITECTURE.md for BuildingMesh.face_type.
-SURFACE_GROUND, SURFACE_WALL, SURFACE_ROOF, SURFACE_OTHER = 0, 1, 2, 3
-SEMANTIC_NAMES = {SURFACE_GROUND: "GroundSurface", SURFACE_WALL: "WallSurface",
-                  SURFACE_ROOF: "RoofSurface"}
+from cityweaver.geometry.surfaces import SEMANTIC_NAMES
+from cityweaver.geometry.tjunctions import ring_edges, split_rings
 
 WELD_TOL = 1e-3      # metres: below the writer's millimetre quantum, vertices are one vertex
 PLANE_ANGLE_TOL = 1e-4  # 1 - cos(angle) under which two triangles count as coplanar
@@ -44,10 +43,6 @@ class Shell:
     def add(self, rings: list[list[int]], surface_type: int) -> None:
         self.polygons.append(rings)
         self.types.append(surface_type)
-
-    @property
-    def n_triangles_hint(self) -> int:
-        return sum(len(r[0]) - 2 for r in self.polygons)
 
 
 def weld(vertices: np.ndarray, tol: float = WELD_TOL) -> tuple[np.ndarray, np.ndarray]:
@@ -93,82 +88,17 @@ def fix_t_junctions(shell: Shell, tol: float = WELD_TOL) -> Shell:
     """Insert every vertex that lies on the inside of a ring edge into that edge.
 
     Two faces that meet along an edge must share its vertices for the shell to be closed
-    (val3dity 302/303); generated faces often meet a neighbour's vertex mid-edge.
+    (val3dity 302/303); generated faces often meet a neighbour's vertex mid-edge. Every
+    vertex is tested against every edge, by :mod:`cityweaver.geometry.tjunctions`' rule; a
+    vertex a ring has already is inserted again (the callers reject such a face).
     """
-    v = shell.vertices
-    new_polys: list[list[list[int]]] = []
-    for rings in shell.polygons:
-        new_rings = []
-        for ring in rings:
-            out: list[int] = []
-            for k, a in enumerate(ring):
-                b = ring[(k + 1) % len(ring)]
-                out.append(a)
-                out.extend(_on_segment(v, a, b, tol))
-            new_rings.append(out)
-        new_polys.append(new_rings)
-    return Shell(v, new_polys, list(shell.types))
-
-
-def _on_segment(v: np.ndarray, a: int, b: int, tol: float) -> list[int]:
-    """Indices of vertices strictly inside segment a-b (within ``tol``), ordered from a to b."""
-    pa, pb = v[a], v[b]
-    d = pb - pa
-    length2 = float(d @ d)
-    if length2 <= tol * tol:
-        return []
-    t = (v - pa) @ d / length2
-    closest = pa + np.outer(t, d)
-    dist = np.linalg.norm(v - closest, axis=1)
-    inside = (t > 0) & (t < 1) & (dist < tol)
-    inside[[a, b]] = False
-    idx = np.nonzero(inside)[0]
-    # not the endpoints themselves (after welding nothing else coincides with them)
-    ends = np.linalg.norm(v[idx] - pa, axis=1) > tol
-    ends &= np.linalg.norm(v[idx] - pb, axis=1) > tol
-    idx = idx[ends]
-    return idx[np.argsort(t[idx])].tolist()
+    rings = [[np.asarray(r, np.int64) for r in p] for p in shell.polygons]
+    split, _ = split_rings(shell.vertices, rings, ring_edges(rings),
+                           np.arange(len(shell.vertices)), tol, repeats=True)
+    return Shell(shell.vertices, [[r.tolist() for r in p] for p in split], list(shell.types))
 
 
 # --- triangles (model output) -> shell -----------------------------------------------------
-
-def snap_to_footprint(vertices: np.ndarray, footprint_xy: np.ndarray, ground_z: float,
-                      xy_tol: float, z_tol: float) -> np.ndarray:
-    """Move vertices onto the exact footprint corners and the ground plane.
-
-    ``footprint_xy`` (k, 2) are the footprint's ring vertices. A vertex within ``xy_tol`` of
-    a corner takes that corner's x, y; a vertex within ``z_tol`` of the ground takes ground_z.
-    The tolerances are the tokenizer's quantisation step, so only rounding noise is removed.
-    """
-    v = np.array(vertices, dtype=np.float64, copy=True).reshape(-1, 3)
-    if len(v) and len(footprint_xy):
-        d = np.linalg.norm(v[:, None, :2] - footprint_xy[None, :, :2], axis=2)
-        near = d.argmin(axis=1)
-        hit = d[np.arange(len(v)), near] <= xy_tol
-        v[hit, :2] = footprint_xy[near[hit], :2]
-        rest = np.flatnonzero(~hit)
-        if len(rest):
-            v[rest, :2] = _onto_edges(v[rest, :2], footprint_xy[:, :2], xy_tol)
-    low = np.abs(v[:, 2] - ground_z) <= z_tol
-    v[low, 2] = ground_z
-    return v
-
-
-def _onto_edges(xy: np.ndarray, ring: np.ndarray, tol: float) -> np.ndarray:
-    """Points within ``tol`` of a ring edge projected onto it (walls stand on the footprint)."""
-    a = ring
-    d = np.roll(ring, -1, axis=0) - ring
-    len2 = np.maximum((d * d).sum(axis=1), 1e-18)
-    t = np.clip(((xy[:, None, :] - a[None]) * d[None]).sum(axis=2) / len2, 0.0, 1.0)
-    proj = a[None] + t[..., None] * d[None]
-    dist = np.linalg.norm(xy[:, None, :] - proj, axis=2)
-    k = dist.argmin(axis=1)
-    rows = np.arange(len(xy))
-    out = xy.copy()
-    near = dist[rows, k] <= tol
-    out[near] = proj[rows[near], k[near]]
-    return out
-
 
 def triangle_normals(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit normals and areas of triangles (zero normal for degenerate ones)."""
@@ -269,15 +199,6 @@ def solid_geometry(shell: Shell, offset: int = 0, lod: str = "2.0") -> dict[str,
         "semantics": {"surfaces": [{"type": SEMANTIC_NAMES[t]} for t in present],
                       "values": [values]},
     }
-
-
-def shell_stats(shell: Shell) -> dict[str, int]:
-    """Counts for reports and tests: polygons per type, vertices."""
-    out = {SEMANTIC_NAMES.get(t, "Other"): 0 for t in (0, 1, 2)}
-    for t in shell.types:
-        out[SEMANTIC_NAMES.get(t, "Other")] = out.get(SEMANTIC_NAMES.get(t, "Other"), 0) + 1
-    out["vertices"] = len(shell.vertices)
-    return out
 
 
 def is_closed(shell: Shell) -> bool:

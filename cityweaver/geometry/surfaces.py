@@ -9,6 +9,9 @@ lists is the only per-surface Python loop; everything after works on the flat ar
 - per polygon: ``poly_solid``, ``poly_shell``, ``poly_face`` (its index in its shell or in the
   MultiSurface, as val3dity reports it), ``poly_sem`` (index into ``semantics.surfaces``, -1 if
   none) and ``poly_type`` (SURFACE_* code from the semantics, -1 if none).
+
+The ``SURFACE_*`` codes defined here are the only surface-type codes of the package: meshes,
+shells, tokens (their face groups) and evaluation all use them.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ SURFACE_NAMES = {SURFACE_GROUND: "ground", SURFACE_WALL: "wall", SURFACE_ROOF: "
                  SURFACE_OTHER: "other"}
 SEMANTIC_CODES = {"GroundSurface": SURFACE_GROUND, "WallSurface": SURFACE_WALL,
                   "RoofSurface": SURFACE_ROOF}
+SEMANTIC_NAMES = {code: name for name, code in SEMANTIC_CODES.items()}  # what a Shell writes
 
 SURFACE_TYPES = ("MultiSurface", "CompositeSurface")
 SOLID_TYPES = ("Solid",)
