@@ -44,6 +44,7 @@ from cityweaver.geometry import CLASSIFY, SNAP_TOLERANCE, BuildingMesh
 from cityweaver.geometry.footprint import footprints as _footprints
 from cityweaver.geometry.mesh import FaceGeometry, vertex_components
 from cityweaver.geometry.surfaces import SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.tjunctions import T_JUNCTION_TOL, on_edge
 
 CONSTANTS: dict[str, Any] = {
     "combination": "geometric mean of r_aa, r_fv, r_oe",
@@ -60,7 +61,7 @@ CONSTANTS: dict[str, Any] = {
     "oe_smoothing": 0.01,  # r_oe = (T_in + δ) / (T_bldg + δ): more protruding parts rank lower
     "factor_floor": 1e-3,  # factors floored in the geometric means: one 0 does not hide the rest
     "snap_m": SNAP_TOLERANCE,
-    "tjunction_tol_m": SNAP_TOLERANCE,
+    "tjunction_tol_m": T_JUNCTION_TOL,
     "classification": {**CLASSIFY, "rule": "semantics; else ground = downward faces at the lowest "
                        "level, facade = other faces touching the ground ring, roof = upward "
                        "faces above it (cityweaver.geometry.mesh)"},
@@ -132,14 +133,7 @@ def _split_open_edges(m: _Meshes, tol: float) -> tuple[np.ndarray, np.ndarray]:
     v = m.vertices
     mo = mesh_of_edge[counts == 1]
     pe, pc = _near_pairs(v, open_e, mo, np.unique(open_e), m.mesh_of_vertex, tol)
-    a, b, p = v[open_e[pe, 0]], v[open_e[pe, 1]], v[pc]
-    ab = b - a
-    ll = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-300)
-    t = np.einsum("ij,ij->i", p - a, ab) / ll
-    foot = a + t[:, None] * ab - p
-    d2 = np.einsum("ij,ij->i", foot, foot)
-    length = np.sqrt(ll)
-    on = (d2 <= tol * tol) & (t * length > tol) & ((1 - t) * length > tol)
+    on, t = on_edge(v[open_e[pe, 0]], v[open_e[pe, 1]], v[pc], tol)
     hit_e, hit_v, hit_t = pe[on], pc[on], t[on]
     segs = open_e
     if len(hit_e):  # each split edge becomes the chain a, its vertices by t, b
@@ -238,11 +232,6 @@ def _r_fv(m: _Meshes) -> np.ndarray:
     total = m.per_mesh(mo, area)
     ok = facade_tilt_deg(m.face_normals[wall]) <= CONSTANTS["fv_tol_deg"]
     return np.where(total > 0, m.per_mesh(mo[ok], area[ok]) / np.where(total > 0, total, 1), 1.0)
-
-
-def outside_distance(xy: np.ndarray, fp: BaseGeometry) -> np.ndarray:
-    """Horizontal distance of each point outside ``fp`` (0 inside or on its boundary)."""
-    return outside_distances(xy, np.zeros(len(xy), np.int64), [fp])
 
 
 def outside_distances(xy: np.ndarray, which: np.ndarray, fps: list[BaseGeometry | None]

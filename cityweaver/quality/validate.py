@@ -41,16 +41,17 @@ from cityweaver.geometry.mesh import (
     mesh_from_triangles,
     snap_groups,
 )
-from cityweaver.geometry.surfaces import MESH_TYPES, MULTISOLID_TYPES, SOLID_TYPES
+from cityweaver.geometry.surfaces import MESH_TYPES, SurfaceSet
 from cityweaver.quality import bmqi
-from cityweaver.quality.checks import (
+from cityweaver.quality.checks import check_geometries
+from cityweaver.quality.records import (
     DESCRIPTIONS,
     IMPLEMENTED,
     NOT_IMPLEMENTED,
     PLANARITY_D2P_TOL,
     PLANARITY_N_TOL,
     GeometryCheck,
-    check_geometries,
+    surface_path,
 )
 
 LOD2_DESCRIPTIONS = {1001: "LOD2_FACADE_TILTED", 1002: "LOD2_OUTSIDE_FOOTPRINT",
@@ -125,9 +126,7 @@ def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
 
 def _finding(chk: GeometryCheck, code: int, p: int, gtype: str, info: str, value: float
              ) -> None:
-    from cityweaver.quality.checks import _where
-
-    where, path = _where(chk.surfaces, p, gtype)
+    where, path = surface_path(chk.surfaces, p, gtype)
     chk.errors.append({"code": code, "description": LOD2_DESCRIPTIONS[code], "id": where,
                        "info": info, "surface": path, "value": round(float(value), 4)})
 
@@ -215,8 +214,6 @@ def _building_meshes(features: list[Any], min_lod: float,
 
 def _combined_mesh(parts: list[dict[str, Any]], merged: np.ndarray, remap: np.ndarray) -> Any:
     """One mesh of several parts' triangles, their vertices ``remap``-ped onto ``merged``."""
-    from cityweaver.geometry.surfaces import SurfaceSet
-
     v_off = np.cumsum([0] + [len(p["vertices"]) for p in parts])
     p_off = np.cumsum([0] + [p["rings"].n_polys for p in parts])
     faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off)])]
@@ -347,94 +344,8 @@ def build_report(reports: list[FeatureReport], params: dict[str, Any], skipped: 
     }
 
 
-# annotation ------------------------------------------------------------------------------------
-def _values_shape(geom: dict[str, Any], flat: list[int | None]) -> Any:
-    """Re-nest per-polygon semantic values like the geometry's boundaries."""
-    it = iter(flat)
-    b = geom.get("boundaries") or []
-    gtype = geom.get("type")
-    if gtype in SOLID_TYPES:
-        return [[next(it) for _ in shell] for shell in b]
-    if gtype in MULTISOLID_TYPES:
-        return [[[next(it) for _ in shell] for shell in solid] for solid in b]
-    return [next(it) for _ in b]
-
-
-def _round(x: float) -> float | None:
-    return None if not np.isfinite(x) else round(float(x), 3)
-
-
-def _annotate_geometry(geom: dict[str, Any], chk_sem: np.ndarray, meas: dict[str, np.ndarray]
-                       ) -> dict[str, Any]:
-    """A copy of the geometry whose semantic surfaces carry cw_tilt_deg / cw_outside_footprint_m.
-
-    Surfaces are split so that every polygon has its own semantic object (CityJSON shares them
-    between polygons), unless some surface has parent/children links, which splitting would
-    break; then each shared surface gets the maximum over its polygons.
-    """
-    sem = geom.get("semantics")
-    if not sem or not sem.get("surfaces"):
-        return geom
-    surfaces = sem["surfaces"]
-    g = dict(geom)
-    tilt, outside = meas["tilt_deg"], meas["outside_m"]
-    linked = any(("parent" in s or "children" in s) for s in surfaces)
-    if linked:
-        new = [dict(s) for s in surfaces]
-        for si in range(len(new)):
-            sel = chk_sem == si
-            if sel.any():
-                t = np.nanmax(tilt[sel]) if np.isfinite(tilt[sel]).any() else np.nan
-                if np.isfinite(t):
-                    new[si]["cw_tilt_deg"] = _round(t)
-                new[si]["cw_outside_footprint_m"] = _round(outside[sel].max())
-        g["semantics"] = {**sem, "surfaces": new}
-        return g
-    new, flat = [], []
-    for p, si in enumerate(chk_sem.tolist()):
-        if si < 0 or si >= len(surfaces):
-            flat.append(None)
-            continue
-        s = dict(surfaces[si])
-        if np.isfinite(tilt[p]):
-            s["cw_tilt_deg"] = _round(tilt[p])
-        s["cw_outside_footprint_m"] = _round(outside[p])
-        flat.append(len(new))
-        new.append(s)
-    g["semantics"] = {"surfaces": new, "values": _values_shape(geom, flat)}
-    return g
-
-
-def annotate_feature(feature: Any, rep: FeatureReport | None) -> Any:
-    """A copy of the feature with cw_* attributes on its buildings and semantic surfaces."""
-    if rep is None:
-        return feature
-    from cityweaver.geometry.surfaces import flatten_geometry
-
-    objects = {oid: dict(obj) for oid, obj in feature.city_objects.items()}
-    root = objects[feature.id]
-    attrs = dict(root.get("attributes") or {})
-    if rep.bmqi is not None:
-        attrs.update(cw_bmqi=round(rep.bmqi.bmqi, 4), cw_r_aa=round(rep.bmqi.r_aa, 4),
-                     cw_r_fv=round(rep.bmqi.r_fv, 4), cw_r_oe=round(rep.bmqi.r_oe, 4))
-    attrs["cw_errors"] = rep.codes
-    root["attributes"] = attrs
-    for (oid, gi), meas in rep.measures.items():
-        obj = objects[oid]
-        if oid != feature.id:
-            a = dict(obj.get("attributes") or {})
-            a["cw_errors"] = rep.object_codes(oid)
-            obj["attributes"] = a
-        geoms = list(obj["geometry"])
-        ss = flatten_geometry(geoms[gi])
-        geoms[gi] = _annotate_geometry(geoms[gi], ss.poly_sem, meas)
-        obj["geometry"] = geoms
-    return type(feature)(feature.id, objects, feature.vertices)
-
-
 __all__ = [
     "FeatureReport",
-    "annotate_feature",
     "build_report",
     "parameters",
     "validate_feature",
