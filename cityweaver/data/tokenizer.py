@@ -1,4 +1,4 @@
-"""Building meshes ↔ token sequences (paper §3.2.1, ``../shared/DESIGN.md`` "Tokens").
+"""Building meshes ↔ token sequences (paper §3.2.1; ``docs/ARCHITECTURE.md`` "Tokens").
 
 A building is a list of triangles in metres. Each coordinate is normalised per axis into
 [-0.95, 0.95] by a per-building :class:`NormBox` (footprint bounding box in x/y, ground..top in
@@ -31,12 +31,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
+import mapbox_earcut
 import numpy as np
+
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_OTHER, SURFACE_ROOF, SURFACE_WALL
 
 PAD, BOS, EOS, SEP = 0, 1, 2, 3
 N_SPECIAL = 4
-# face groups, equal to cityweaver.geometry's SURFACE_* codes
-GROUND, WALL, ROOF, OTHER = 0, 1, 2, 3
+# face groups: the surface codes of cityweaver.geometry.surfaces
+GROUND, WALL, ROOF, OTHER = SURFACE_GROUND, SURFACE_WALL, SURFACE_ROOF, SURFACE_OTHER
 # which part of a decoded sequence a triangle came from
 PART_FLOOR, PART_GENERATED = 0, 1
 
@@ -151,10 +154,14 @@ class MeshTokenizer:
     def from_config(cls, cfg: dict[str, Any]) -> MeshTokenizer:
         return cls(bins=int(cfg.get("bins", 128)), mode=str(cfg.get("mode", "axis")))
 
+    def bin_size(self, box: NormBox) -> np.ndarray:
+        """One quantisation step per axis in metres, in ``box``: the only place the step is
+        derived (snapping tolerances of generation are multiples of it)."""
+        return 2.0 / (self.bins - 1) * (box.hi - box.lo) / (NORM_HI - NORM_LO)
+
     def half_bin(self, box: NormBox) -> np.ndarray:
         """Half a quantisation step per axis in metres: the round-trip error bound."""
-        step = 2.0 / (self.bins - 1)
-        return step / 2 * (box.hi - box.lo) / (NORM_HI - NORM_LO)
+        return self.bin_size(box) / 2
 
     # ----- quantisation ------------------------------------------------------------------
     def quantise(self, u: np.ndarray) -> np.ndarray:
@@ -320,8 +327,6 @@ def footprint_triangles(footprint: Any) -> np.ndarray:
 
 
 def _earcut(poly: Any) -> np.ndarray:
-    import mapbox_earcut
-
     rings = [np.asarray(poly.exterior.coords)[:-1, :2]]
     rings += [np.asarray(r.coords)[:-1, :2] for r in poly.interiors]
     verts = np.concatenate(rings)

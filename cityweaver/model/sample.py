@@ -25,7 +25,7 @@ exactly as it would alone. Constraints applied to the logits at every step:
 
 Finished rows are dropped from the batch (and from the KV cache) as they end.
 
-``precision`` picks the arithmetic of the one-token steps (see :data:`PRECISIONS`): ``fp32``
+``precision`` picks the arithmetic of the one-token steps (see :data:`STEP_PRECISIONS`): ``fp32``
 (default, the model's own logits), ``bf16`` (fastest for batches of rows), ``int8`` or ``int4``
 weight-only (fastest at one row per step); the reduced ones change the logits slightly, so the
 samples of a seed differ from fp32's, while every constraint above holds the same way.
@@ -40,17 +40,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from cityweaver.model.transformer import (
-    BOS,
-    EOS,
-    N_SLOTS,
-    N_SPECIAL,
-    PAD,
-    PRECISIONS,
-    SEP,
-    KVCache,
-    MeshGenerator,
-)
+from cityweaver.data.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP
+from cityweaver.model.transformer import N_SLOTS, STEP_PRECISIONS, KVCache, MeshGenerator
 
 DEFAULT_IMAGE = 64
 
@@ -162,8 +153,8 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
     only). ``precision`` is that of the cached one-token steps, ``area_balance`` the closure
     constraint's relative tolerance (module docstring; None = off).
     """
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    if precision not in STEP_PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, not {precision!r}")
     if precision != "fp32" and not use_cache:
         raise ValueError("reduced precision is a property of the KV-cache step: use_cache=True")
     model.eval()
@@ -353,8 +344,8 @@ def teacher_forced(model: MeshGenerator, sequences: Sequence[np.ndarray],
     What a reduced precision costs is measured with it: cross-entropy and accuracy of these
     logits against the sequence, per precision. Rows are batched by length.
     """
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, not {precision!r}")
+    if precision not in STEP_PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, not {precision!r}")
     model.eval()
     device = next(model.parameters()).device
     seqs = [np.asarray(q, dtype=np.int64).reshape(-1) for q in sequences]

@@ -12,7 +12,7 @@ written with plain functional calls on tensors gathered once per cache and run b
 no-ops, per-call position tables and Python calls is as large as the matrix-vector products
 themselves).
 
-The step runs in one of :data:`PRECISIONS`, chosen per cache (``new_cache(length, precision)``):
+The step runs in one of :data:`STEP_PRECISIONS`, chosen per cache (``new_cache(length, precision)``):
 ``fp32`` is the module path's arithmetic; ``bf16`` (bf16 weights and activations in the
 matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
 (weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
@@ -36,6 +36,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cityweaver.data.tokenizer import N_SPECIAL, SEP
+from cityweaver.model.encoders import build_encoder
 from cityweaver.model.step import (
     BlockTensors,
     StepLinear,
@@ -44,9 +46,8 @@ from cityweaver.model.step import (
 )
 
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
-from cityweaver.data.tokenizer import BOS, EOS, N_SPECIAL, PAD, SEP  # noqa: F401
 
-PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
+STEP_PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
@@ -264,9 +265,9 @@ class MeshDecoder(nn.Module):
 
     def new_cache(self, length: int | None = None, precision: str = "fp32") -> KVCache:
         """An empty cache for sequences of at most ``length`` tokens (default max_len), whose
-        :meth:`decode_step` runs in ``precision`` (one of :data:`PRECISIONS`)."""
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
+        :meth:`decode_step` runs in ``precision`` (one of :data:`STEP_PRECISIONS`)."""
+        if precision not in STEP_PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, "
                              f"not {precision!r}")
         dtype = torch.float32 if precision == "fp32" else torch.bfloat16
         cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len),
@@ -395,8 +396,6 @@ class MeshGenerator(nn.Module):
 
     def __init__(self, cfg: ModelConfig, encoder: nn.Module | None = None) -> None:
         super().__init__()
-        from cityweaver.model.encoders import build_encoder
-
         self.cfg = cfg
         self.meta: dict[str, Any] = {}  # config.json of a loaded checkpoint
         self.encoder = encoder if encoder is not None else build_encoder(cfg.image_encoder,

@@ -19,308 +19,49 @@ logs and saves.
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
 import json
 import math
 import os
 import shutil
-import sys
 import time
-from collections.abc import Iterator
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 
+from cityweaver import log
+from cityweaver.data.tokenizer import PAD, MeshTokenizer
 from cityweaver.errors import InputError
 from cityweaver.model.checkpoint import (
     config_by_name,
+    load_model,
     load_optimizer,
     read_config,
     save_model,
     save_optimizer,
     write_json,
 )
+from cityweaver.model.device import resolve_device
 from cityweaver.model.encoders import parse_encoder_option
-from cityweaver.data.tokenizer import N_SPECIAL, MeshTokenizer
-from cityweaver.model.transformer import PAD, MeshGenerator, ModelConfig
+from cityweaver.model.transformer import MeshGenerator, ModelConfig
+from cityweaver.train.batches import (
+    Batch,
+    BatchStream,
+    load_split,
+    read_manifest,
+    usable_indices,
+)
+from cityweaver.train.losses import axis_frequency_baseline, contrastive_loss, evaluate, lm_loss
+from cityweaver.train.settings import (
+    TrainSettings,
+    autocast,
+    lambda_at,
+    lr_at,
+    resolve_precision,
+)
 
 
-@dataclass
-class TrainSettings:
-    """Everything that decides a run; stored in config.json and checked on --resume."""
-
-    config: str = "tiny"
-    steps: int | None = None
-    epochs: float | None = None
-    batch_size: int = 16
-    grad_accum: int = 1
-    lr: float = 1e-4
-    min_lr: float = 1e-5
-    warmup: int = 100
-    weight_decay: float = 0.1
-    grad_clip: float = 1.0
-    lambda_max: float = 0.5
-    lambda_min: float = 0.1
-    nce_temperature: float = 0.07
-    eval_every: int = 100
-    save_every: int = 100
-    log_every: int = 10
-    max_eval: int = 512
-    seed: int = 0
-    device: str = "auto"
-    image_encoder: str = "cnn"
-    use_images: bool = True
-    augment: bool = False
-    max_train_len: int | None = None
-    threads: int = 2
-    precision: str = "auto"
-    init: str | None = None  # a trained model directory to start from (fresh optimizer)
-    overrides: dict[str, Any] = field(default_factory=dict)
-
-
-# ----- data ------------------------------------------------------------------------------
-
-
-class Batch:
-    """Right-padded token batch plus images, on a device."""
-
-    def __init__(self, samples: list[Any], device: torch.device, use_images: bool) -> None:
-        lens = [len(s.tokens) for s in samples]
-        t = max(lens)
-        toks = np.zeros((len(samples), t), dtype=np.int64)
-        for i, s in enumerate(samples):
-            toks[i, : lens[i]] = s.tokens
-        self.tokens = torch.from_numpy(toks).to(device)
-        self.images = torch.from_numpy(np.stack([np.asarray(s.image) for s in samples])).to(device)
-        has = np.array([bool(s.has_image) for s in samples]) & use_images
-        self.has_image = torch.from_numpy(has).to(device)
-        prompt = torch.tensor([int(s.prompt_len) for s in samples], device=device)
-        pos = torch.arange(1, t, device=device)
-        # target j+1 counts when it is past the prompt and not padding
-        self.mask = (pos[None, :] >= prompt[:, None]) & (self.tokens[:, 1:] != PAD)
-        self.n_tokens = int(self.mask.sum())
-
-
-def load_split(dataset_dir: Path, split: str, augment: bool = False,
-               unified_bins: int | None = None) -> Any:
-    """The dataset module's split. Augmentation (random z rotation) draws from the torch RNG,
-    which the checkpoint saves, so a resumed run still repeats the same rotations.
-    ``unified_bins``: the split of an axis-mode dataset seen through :class:`UnifiedView`."""
-    from cityweaver.data.dataset import load_split as ds_load
-
-    ds = ds_load(dataset_dir, split, augment=augment)
-    return ds if unified_bins is None else UnifiedView(ds, unified_bins)
-
-
-def axis_to_unified(ids: torch.Tensor | np.ndarray, bins: int) -> Any:
-    """Axis-mode token ids (``4 + axis·bins + q``) → unified ids (``4 + q``), specials kept.
-
-    The one place an axis-mode dataset becomes the MeshXL-style unified vocabulary, so a
-    unified model trains on exactly the sequences (same triangles, same order) an axis model
-    sees; only the coordinate ids lose their axis offset."""
-    coord = ids >= N_SPECIAL
-    return ids * ~coord + (N_SPECIAL + (ids - N_SPECIAL) % bins) * coord
-
-
-class UnifiedView:
-    """A split of an axis-mode dataset whose samples carry unified token ids (on access, after
-    any augmentation, which decodes with the dataset's own axis tokenizer)."""
-
-    def __init__(self, ds: Any, bins: int) -> None:
-        self.ds, self.bins = ds, int(bins)
-        self.tokenizer = MeshTokenizer(self.bins, "unified")
-
-    def __len__(self) -> int:
-        return len(self.ds)
-
-    def __getitem__(self, i: int) -> Any:
-        s = self.ds[i]
-        return dataclasses.replace(s, tokens=axis_to_unified(s.tokens, self.bins))
-
-
-def read_manifest(dataset_dir: Path) -> tuple[dict[str, Any], str]:
-    """manifest.json and its sha256 (recorded in the checkpoint config)."""
-    path = dataset_dir / "manifest.json"
-    try:
-        raw = path.read_bytes()
-        return json.loads(raw), hashlib.sha256(raw).hexdigest()
-    except FileNotFoundError as e:
-        raise InputError("not a dataset directory (no manifest.json)", path=str(dataset_dir)) from e
-    except json.JSONDecodeError as e:
-        raise InputError(f"manifest.json is not valid JSON: {e.msg}", path=str(path),
-                         line=e.lineno) from e
-
-
-def usable_indices(ds: Any, max_len: int) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of samples that fit ``max_len`` (longer ones are skipped) and their lengths."""
-    lens = np.array([len(ds[i].tokens) for i in range(len(ds))], dtype=np.int64)
-    keep = np.flatnonzero((lens <= max_len) & (lens >= 3))
-    return keep, lens[keep]
-
-
-def epoch_batches(keep: np.ndarray, lens: np.ndarray, batch: int, seed: int,
-                  epoch: int) -> list[np.ndarray]:
-    """Batches of one epoch: shuffled, then sorted by length within chunks of 32 batches
-    (less padding), then the batches shuffled again; pure function of (seed, epoch)."""
-    rng = np.random.default_rng([seed, epoch])
-    perm = rng.permutation(len(keep))
-    chunk = batch * 32
-    ordered = []
-    for c in range(0, len(perm), chunk):
-        part = perm[c:c + chunk]
-        ordered.append(part[np.argsort(lens[part], kind="stable")])
-    perm = np.concatenate(ordered)
-    n = len(perm) // batch  # at least 1: BatchStream refuses a batch larger than the split
-    batches = [keep[perm[i * batch:(i + 1) * batch]] for i in range(n)]
-    order = rng.permutation(n)
-    return [batches[i] for i in order]
-
-
-class BatchStream:
-    """Micro-batch number k → sample indices, deterministic across runs and resumes."""
-
-    def __init__(self, keep: np.ndarray, lens: np.ndarray, batch: int, seed: int) -> None:
-        if len(keep) < batch:  # an epoch would hold no batch (and divmod by 0 below)
-            raise InputError(f"--batch-size {batch} is larger than the {len(keep)} usable "
-                             f"training samples; use --batch-size {max(len(keep), 1)} or less")
-        self.keep, self.lens, self.batch, self.seed = keep, lens, batch, seed
-        self._cache: dict[int, list[np.ndarray]] = {}
-        self.per_epoch = len(keep) // batch
-
-    def __call__(self, k: int) -> np.ndarray:
-        epoch, pos = divmod(k, self.per_epoch)
-        if epoch not in self._cache:
-            self._cache = {epoch: epoch_batches(self.keep, self.lens, self.batch, self.seed,
-                                                epoch)}
-        return self._cache[epoch][pos]
-
-
-# ----- loss --------------------------------------------------------------------------------
-
-
-def lm_loss(logits: torch.Tensor, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean CE over mesh tokens and the number of correctly predicted ones."""
-    lg = logits[:, :-1][batch.mask].float()
-    tgt = batch.tokens[:, 1:][batch.mask]
-    ce = F.cross_entropy(lg, tgt)
-    return ce, (lg.argmax(-1) == tgt).sum()
-
-
-def contrastive_loss(model: MeshGenerator, hidden: torch.Tensor, memory: torch.Tensor,
-                     batch: Batch, temperature: float) -> torch.Tensor:
-    """Symmetric InfoNCE between pooled decoder states and pooled image tokens (rows with an
-    image only; zero when fewer than two such rows)."""
-    rows = batch.has_image
-    if int(rows.sum()) < 2:
-        return hidden.new_zeros(())
-    m = batch.mask[rows].unsqueeze(-1).to(hidden.dtype)
-    h = (hidden[rows][:, :-1] * m).sum(1) / m.sum(1).clamp_min(1.0)
-    t = F.normalize(model.text_proj(h).float(), dim=-1)
-    i = F.normalize(model.image_proj(memory[rows].mean(1)).float(), dim=-1)
-    logits = t @ i.T / temperature
-    target = torch.arange(len(t), device=t.device)
-    return 0.5 * (F.cross_entropy(logits, target) + F.cross_entropy(logits.T, target))
-
-
-def lr_at(step: int, total: int, s: TrainSettings) -> float:
-    """Linear warm-up to ``lr``, then cosine decay to ``min_lr`` at ``total``."""
-    if step < s.warmup:
-        return s.lr * (step + 1) / s.warmup
-    progress = min(1.0, (step - s.warmup) / max(1, total - s.warmup))
-    return s.min_lr + 0.5 * (s.lr - s.min_lr) * (1.0 + math.cos(math.pi * progress))
-
-
-def lambda_at(step: int, total: int, s: TrainSettings) -> float:
-    """λ of the cross-modal term: linear from lambda_max to lambda_min (both in [0.1, 0.5])."""
-    frac = min(1.0, step / max(1, total - 1))
-    lam = s.lambda_max + (s.lambda_min - s.lambda_max) * frac
-    return min(max(lam, min(s.lambda_min, s.lambda_max)), max(s.lambda_min, s.lambda_max))
-
-
-# ----- evaluation ------------------------------------------------------------------------
-
-
-@torch.no_grad()
-def evaluate(model: MeshGenerator, ds: Any, idx: np.ndarray, s: TrainSettings,
-             device: torch.device) -> dict[str, float]:
-    """Token-weighted validation CE and next-token accuracy over (at most max_eval) samples."""
-    was = model.training
-    model.eval()
-    idx = idx[: s.max_eval]
-    tot_loss = tot_ok = tot_n = 0.0
-    for c in range(0, len(idx), s.batch_size):
-        b = Batch([ds[int(i)] for i in idx[c:c + s.batch_size]], device, s.use_images)
-        with _autocast(device, s.precision):
-            logits, _, _ = model(b.tokens, b.images, b.has_image)
-        ce, ok = lm_loss(logits, b)
-        tot_loss += float(ce) * b.n_tokens
-        tot_ok += float(ok)
-        tot_n += b.n_tokens
-    model.train(was)
-    return {"val_loss": tot_loss / max(tot_n, 1), "val_acc": tot_ok / max(tot_n, 1),
-            "val_tokens": int(tot_n)}
-
-
-def axis_frequency_baseline(train: Any, train_idx: np.ndarray, val: Any,
-                            val_idx: np.ndarray) -> float:
-    """Accuracy of the unconditional baseline that predicts, at each mesh position, the most
-    frequent training token of that position's slot (x/y/z of vertex 1–3, or EOS at a face
-    boundary) — what a model that ignores footprint and image could reach by counting."""
-    def slots(ds: Any, idx: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-        for i in idx:
-            s = ds[int(i)]
-            tgt = np.asarray(s.tokens, dtype=np.int64)[int(s.prompt_len):]
-            yield tgt, np.arange(len(tgt)) % 9
-
-    size = 1 + max(int(np.asarray(train[int(i)].tokens).max()) for i in train_idx)
-    counts = np.zeros((9, size), dtype=np.int64)
-    for tgt, slot in slots(train, train_idx):
-        np.add.at(counts, (slot, tgt), 1)
-    best = counts.argmax(1)
-    ok = n = 0
-    for tgt, slot in slots(val, val_idx):
-        ok += int((best[slot] == tgt).sum())  # (a val token beyond `size` simply misses)
-        n += len(tgt)
-    return ok / max(n, 1)
-
-
-# ----- the run -------------------------------------------------------------------------------
-
-
-PRECISIONS = ("auto", "fp32", "bf16")
-
-
-def resolve_precision(name: str, device: torch.device) -> str:
-    """``auto`` is bf16 autocast wherever the hardware computes bf16 natively (CUDA; CPUs
-    with AVX512-BF16/AMX, where it trains ~1.9x faster than fp32 at the same loss), else
-    fp32 — bf16 emulated on an older CPU would be slower than fp32."""
-    if name not in PRECISIONS:
-        raise InputError(f"--precision must be one of {', '.join(PRECISIONS)}, not {name!r}")
-    if name != "auto":
-        return name
-    if device.type == "cuda" or torch.ops.mkldnn._is_mkldnn_bf16_supported():
-        return "bf16"
-    return "fp32"
-
-
-def _autocast(device: torch.device, precision: str):
-    return torch.autocast(device.type, dtype=torch.bfloat16,
-                          enabled=resolve_precision(precision, device) == "bf16")
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise InputError("--device cuda but no CUDA device is available")
-    if name not in ("cpu", "cuda"):
-        raise InputError(f"--device must be auto, cpu or cuda, not {name!r}")
-    return torch.device(name)
 
 
 class Dist:
@@ -355,10 +96,6 @@ def write_json_lines(path: Path, lines: list[str]) -> None:
     os.replace(tmp, path)
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def _fmt_eta(sec: float) -> str:
     sec = int(sec)
     return f"{sec // 3600}h{sec // 60 % 60:02d}m" if sec >= 3600 else f"{sec // 60}m{sec % 60:02d}s"
@@ -372,7 +109,7 @@ class Trainer:
         self.s, self.dist = s, Dist()
         self.dataset_dir, self.run_dir = Path(dataset_dir), Path(run_dir)
         torch.set_num_threads(max(1, s.threads))
-        self.device = self.dist.init(pick_device(s.device))
+        self.device = self.dist.init(torch.device(resolve_device(s.device)))
         self.manifest, self.manifest_hash = read_manifest(self.dataset_dir)
         self.resume_from = self._find_resume() if resume else None
         if self.resume_from is not None:
@@ -454,7 +191,7 @@ class Trainer:
     def _find_resume(self) -> Path | None:
         latest = self.run_dir / "latest.json"
         if not latest.is_file():
-            _log(f"cityweaver train: no checkpoint in {self.run_dir}, starting from scratch")
+            log.info(f"cityweaver train: no checkpoint in {self.run_dir}, starting from scratch")
             return None
         return self.run_dir / json.loads(latest.read_text())["dir"]
 
@@ -500,8 +237,6 @@ class Trainer:
     def _load_init(self, d: Path) -> None:
         """Start from a trained model's weights (``--init``): a longer or second schedule on
         the same architecture, with a fresh optimizer, step count and learning-rate schedule."""
-        from cityweaver.model.checkpoint import load_model
-
         init = load_model(d, device=self.device)
         theirs, ours = init.cfg.to_dict(), self.cfg.to_dict()
         if theirs != ours:
@@ -509,7 +244,7 @@ class Trainer:
             raise InputError(f"--init model has another architecture than --config ({diff})",
                              path=str(d))
         self.model.load_state_dict(init.state_dict())
-        _log(f"cityweaver train: starting from the weights of {d} "
+        log.info(f"cityweaver train: starting from the weights of {d} "
              f"(its step {init.meta.get('step', '?')})")
 
     def _load_checkpoint(self, d: Path) -> None:
@@ -525,7 +260,7 @@ class Trainer:
             torch.cuda.set_rng_state(rng["cuda"], self.device)
         self.step = int(meta["step"])
         self._trim_metrics()
-        _log(f"cityweaver train: resumed from {d} at step {self.step}")
+        log.info(f"cityweaver train: resumed from {d} at step {self.step}")
 
     def _trim_metrics(self) -> None:
         """Drop metrics logged after the checkpoint (the killed run's lost steps)."""
@@ -553,7 +288,7 @@ class Trainer:
             k = (self.step * s.grad_accum + a) * self.dist.world + self.dist.rank
             b = Batch([self.train_ds[int(i)] for i in self.batches(k)], self.device,
                       s.use_images)
-            with _autocast(self.device, s.precision):
+            with autocast(self.device, s.precision):
                 logits, hidden, memory = self.net(b.tokens, b.images, b.has_image)
                 ce, ok = lm_loss(logits, b)
                 nce = contrastive_loss(self.model, hidden, memory, b, s.nce_temperature)
@@ -574,7 +309,7 @@ class Trainer:
         s = self.s
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
-            _log(f"cityweaver train: {self.cfg.name} ({self.model.num_parameters() / 1e6:.2f} M "
+            log.info(f"cityweaver train: {self.cfg.name} ({self.model.num_parameters() / 1e6:.2f} M "
                  f"params) on {self.device} "
                  f"({resolve_precision(s.precision, self.device)}), {len(self.train_idx)} train / {len(self.val_idx)} "
                  f"val samples, {self.total} steps, batch {s.batch_size}×{s.grad_accum}"
@@ -587,7 +322,7 @@ class Trainer:
             ev["step"] = 0
             self.log_metrics(ev)
             if self.dist.main:
-                _log(f"step 0 val_loss {ev['val_loss']:.4f} val_acc {ev['val_acc']:.4f}")
+                log.info(f"step 0 val_loss {ev['val_loss']:.4f} val_acc {ev['val_acc']:.4f}")
         while self.step < self.total:
             rec = self.train_step()
             seen += rec["tokens"]
@@ -601,7 +336,7 @@ class Trainer:
                         "grad_norm": rec["grad_norm"], "tokens_per_s": tps, "elapsed_s": el}
                 self.log_metrics(last)
                 if self.dist.main:
-                    _log(f"step {self.step}/{self.total} loss {rec['loss']:.4f} "
+                    log.info(f"step {self.step}/{self.total} loss {rec['loss']:.4f} "
                          f"(ce {rec['ce']:.4f} nce {rec['nce']:.3f}) lr {rec['lr']:.2e} "
                          f"{tps:.0f} tok/s ETA {_fmt_eta(eta)}")
             if self.step % s.eval_every == 0 or self.step == self.total:
@@ -609,7 +344,7 @@ class Trainer:
                 ev["step"] = self.step
                 self.log_metrics(ev)
                 if self.dist.main:
-                    _log(f"step {self.step} val_loss {ev['val_loss']:.4f} "
+                    log.info(f"step {self.step} val_loss {ev['val_loss']:.4f} "
                          f"val_acc {ev['val_acc']:.4f}")
                 last.update(ev)
             if self.step % s.save_every == 0 or self.step == self.total:
@@ -618,7 +353,7 @@ class Trainer:
             base = axis_frequency_baseline(self.train_ds, self.train_idx, self.val_ds,
                                            self.val_idx)
             self.log_metrics({"step": self.step, "baseline_val_acc": base})
-            _log(f"unconditional baseline (most frequent token per triangle slot): "
+            log.info(f"unconditional baseline (most frequent token per triangle slot): "
                  f"val_acc {base:.4f}")
             last["baseline_val_acc"] = base
         self.dist.close()
