@@ -17,7 +17,6 @@ and ones with courtyards get flat roofs, as LoD2 city models mostly do for such 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,39 +24,18 @@ import shapely
 from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.polygon import orient
 
-from cityweaver.geometry.shell import (
-    SURFACE_GROUND,
-    SURFACE_ROOF,
-    SURFACE_WALL,
-    Shell,
-    compact,
-    fix_t_junctions,
-)
+from cityweaver.generate.methods import Method
+from cityweaver.generate.options import RoofParams
+from cityweaver.generate.scoring import Outcome, safe_score
+from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.extrude import add_walls, prism, ring_coords
+from cityweaver.geometry.shell import Shell, compact, fix_t_junctions
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF
 
 ROOF_SHAPES = ("auto", "hip", "gable", "flat")
 MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
 MIN_AREA = 0.05  # square metres: smaller footprints (slivers) get no solid
 MIN_HOLE = 1.0  # square metres: smaller courtyards are dropped
-
-
-@dataclass(frozen=True)
-class RoofParams:
-    """Choices of the procedural baseline (all exposed on the command line).
-
-    ``max_area`` and ``max_corners``: above them a roof is flat (large or complex footprints
-    are mostly flat-roofed in PLATEAU and elsewhere). ``min_eave``: the eave is kept at least
-    this high (and at least ``min_eave_share`` of the height); the pitch is lowered if needed,
-    and a roof flatter than ``min_pitch_deg`` is built flat.
-    """
-
-    pitch_deg: float = 30.0
-    shape: str = "auto"
-    max_area: float = 400.0
-    max_corners: int = 8
-    min_eave: float = 2.0
-    min_eave_share: float = 0.5
-    min_pitch_deg: float = 5.0
-    gable_aspect: float = 1.3
 
 
 class FootprintError(ValueError):
@@ -102,46 +80,6 @@ def _drop_bad_holes(poly: Polygon) -> Polygon:
             continue
         keep.append(r)
     return Polygon(poly.exterior.coords, [k.coords for k in keep])
-
-
-def _ring(coords) -> np.ndarray:
-    """Ring coordinates as (k, 2) without the closing repeat."""
-    a = np.asarray(coords, dtype=np.float64)[:, :2]
-    return a[:-1] if len(a) > 1 and np.allclose(a[0], a[-1]) else a
-
-
-def _walls(shell: Shell, bottom: list[int], top: list[list[int]]) -> None:
-    """Wall polygons between a bottom ring and, per edge, the top vertices from a to b.
-
-    ``top[k]`` lists the vertex ids along the top of edge k, from its start to its end
-    (two for a plain quad, more where a gable or T-junction rises above the edge).
-    """
-    n = len(bottom)
-    for k in range(n):
-        a, b = bottom[k], bottom[(k + 1) % n]
-        shell.add([[a, b, *reversed(top[k])]], SURFACE_WALL)
-
-
-def extrude(footprint: Polygon, ground_z: float, top_z: float) -> Shell:
-    """LoD1 block: floor, flat roof and walls (holes included)."""
-    rings = [_ring(footprint.exterior.coords)] + [_ring(r.coords) for r in footprint.interiors]
-    verts: list[np.ndarray] = []
-    ids_lo: list[list[int]] = []
-    ids_hi: list[list[int]] = []
-    base = 0
-    for r in rings:
-        n = len(r)
-        verts += [np.c_[r, np.full(n, ground_z)], np.c_[r, np.full(n, top_z)]]
-        ids_lo.append(list(range(base, base + n)))
-        ids_hi.append(list(range(base + n, base + 2 * n)))
-        base += 2 * n
-    shell = Shell(np.vstack(verts))
-    shell.add([list(reversed(ids_lo[0]))] + [list(reversed(r)) for r in ids_lo[1:]], SURFACE_GROUND)
-    shell.add(ids_hi, SURFACE_ROOF)
-    for lo, hi in zip(ids_lo, ids_hi):
-        n = len(lo)
-        _walls(shell, lo, [[hi[k], hi[(k + 1) % n]] for k in range(n)])
-    return shell
 
 
 def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
@@ -192,7 +130,7 @@ def choose_shape(footprint: Polygon, params: RoofParams) -> str:
     """Which roof the footprint gets: 'hip', 'gable' or 'flat'."""
     if params.shape == "flat":
         return "flat"
-    ring = _ring(footprint.exterior.coords)
+    ring = ring_coords(footprint.exterior.coords)
     if footprint.interiors or footprint.area > params.max_area or len(ring) > params.max_corners:
         return "flat"
     if not is_convex(ring):
@@ -209,7 +147,7 @@ def choose_shape(footprint: Polygon, params: RoofParams) -> str:
 def pitched_roof(footprint: Polygon, ground_z: float, height: float, shape: str,
                  params: RoofParams) -> Shell | None:
     """Hip or gable roof, ridge at ``ground_z + height``; None if too flat (or no skeleton)."""
-    ring = _ring(footprint.exterior.coords)
+    ring = ring_coords(footprint.exterior.coords)
     if not is_convex(ring):
         return skeleton_roof(ring, ground_z, height, params)
     active = np.ones(len(ring), dtype=bool)
@@ -244,7 +182,7 @@ def _assemble_pitched(ring: np.ndarray, faces: list[tuple[int, np.ndarray]], n: 
            for k in range(k_ring)]
     shell = Shell(verts)
     shell.add([list(reversed(range(k_ring)))], SURFACE_GROUND)
-    _walls(shell, list(range(k_ring)), [t.tolist() for t in top])
+    add_walls(shell, list(range(k_ring)), [t.tolist() for t in top])
     for ids in roof_ids:
         shell.add([ids], SURFACE_ROOF)
     return fix_t_junctions(compact(shell))
@@ -343,7 +281,7 @@ def skeleton_roof(ring: np.ndarray, ground_z: float, height: float,
     shell = Shell(np.vstack([np.c_[ring, np.full(k, ground_z)], np.c_[ring, np.full(k, eave)],
                              np.c_[v[:, :2], eave + slope * v[:, 2]]]))
     shell.add([list(reversed(range(k)))], SURFACE_GROUND)
-    _walls(shell, list(range(k)), [[k + i, k + (i + 1) % k] for i in range(k)])
+    add_walls(shell, list(range(k)), [[k + i, k + (i + 1) % k] for i in range(k)])
     for face in roof_faces:
         shell.add([[i + 2 * k for i in _upward(v, face)]], SURFACE_ROOF)
     shell = fix_t_junctions(compact(shell))
@@ -396,16 +334,55 @@ def procedural_shell(footprint: Polygon, ground_z: float, height: float,
         shell = pitched_roof(poly, ground_z, height, shape, params)
         if shell is not None:
             return shell, shape
-    return compact(extrude(poly, ground_z, ground_z + height)), "flat"
+    return compact(prism(poly, ground_z, ground_z + height)), "flat"
 
 
 def lod1_shell(footprint: Polygon, ground_z: float, height: float) -> Shell:
     """Plain extrusion of the footprint to ``height`` (the ``--method lod1`` baseline)."""
     poly = clean_footprint(footprint)
     _check_height(height)
-    return compact(extrude(poly, ground_z, ground_z + height))
+    return compact(prism(poly, ground_z, ground_z + height))
 
 
 def _check_height(height: float) -> None:
     if height is None or not math.isfinite(height) or height <= 0.1:
         raise FootprintError(f"no usable height ({height!r} m)")
+
+
+class _Baseline(Method):
+    """A non-learned method: one solid per building from its footprint and height, scored."""
+
+    def shell(self, b: BuildingInput) -> Shell:
+        raise NotImplementedError
+
+    def run(self, inputs: list[BuildingInput], epsg: int | None, chunk: int) -> list[Outcome]:
+        return [self.outcome(b) for b in inputs]
+
+    def outcome(self, b: BuildingInput) -> Outcome:
+        """The building's solid and its scores, or why there is none."""
+        try:
+            shell = self.shell(b)
+        except FootprintError as e:
+            return Outcome(None, self.name, message=str(e))
+        out = Outcome(shell, self.name, rounds=0)
+        if self.options.score:
+            out.bmqi, out.errors = safe_score(shell, clean_footprint(b.footprint), b.object_id)
+        return out
+
+
+class ProceduralMethod(_Baseline):
+    """``--method procedural``: hip, gable or flat roofs (the model's fallback too)."""
+
+    name = "procedural"
+
+    def shell(self, b: BuildingInput) -> Shell:
+        return procedural_shell(b.footprint, b.ground_z, b.height, self.options.roof)[0]
+
+
+class LoD1Method(_Baseline):
+    """``--method lod1``: the footprint extruded to the height."""
+
+    name = "lod1"
+
+    def shell(self, b: BuildingInput) -> Shell:
+        return lod1_shell(b.footprint, b.ground_z, b.height)
