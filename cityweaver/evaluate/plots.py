@@ -9,8 +9,8 @@
   building by RMSE.
 
 matplotlib is a dependency, imported only here and only when a figure is drawn (so other
-commands do not pay for its import), through its object API with the Agg canvas (no pyplot state, no display needed). Figure
-sizes are fixed (``SIZES``, pixels) so that reports lay out the same every time.
+commands do not pay for its import), through its object API with the Agg canvas (no
+pyplot state, no display needed). Figure sizes are fixed (``SIZES``, pixels) so that reports lay out the same every time.
 """
 
 from __future__ import annotations
@@ -23,6 +23,8 @@ from typing import Any
 import numpy as np
 
 from cityweaver.errors import InputError
+from cityweaver.evaluate.matching import generated_mesh
+from cityweaver.io.atomic import atomic_output
 
 DPI = 100
 SIZES = {"map": (900, 900), "histogram": (900, 500), "renders": (900, 1200)}  # pixels
@@ -48,8 +50,6 @@ def _figure(kind: str) -> Any:
 
 def _save(fig: Any, path: Path) -> str:
     """Save atomically at the fixed size (no tight bounding box: sizes stay as declared)."""
-    from cityweaver.io.atomic import atomic_output
-
     with atomic_output(path, "wb") as fh:
         fig.savefig(fh, format="png", dpi=DPI)
     return str(path)
@@ -181,8 +181,6 @@ def _pick_best_median_worst(pairs: Sequence[dict[str, Any]]) -> list[tuple[str, 
 
 def renders(ev: Any, path: Path) -> str:
     """Ground truth (left) beside generated (right) for the best, median and worst buildings."""
-    from cityweaver.evaluate import generated_mesh
-
     fig = _figure("renders")
     picks = _pick_best_median_worst(ev.pairs())
     for i, (label, row) in enumerate(picks):
