@@ -1,4 +1,4 @@
-"""What every command shares: turning library errors into one-line messages and exit codes."""
+"""What every command shares: ``-q``, progress lines, library errors as one-line messages."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ from typing import Any
 
 import click
 
+from cityweaver import log
 from cityweaver.errors import InputError
 
 EXIT_OK, EXIT_INVALID, EXIT_USAGE = 0, 1, 2
@@ -45,6 +46,16 @@ class Progress:
                 more = self._extra() if self._extra else ""
                 click.echo(f"{self._label}: {n} buildings so far, {n / (now - start):.1f} "
                            f"buildings/s{more}", err=True)
+
+
+def quiet_option(help_text: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``-q/--quiet``: the command's own summary off, and the library's warnings and progress
+    lines too (:func:`cityweaver.log.set_quiet`, set before the command runs)."""
+    def silence(ctx: click.Context, param: click.Parameter, value: bool) -> bool:
+        log.set_quiet(value)
+        return value
+
+    return click.option("-q", "--quiet", is_flag=True, help=help_text, callback=silence)
 
 
 def fail(message: str) -> None:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, handle_errors
+from cityweaver.cli.common import EXIT_INVALID, handle_errors, quiet_option
+from cityweaver.data.build import BuildOptions, build_dataset
 
 
 @click.command("dataset")
@@ -36,7 +37,7 @@ from cityweaver.cli.common import EXIT_INVALID, handle_errors
               type=click.Choice(["shell", "strict", "minimal"]),
               help="Which validator errors skip a building: shell/solid errors (3xx-4xx), "
                    "any error, or none (only the minimal volume check; fastest).")
-@click.option("-q", "--quiet", is_flag=True, help="No progress or summary on stderr.")
+@quiet_option("No progress, warnings or summary on stderr.")
 @handle_errors
 def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_crs: str | None,
             max_faces: int | None, max_len: int, split: float, bins: int, mode: str, image_size: int, margin: float,
@@ -51,22 +52,14 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
       cityweaver dataset data/samples --images tiles -o ds
       cityweaver dataset ../shared/corpus/plateau ../shared/corpus/cityjson -o ds --max-faces 150
     """
-    import warnings
-
-    from cityweaver.data.dataset import BuildOptions, build_dataset
-
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
                         max_len=max_len, split=split, bins=bins, mode=mode,
                         image_size=image_size, margin=margin, mask_outside=mask_outside,
                         validate=validate_mode,
                         progress=not quiet)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        m = build_dataset(list(inputs), out_dir, opts)
+    m = build_dataset(list(inputs), out_dir, opts)
     c = m["counts"]
     if not quiet:
-        for w in caught[:20]:
-            click.echo(f"cityweaver: warning: {w.message}", err=True)
         per = ", ".join(f"{s} {v['train']}+{v['val']}" for s, v in sorted(c["per_source"].items()))
         skipped = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in m["skipped"].items() if v)
         click.echo(f"dataset: {c['train']} train + {c['val']} val samples ({per}); "

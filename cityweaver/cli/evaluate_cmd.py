@@ -7,7 +7,10 @@ import sys
 import click
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors
-from cityweaver.evaluate import SAMPLES, SEED
+from cityweaver.evaluate import plots
+from cityweaver.evaluate.matching import evaluate as evaluate_files
+from cityweaver.evaluate.metrics import SAMPLES, SEED, STATUS_ERROR, STATUS_NO_MESH_GENERATED
+from cityweaver.evaluate.report import markdown_report, write_json, write_text
 
 
 @click.command("evaluate")
@@ -43,20 +46,16 @@ def evaluate(generated, ground_truth, report, json_path, plots_dir, samples, see
 
     Exit codes: 0 evaluated, 1 some buildings could not be measured, 2 bad input.
     """
-    from cityweaver import evaluate as ev_mod
-
-    ev = ev_mod.evaluate([generated], list(ground_truth), method=label, samples=samples,
-                         seed=seed)
+    ev = evaluate_files([generated], list(ground_truth), method=label, samples=samples,
+                        seed=seed)
     figures: list[str] = []
     if plots_dir:
-        from cityweaver.evaluate import plots
-
         figures = plots.evaluation_figures({ev.method: ev}, plots_dir)
-    text = ev_mod.markdown_report(ev, figures)
+    text = markdown_report(ev, figures)
     if report:
-        ev_mod.write_text(report, text)
+        write_text(report, text)
     if json_path:
-        ev_mod.write_json(json_path, ev)
+        write_json(json_path, ev)
     if not report and not json_path:
         click.echo(text, nl=False)
     s = ev.summary()["overall"]
@@ -64,5 +63,5 @@ def evaluate(generated, ground_truth, report, json_path, plots_dir, samples, see
     click.echo(f"cityweaver: evaluated {s['pairs']} of {s['ground_truth']} ground-truth "
                f"buildings ({ev.method}); statuses {s['status']}; mean RMSE "
                + (f"{rmse:.3f} m" if rmse is not None else "n/a"), err=True)
-    broken = sum(s["status"].get(k, 0) for k in (ev_mod.STATUS_ERROR, ev_mod.STATUS_NO_MESH_GENERATED))
+    broken = sum(s["status"].get(k, 0) for k in (STATUS_ERROR, STATUS_NO_MESH_GENERATED))
     sys.exit(EXIT_INVALID if broken else EXIT_OK)

@@ -6,7 +6,19 @@ import sys
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, handle_errors
+from cityweaver import log
+from cityweaver.cli.common import (
+    EXIT_INVALID,
+    EXIT_OK,
+    EXIT_USAGE,
+    Progress,
+    handle_errors,
+    quiet_option,
+)
+from cityweaver.generate import METHODS, GenerateOptions, ModelUnavailable, RoofParams
+from cityweaver.generate import generate_stream
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.inputs import open_buildings
 
 
 @click.command("generate")
@@ -17,7 +29,7 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
               help="Checkpoint folder (default: the shipped cityweaver/models/default/).")
 @click.option("-o", "--output", default=None, help="Output file (default: stdout).")
 @click.option("--seq", is_flag=True, help="Write CityJSONSeq (one feature per line).")
-@click.option("--method", type=click.Choice(["model", "procedural", "lod1"]), default=None,
+@click.option("--method", type=click.Choice(METHODS), default=None,
               help="model (default when a model is available), procedural or lod1.")
 @click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True,
               help="Sampling rounds per building before keeping the best candidate.")
@@ -57,7 +69,7 @@ from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, Progress, h
 @click.option("--jobs", "-j", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Worker processes (each loads the model once); about N times faster on N "
                    "cores.")
-@click.option("--quiet", "-q", is_flag=True, help="No progress lines or per-building warnings.")
+@quiet_option("No progress lines or per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, simplify,
              candidates, bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device,
@@ -76,19 +88,11 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
     Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
     (procedural used instead), 2 bad input or an unusable --model.
     """
-    from cityweaver.io.cityjson import write_stream
-    from cityweaver.generate import (
-        GenerateOptions,
-        ModelUnavailable,
-        generate_stream,
-    )
-    from cityweaver.generate.baselines import RoofParams
-    from cityweaver.io.inputs import open_buildings
-
     options = GenerateOptions(max_rounds=max_rounds, patience=patience, simplify=simplify,
                               candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
-                              temperature=temperature, replace_lods=replace_lods, device=device, seed=seed,
+                              temperature=temperature, replace_lods=replace_lods,
+                              device=device, seed=seed,
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
@@ -101,16 +105,12 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
             click.echo(f"cityweaver: error: {e}", err=True)
             sys.exit(EXIT_USAGE)
         # no explicit choice: say clearly that the baseline is used instead, and exit 1
-        click.echo(f"cityweaver: warning: {e}; generating with --method procedural instead "
-                   "(exit code 1)", err=True)
+        log.warn(f"{e}; generating with --method procedural instead (exit code 1)")
         gen = generate_stream(open_buildings(list(inputs)), method="procedural", options=options)
         fell_back = True
     else:
         fell_back = False
-    if quiet:
-        gen.warn = lambda msg: None
-    gen.quiet = quiet
-    if images and gen.runner is None:
+    if images and gen.options.method != "model":
         click.echo("cityweaver: note: --images is only used by --method model", err=True)
     s = gen.summary
     write_stream(gen if quiet else Progress(

@@ -8,7 +8,9 @@ from typing import Any
 
 import click
 
-from cityweaver.cli.common import Progress, handle_errors
+from cityweaver.cli.common import Progress, handle_errors, quiet_option
+from cityweaver.io.citygml import read_citygml
+from cityweaver.io.cityjson import write_stream
 
 
 def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> list[str]:
@@ -42,8 +44,6 @@ def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> li
         lines.append(f"non-building city objects skipped {stats['other_objects']}")
     if stats.get("warnings"):
         lines.append(f"warnings {stats['warnings']}")
-    for msg in stats.get("warning_messages", []):
-        lines.append(f"warning: {msg}")
     rate = stats["buildings"] / seconds if seconds > 0 else 0.0
     lines.append(f"done in {seconds:.1f} s ({rate:.0f} buildings/s, {mb / max(seconds, 1e-9):.1f}"
                  f" MB/s)")
@@ -63,7 +63,7 @@ def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> li
                    "y=northing), projected input kept; keep: input CRS; EPSG:N: reproject.")
 @click.option("--crs-override", default=None, metavar="EPSG:N",
               help="Use this CRS for the input instead of its srsName (unknown or missing).")
-@click.option("-q", "--quiet", is_flag=True, help="No progress lines or summary on stderr.")
+@quiet_option("No progress lines, warnings or summary on stderr.")
 @handle_errors
 def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, crs: str,
             crs_override: str | None, quiet: bool) -> None:
@@ -75,9 +75,6 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
       cityweaver import 13100_tokyo23-ku_2022_citygml_1_op.zip --seq > tokyo.city.jsonl
       cityweaver import LoD2_32_360_5641_1_NW.gml --lod 2 -o nrw.city.json
     """
-    from cityweaver.io.citygml import read_citygml
-    from cityweaver.io.cityjson import write_stream
-
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)
     write_stream(stream if quiet else Progress(stream, "import"), output, seq=seq)

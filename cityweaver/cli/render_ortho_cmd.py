@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, handle_errors
+from cityweaver.cli.common import EXIT_INVALID, handle_errors, quiet_option
+from cityweaver.imagery.render import render_ortho as run_render
 
 
 @click.command("render-ortho")
@@ -16,7 +17,7 @@ from cityweaver.cli.common import EXIT_INVALID, handle_errors
 @click.option("--format", "fmt", default="jpg", show_default=True,
               type=click.Choice(["jpg", "png"]), help="Tile image format.")
 @click.option("--seed", default=0, show_default=True, type=int, help="Seed of the noise.")
-@click.option("-q", "--quiet", is_flag=True, help="No summary on stderr.")
+@quiet_option("No summary, progress or warnings on stderr.")
 @handle_errors
 def render_ortho(inputs: tuple[str, ...], out_dir: str, gsd: float, fmt: str, seed: int,
                  quiet: bool) -> None:
@@ -31,9 +32,7 @@ def render_ortho(inputs: tuple[str, ...], out_dir: str, gsd: float, fmt: str, se
       cityweaver render-ortho data/samples -o tiles
       cityweaver render-ortho osaka.city.json -o tiles --gsd 0.5 --format png
     """
-    from cityweaver.imagery.render import render_ortho as run
-
-    s = run(list(inputs), out_dir, gsd=gsd, fmt=fmt, seed=seed, progress=not quiet)
+    s = run_render(list(inputs), out_dir, gsd=gsd, fmt=fmt, seed=seed, progress=not quiet)
     if not quiet:
         mpx = s.pixels / 1e6
         click.echo(f"render-ortho: {len(s.tiles)} tiles ({mpx:.1f} Mpx at {gsd} m) from "

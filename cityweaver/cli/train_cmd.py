@@ -8,6 +8,8 @@ import os
 import click
 
 from cityweaver.cli.common import handle_errors
+from cityweaver.train.settings import TrainSettings
+from cityweaver.train.trainer import train as run_training
 
 
 @click.command("train")
@@ -64,9 +66,6 @@ def train(dataset_dir: str, run_dir: str, config: str, steps: int | None, epochs
       cityweaver train data/ds -o runs/tiny2 --init runs/tiny --steps 3000 --lr 3e-4
       torchrun --nproc_per_node 4 -m cityweaver train data/ds -o runs/base --config base
     """
-    from cityweaver.train.trainer import TrainSettings
-    from cityweaver.train.trainer import train as run_training
-
     settings = TrainSettings(config=config, steps=steps, epochs=epochs, batch_size=batch_size,
                              grad_accum=grad_accum, lr=lr, min_lr=min_lr, warmup=warmup,
                              eval_every=eval_every, save_every=save_every, log_every=log_every,

@@ -10,7 +10,13 @@ from typing import Any
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors
+from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors, quiet_option
+from cityweaver.io.atomic import atomic_output
+from cityweaver.io.cityjson import CityJSONWriter
+from cityweaver.io.inputs import open_buildings
+from cityweaver.quality import bmqi
+from cityweaver.quality.annotate import annotate_feature
+from cityweaver.quality.validate import build_report, parameters, validate_stream
 
 
 def summary_lines(report: dict[str, Any], seconds: float, worst: int = 5) -> list[str]:
@@ -58,7 +64,7 @@ def summary_lines(report: dict[str, Any], seconds: float, worst: int = 5) -> lis
               help="error: exit 1 when a building is invalid; never: exit 0 anyway.")
 @click.option("--min-lod", default=2.0, show_default=True, type=float,
               help="Validate geometries of this LoD and above (1 for LoD1 checks).")
-@click.option("-q", "--quiet", is_flag=True, help="No summary on stderr.")
+@quiet_option("No summary or warnings on stderr.")
 @handle_errors
 def validate(input_: str, report_path: str | None, output: str | None, tilt_tol: float,
              protrusion_tol: float, fail_on: str, min_lod: float, quiet: bool) -> None:
@@ -77,17 +83,6 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
 
     Exit codes: 0 all valid, 1 some building invalid, 2 bad input.
     """
-    from cityweaver.io.atomic import atomic_output
-    from cityweaver.io.cityjson import CityJSONWriter
-    from cityweaver.quality import bmqi
-    from cityweaver.quality.validate import (
-        annotate_feature,
-        build_report,
-        parameters,
-        validate_stream,
-    )
-    from cityweaver.io.inputs import open_buildings
-
     start = time.perf_counter()
     stream = open_buildings([input_], lod="all")
     reports, skipped = [], 0
