@@ -18,7 +18,7 @@ from collections import Counter
 
 import numpy as np
 
-from cityweaver.data.dataset import read_manifest, read_shard
+from cityweaver.data.shards import read_manifest, read_shard
 from cityweaver.geometry import mesh_from_feature
 from cityweaver.data.tokenizer import MeshTokenizer, NormBox
 from cityweaver.io.inputs import open_buildings

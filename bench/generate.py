@@ -88,7 +88,8 @@ def run_one(path: Path, args) -> dict:
     from cityweaver.io.cityjson import write_stream
     from cityweaver.io.cityjson.schema import validate_file
     from cityweaver.generate import GenerateOptions, generate_stream
-    from cityweaver.generate.baselines import RoofParams
+    from cityweaver import log
+    from cityweaver.generate import RoofParams
     from cityweaver.io.inputs import open_buildings
 
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,
@@ -100,7 +101,7 @@ def run_one(path: Path, args) -> dict:
     src = Counting(open_buildings([str(path)]))
     gen = generate_stream(src, images=args.images, method=args.method, model=args.model,
                           options=opts)
-    gen.warn = lambda msg: None
+    log.set_quiet(True)  # per-building warnings would drown the table
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "out.city.json"
         t0, c0 = time.perf_counter(), _cpu()
@@ -112,14 +113,13 @@ def run_one(path: Path, args) -> dict:
         g.get("lod") == "2.0" for g in doc["CityObjects"].get(oid, {}).get("geometry", [])))
     recs = gen.summary.records
     good = sum(1 for _, b, e in recs if b is not None and b >= 0.9 and e == 0)
-    runner = gen.runner
     return {"input": str(path.relative_to(CORPUS)) if CORPUS in path.parents else str(path),
             "buildings": gen.summary.buildings, "failed": gen.summary.failed,
             "had_lod2": len(src.lod2), "lod2_regenerated": lod2_back,
             "schema_errors": len(schema), "good": good,
             "methods": collections.Counter(m for m, _, _ in recs), "seconds": seconds, "cpu": cpu,
-            "tokens": runner.tokens_generated if runner else 0,
-            "sampling_s": runner.sampling_seconds if runner else 0.0,
+            "tokens": gen.counters["tokens"],
+            "sampling_s": gen.counters["sampling_seconds"],
             "bmqi": [b for _, b, _ in recs if b is not None],
             "errors": sum(1 for _, _, e in recs if e)}
 

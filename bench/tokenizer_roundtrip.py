@@ -15,7 +15,9 @@ from collections import defaultdict
 
 import numpy as np
 
-from cityweaver.data.dataset import expand_inputs, source_label
+from cityweaver.io.files import expand_inputs
+
+from cityweaver.geo.areas import source_label
 from cityweaver.errors import InputError
 from cityweaver.geometry import mesh_from_feature
 from cityweaver.data.tokenizer import MeshTokenizer

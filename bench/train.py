@@ -23,7 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 def sample_dataset(tmp: Path) -> Path:
     """The small dataset of data/samples/ with rendered stand-in tiles (as the tests build)."""
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
     from cityweaver.imagery.render import render_ortho
 
     render_ortho([ROOT / "data" / "samples"], tmp / "tiles", gsd=0.5)

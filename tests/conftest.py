@@ -30,7 +30,7 @@ def sample_dataset(tmp_path_factory) -> Path:
 
     Returns the dataset folder; its tiles are in the sibling folder ``tiles``.
     """
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
     from cityweaver.imagery.render import render_ortho
 
     root = tmp_path_factory.mktemp("sample_dataset")

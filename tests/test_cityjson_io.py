@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from cityweaver.io.cityjson import ListStream, read_cityjson, write_stream
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.features import ListStream
 from cityweaver.io.cityjson.schema import validate_file
 
 REAL = [

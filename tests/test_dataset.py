@@ -9,14 +9,14 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cityweaver.data.dataset import (
+from cityweaver.data.augment import rotate_sample
+from cityweaver.data.shards import (
     CITYWEAVER_DATASET_VERSION,
     collate,
     iter_samples,
     load_split,
     read_manifest,
     read_shard,
-    rotate_sample,
 )
 from cityweaver.imagery.crop import CropWindow, footprint_mask
 from cityweaver.imagery.render import GREENNESS_THRESHOLD
@@ -241,7 +241,7 @@ def test_same_building_twice_in_one_area_is_kept_once(tmp_path, samples) -> None
     """Two releases of one mesh (same area, same ids) give each building once."""
     import shutil
 
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
 
     one = samples / "51357382_bldg_6697_op.gml"
     (tmp_path / "r1").mkdir()
@@ -285,7 +285,7 @@ def test_cli_dataset_and_errors(tmp_path, samples) -> None:
 
 def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
     """CityJSON from three sources, one without a CRS, with tiles rendered from them."""
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
     from cityweaver.imagery.render import render_ortho
 
     files = [corpus / "cityjson/rotterdam/rotterdam_subset.json",
@@ -304,7 +304,7 @@ def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
 def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     """Osaka 52350302 has buildings with shell errors (non-manifold vertices, 303): the default
     ``shell`` mode skips exactly those as invalid geometry, ``minimal`` keeps them."""
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
 
     src = [corpus / "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"]
     shell = build_dataset(src, tmp_path / "a", BuildOptions(progress=False))
@@ -320,7 +320,7 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
 def test_face_cap_follows_the_model_context(samples) -> None:
     """The triangle cap is what the model's context holds (BOS + 9 a triangle + SEP + EOS),
     counted on the triangles the tokenizer keeps; --max-faces can only lower it."""
-    from cityweaver.data.dataset import MAX_LEN, face_cap, prepare
+    from cityweaver.data.samples import MAX_LEN, face_cap, prepare
     from cityweaver.model.transformer import ModelConfig
 
     assert MAX_LEN == ModelConfig().max_len
@@ -340,7 +340,7 @@ def test_face_cap_follows_the_model_context(samples) -> None:
 def test_open_nrw_shells_are_repaired_into_samples(corpus, tmp_path) -> None:
     """NRW solids with T-junctions (302) become samples once repaired; the manifest lists
     every repaired building, and every building read is still a sample or a counted skip."""
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
 
     src = [corpus / "citygml-de/nrw/LoD2_32_364_5650_1_NW.gml"]
     m = build_dataset(src, tmp_path / "d", BuildOptions(progress=False))

@@ -20,7 +20,8 @@ from cityweaver.io.cityjson import write_stream
 from cityweaver.io.features import Feature, ListStream
 from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
-from cityweaver.evaluate import area_name, lod1_extrusion
+from cityweaver.geo.areas import area_name
+from cityweaver.geometry.extrude import prism_feature
 from cityweaver.geometry import footprint, mesh_from_feature
 from cityweaver.io.inputs import open_buildings
 
@@ -49,7 +50,7 @@ def lod1_of(features: list[Feature]) -> list[Feature]:
         if mesh is None:
             continue
         z = mesh.vertices[:, 2]
-        out.append(lod1_extrusion(f.id, footprint(mesh), float(z.min()), float(z.max())))
+        out.append(prism_feature(f.id, footprint(mesh), float(z.min()), float(z.max())))
     return out
 
 

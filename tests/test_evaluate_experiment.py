@@ -59,7 +59,7 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
 
 
 def test_held_out_areas_come_from_the_dataset_split(samples: Path, tmp_path: Path) -> None:
-    from cityweaver.data.dataset import BuildOptions, build_dataset
+    from cityweaver.data.build import BuildOptions, build_dataset
 
     exp = load_experiment()
     files = [samples / "51357382_bldg_6697_op.gml", samples / "52397519_bldg_6697_op.gml"]
@@ -101,9 +101,9 @@ def test_pieces_round_robin_and_partial_rows(corpus: Path, tmp_path: Path) -> No
     broken.input.write_text(whole)
     full = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 600.0)
     assert full.coverage() == "all"
-    part_rmse = exp._cell(run.evaluation.summary()["overall"]["rmse"])
+    part_rmse = exp.cell(run.evaluation.summary()["overall"]["rmse"])
     assert exp.baseline_on_same(run, full) == part_rmse
-    assert exp._cell(full.evaluation.summary()["overall"]["rmse"]) != part_rmse
+    assert exp.cell(full.evaluation.summary()["overall"]["rmse"]) != part_rmse
     late = exp.run_method("procedural", areas, {"method": "procedural"}, 64, tmp_path, 0.0)
     assert late.evaluation == "0 of 10 buildings generated within the 0 s time budget"
     assert late.coverage() == "0 of 10"

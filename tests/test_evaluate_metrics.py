@@ -16,17 +16,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from cityweaver.evaluate import (
-    area_name,
+from cityweaver.geo.areas import area_name
+from cityweaver.geometry.distances import (
     closest_points_on_triangles,
     distance_metrics,
-    is_closed,
     nondegenerate,
     point_surface_distance,
     sample_surface,
-    signed_volume,
     triangle_areas,
 )
+from cityweaver.geometry.volumes import faces_closed, signed_volume
 
 coords = st.floats(-50, 50, allow_nan=False, allow_infinity=False, width=64)
 
@@ -148,8 +147,8 @@ def test_distance_grows_with_a_roof_raised_above_the_box() -> None:
 def test_volume_and_closedness_of_a_box() -> None:
     box = trimesh.creation.box([2.0, 3.0, 4.0])
     assert signed_volume(box.triangles + 1e5) == pytest.approx(24.0, rel=1e-9)
-    assert is_closed(box.faces)
-    assert not is_closed(box.faces[1:])
+    assert faces_closed(box.faces)
+    assert not faces_closed(box.faces[1:])
     assert triangle_areas(box.triangles).sum() == pytest.approx(2 * (6 + 8 + 12))
 
 

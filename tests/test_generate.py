@@ -100,7 +100,6 @@ def test_generate_plateau_citygml_sample(samples, tmp_path):
 
 def test_lod2_stripped_and_regenerated_scores_well(corpus, tmp_path):
     """Acceptance in miniature: LoD2 removed, rebuilt from footprint + height, BMQI >= 0.9."""
-    pytest.importorskip("cityweaver.quality.bmqi")
     opts = GenerateOptions(drop_lods=("2",))
     stream = open_buildings([str(corpus / "cityjson/rotterdam/rotterdam_subset.json"),
                              ])
@@ -210,9 +209,9 @@ def test_geographic_crs_is_refused(tmp_path, corpus):
 
 
 def test_without_a_model_the_default_falls_back_clearly(corpus, tmp_path, monkeypatch):
-    import cityweaver.generate as g
+    from cityweaver.generate import options
 
-    monkeypatch.setattr(g, "DEFAULT_MODEL", tmp_path / "no-model-here")
+    monkeypatch.setattr(options, "DEFAULT_MODEL", tmp_path / "no-model-here")
     out = tmp_path / "out.city.json"
     res = _run(["generate", str(corpus / MINATO), "-o", str(out)])
     assert res.exit_code == 1
@@ -269,7 +268,6 @@ def test_jobs_give_the_same_city_as_one_process(samples):
         feats = list(itertools.islice(open_buildings([gml]), 10))
         opts = GenerateOptions(chunk=3, jobs=jobs, max_rounds=1, candidates=2, max_faces=12)
         stream = generate_stream(iter(feats), method="model", options=opts)
-        stream.quiet = True
         return [json.dumps([f.city_objects, np.asarray(f.vertices).tolist()], sort_keys=True,
                            default=str) for f in stream], stream
 
@@ -279,4 +277,4 @@ def test_jobs_give_the_same_city_as_one_process(samples):
     assert s1.summary.buildings == s2.summary.buildings == 10
     assert s1.summary.by_method == s2.summary.by_method
     # same draws: the token count of 10 x 2 sampled sequences would differ with other seeds
-    assert s1.runner.tokens_generated == s2.runner.tokens_generated > 0
+    assert s1.counters["tokens"] == s2.counters["tokens"] > 0

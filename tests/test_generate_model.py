@@ -15,13 +15,16 @@ from shapely.geometry import Polygon, box
 
 from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
-from cityweaver.generate import shell_from_candidate
+from cityweaver.generate.candidates import shell_from_candidate
 from cityweaver.generate.targets import BuildingInput
-from cityweaver.geometry.shell import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, is_closed
-from cityweaver.generate.baselines import RoofParams, clean_footprint, procedural_shell
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.shell import is_closed
+from cityweaver.data import tokenizer
+from cityweaver.generate.baselines import clean_footprint, procedural_shell
+from cityweaver.generate.candidates import snap_step
+from cityweaver.generate.options import RoofParams
 from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
 
-tokenizer = pytest.importorskip("cityweaver.data.tokenizer")
 
 
 def _triangles(shell) -> tuple[np.ndarray, np.ndarray]:
@@ -54,7 +57,7 @@ def test_tokenised_building_comes_back_closed_on_the_exact_footprint(fp, shape, 
     dec = tok.decode(enc.ids, box_)
     gen = dec.triangles[dec.part == tokenizer.PART_GENERATED]
     b = BuildingInput("b", fp, 3.2, 8.0)
-    step = 1.1 * np.array([fp.bounds[2] - fp.bounds[0], fp.bounds[3] - fp.bounds[1], 8.0]) / (0.95 * 128)
+    step = snap_step(tok, b)  # a bin and a tenth of the prompt's box, per axis
     out = shell_from_candidate(gen, b, step)
     assert is_closed(out)
     # the floor is the exact footprint, at the exact ground height
@@ -76,7 +79,8 @@ def test_tokenised_building_comes_back_closed_on_the_exact_footprint(fp, shape, 
 @pytest.fixture(scope="module")
 def random_model(tmp_path_factory):
     """A real checkpoint of the tiny config, untrained (it cannot draw buildings yet)."""
-    torch = pytest.importorskip("torch")
+    import torch
+
     from cityweaver.model.checkpoint import config_by_name, save_model
     from cityweaver.model.transformer import MeshGenerator
 
@@ -143,14 +147,16 @@ def test_simplify_drops_corners_the_tokens_cannot_see(w, h, t, off):
     """A rectangle with an extra corner ``off`` quantisation steps from one side: at
     ``simplify`` 1 the model is given the rectangle (4 corners, within one step of the
     input), at 0 the five corners; a corner 3 steps out is kept either way."""
-    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions, Generator, ModelRunner
+    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions
+    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate.runner import ModelRunner
 
     runner = ModelRunner(DEFAULT_MODEL)
     step = min(w, h) * 2.0 / (1.9 * (runner.tokenizer.bins - 1))
 
     def given_to_model(bump: float, simplify: float):
         fp = Polygon([(0, 0), (t * w, bump * step), (w, 0), (w, h), (0, h)])
-        gen = Generator(GenerateOptions(method="model", simplify=simplify), runner)
+        gen = ModelMethod(GenerateOptions(method="model", simplify=simplify), runner)
         b = BuildingInput("b", fp, 3.0, 8.0)
         return fp, gen._model_input(b).footprint
 
@@ -204,7 +210,9 @@ def test_images_missing_or_broken_are_warnings_not_failures(tmp_path, random_mod
 def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     """`_take_best` on real tokenizer output: an open candidate (a roof alone) is skipped without
     scoring, a tokenised gable house passes and ends the building's rounds as the model's."""
-    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions, Generator, ModelRunner
+    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions
+    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate.runner import ModelRunner
 
     fp = box(38120.0, -11880.0, 38131.3, -11872.9)
     shell, _ = procedural_shell(fp, 3.2, 8.0, RoofParams(shape="gable"))
@@ -215,7 +223,7 @@ def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     house = dec.triangles[dec.part == tokenizer.PART_GENERATED]
     roof_only = tris[types == SURFACE_ROOF]
     b = BuildingInput("b", fp, 3.2, 8.0)
-    gen = Generator(GenerateOptions(method="model"), ModelRunner(DEFAULT_MODEL))  # 128 bins
+    gen = ModelMethod(GenerateOptions(method="model"), ModelRunner(DEFAULT_MODEL))  # 128 bins
     best = [None]
     assert gen._take_best(b, [roof_only], 1, best, 0) == (False, False)
     assert best[0] is None  # open: never scored, never kept
@@ -233,7 +241,7 @@ def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, 
                                                                              drop):
     """The cheap pre-check of the loop is never wrong on a closed solid (procedural houses of
     every roof shape on convex and L/T/U footprints), and catches a roof with a hole."""
-    from cityweaver.generate import encloses_floor
+    from cityweaver.generate.candidates import encloses_floor
     from cityweaver.geometry import mesh_from_geometry
     from cityweaver.geometry.shell import solid_geometry
 

@@ -41,11 +41,11 @@ def test_world_file_roundtrip(tmp_path) -> None:
         read_world_file(tmp_path / "bad.pgw")
 
 
-def test_meshcode_named_tile(tmp_path) -> None:
+def test_meshcode_named_tile(tmp_path, capsys) -> None:
     Image.new("RGB", (90, 60)).save(tmp_path / "53394525.jpg")
     Image.new("RGB", (10, 10)).save(tmp_path / "holiday.jpg")
-    with pytest.warns(UserWarning, match="1 image"):
-        index = TileIndex(tmp_path)
+    index = TileIndex(tmp_path)
+    assert "cityweaver: warning: 1 image(s)" in capsys.readouterr().err  # holiday.jpg
     assert len(index) == 1
     tile = index.tiles[0]
     b = meshcode.bounds("53394525")

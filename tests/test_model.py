@@ -187,7 +187,7 @@ def test_shipped_default_model_loads_and_samples(sample_dataset):
     real footprint prompt with EOS on its own."""
     from pathlib import Path
 
-    from cityweaver.data.dataset import load_split
+    from cityweaver.data.shards import load_split
     from cityweaver.model.sample import sample
 
     d = Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default"

@@ -12,21 +12,15 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
-from cityweaver.io.cityjson import ListStream, write_stream
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.features import ListStream
 from cityweaver.io.features import Feature
 from cityweaver.io.cityjson.schema import validate_file
-from cityweaver.geometry.shell import (
-    SURFACE_GROUND,
-    SURFACE_ROOF,
-    SURFACE_WALL,
-    compact,
-    is_closed,
-    shell_from_triangles,
-    solid_geometry,
-)
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.shell import compact, is_closed, shell_from_triangles, solid_geometry
+from cityweaver.generate.options import RoofParams
 from cityweaver.generate.baselines import (
     FootprintError,
-    RoofParams,
     choose_shape,
     clean_footprint,
     lod1_shell,
@@ -188,7 +182,8 @@ def _non_convex_roofs(paths: list[str]) -> list[str]:
     """Roof shapes the non-convex, courtyard-free footprints of real files get; each solid
     is checked with the validator on the way."""
     from cityweaver.generate.targets import building_input, generation_targets
-    from cityweaver.generate.baselines import _ring, is_convex
+    from cityweaver.generate.baselines import is_convex
+    from cityweaver.geometry.extrude import ring_coords
     from cityweaver.io.inputs import open_buildings
 
     params, shapes = RoofParams(), []
@@ -198,7 +193,7 @@ def _non_convex_roofs(paths: list[str]) -> list[str]:
             if b.problem:
                 continue
             poly = clean_footprint(b.footprint)
-            ring = _ring(poly.exterior.coords)
+            ring = ring_coords(poly.exterior.coords)
             if (is_convex(ring) or poly.interiors or poly.area > params.max_area
                     or len(ring) > params.max_corners):
                 continue

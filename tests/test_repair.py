@@ -144,7 +144,7 @@ def test_nrw_buildings_with_t_junctions_are_repaired(corpus) -> None:
     """NRW LoD2 solids with open shells (302): most are T-junctions. Repaired, the validator
     finds them closed; vertices are not moved, the enclosed volume stays, and buildings that
     were valid are left as they were."""
-    from cityweaver.data.dataset import fatal_codes, validation_codes, volume_ratio
+    from cityweaver.data.samples import fatal_codes, validation_codes, volume_ratio
     from cityweaver.geometry import mesh_from_feature
     from cityweaver.io.inputs import open_buildings
 
@@ -176,7 +176,7 @@ def test_nrw_sliver_openings_are_filled(corpus) -> None:
     """DENW37AL1000sf1M (NRW 364_5646): two parts each have a sliver opening along a roof
     edge (a vertex 1 mm+ off its neighbour's edge) besides T-junctions; each is closed by one
     wall polygon, after which the validator finds no error and the volume stays."""
-    from cityweaver.data.dataset import validation_errors, volume_ratio
+    from cityweaver.data.samples import validation_errors, volume_ratio
     from cityweaver.geometry import mesh_from_feature
     from cityweaver.io.inputs import open_buildings
 

@@ -8,11 +8,12 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.data.dataset import load_split
+from cityweaver.data.shards import load_split
 from cityweaver.model.checkpoint import load_model
 from cityweaver.model.sample import sample, teacher_forced
 from cityweaver.data.tokenizer import MeshTokenizer
-from cityweaver.model.transformer import BOS, EOS, PRECISIONS, SEP, MeshGenerator, ModelConfig
+from cityweaver.data.tokenizer import BOS, EOS, SEP
+from cityweaver.model.transformer import STEP_PRECISIONS, MeshGenerator, ModelConfig
 
 torch.set_num_threads(1)
 TOK = MeshTokenizer()
@@ -62,7 +63,7 @@ def check_sequence(seq: np.ndarray, prompt: np.ndarray, max_faces: int) -> None:
     assert len(TOK.decode(seq, box).triangles) == (len(prompt) - 2) // 9 + len(faces)
 
 
-@pytest.mark.parametrize("precision", PRECISIONS)
+@pytest.mark.parametrize("precision", STEP_PRECISIONS)
 def test_constraints_hold(model, prompts, precision):
     ps, ims = prompts
     out = sample(model, ps, ims, n_candidates=3, max_faces=12, seed=1, precision=precision)
@@ -72,7 +73,7 @@ def test_constraints_hold(model, prompts, precision):
     assert len({tuple(s) for s in out}) == len(out)  # candidates differ
 
 
-@pytest.mark.parametrize("precision", PRECISIONS)
+@pytest.mark.parametrize("precision", STEP_PRECISIONS)
 def test_repeated_vertices_banned_even_when_likely(model, prompts, precision):
     """At temperature 0 an untrained model repeats tokens; the sampler still never closes a
     face on a repeated vertex, in every precision of the step."""
@@ -144,7 +145,7 @@ def test_prompt_forms_and_errors(model, prompts):
         sample(model, ps, [None])
 
 
-@pytest.mark.parametrize("precision", PRECISIONS)
+@pytest.mark.parametrize("precision", STEP_PRECISIONS)
 def test_length_cap_respects_max_len(model, prompts, precision):
     """A cap beyond max_len is cut to what fits, and the sequence still ends with EOS."""
     ps, ims = prompts
@@ -211,7 +212,7 @@ def test_cli_offers_every_precision():
     from cityweaver.cli.generate_cmd import generate
 
     opt = next(o for o in generate.params if o.name == "precision")
-    assert tuple(opt.type.choices) == PRECISIONS
+    assert tuple(opt.type.choices) == STEP_PRECISIONS
 
 
 @settings(max_examples=200, deadline=None)

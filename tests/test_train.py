@@ -20,7 +20,7 @@ from safetensors.numpy import load_file
 
 from cityweaver.cli import main
 from cityweaver.data.tokenizer import MeshTokenizer
-from cityweaver.train.trainer import axis_to_unified, load_split
+from cityweaver.train.batches import axis_to_unified, load_split
 
 SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
 
