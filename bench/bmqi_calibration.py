@@ -15,8 +15,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from corpus_sources import SOURCES, source_files
 
-from cityweaver.quality.calibration import SOURCES, Calibration, iter_meshes, source_files
+from cityweaver.quality.calibration import Calibration, iter_meshes
 
 
 def main() -> None:

@@ -19,8 +19,8 @@ from collections import Counter
 import numpy as np
 
 from cityweaver.data.shards import read_manifest, read_shard
-from cityweaver.geometry import mesh_from_feature
 from cityweaver.data.tokenizer import MeshTokenizer, NormBox
+from cityweaver.geometry import mesh_from_feature
 from cityweaver.io.inputs import open_buildings
 
 
@@ -58,7 +58,8 @@ def compare(new_dir: str, new: dict, old_dir: str) -> None:
     differ = [k for k in both if a[k] != b[k] and k[1] not in repaired]
     print(f"compared with {old_dir}: {len(both)} samples in both, {len(differ)} differ "
           f"(repaired excluded), {len(a.keys() - b.keys())} only in the old, "
-          f"{len(b.keys() - a.keys())} new ({len([k for k in b.keys() - a.keys() if k[1] in repaired])}"
+          f"{len(b.keys() - a.keys())} new "
+          f"({len([k for k in b.keys() - a.keys() if k[1] in repaired])}"
           " of them repaired)")
 
 

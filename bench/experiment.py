@@ -179,7 +179,8 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
         "- model: none available",
         *[f"- {n}: model {m['name']} sha256 {m['sha256']}" for n, m in models.items()
           if m != model],
-        f"- areas: {', '.join(f'{a.name} ({len(a.refs)} buildings, {_rel(a.source)})' for a in areas)}",
+        "- areas: " + ", ".join(f"{a.name} ({len(a.refs)} buildings, {_rel(a.source)})"
+                                for a in areas),
         *[f"- {n}" for n in notes],
         ("- cells: mean / median per building; RMSE over area-uniform surface samples in both "
         "directions (see `cityweaver evaluate`); BMQI of the generated building with the "
@@ -265,7 +266,8 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
     if manifest is not None and manifest.is_file():
         files = val_files_from_manifest(manifest, ROOT)
         if files:
-            return pick_areas(files, args.max_areas, EXCLUDED_SOURCES), f"validation areas of {what}"
+            return (pick_areas(files, args.max_areas, EXCLUDED_SOURCES),
+                    f"validation areas of {what}")
         why = f" ({_rel(manifest)} lists no validation file here)"
     files = val_files_default(args.corpus)
     return (pick_areas(files, args.max_areas, EXCLUDED_SOURCES),
@@ -277,7 +279,8 @@ def budget_note(args: argparse.Namespace) -> str:
     cap = "" if args.method_budget is None else f", at most {args.method_budget:.0f} s each"
     return (f"time: {args.budget:.0f} s of generation shared by the methods{cap} (cheapest "
             f"first, time a method leaves unused passes on to the next); generate calls of up "
-            f"to {args.chunk} buildings, {args.jobs} at a time, taken round-robin over the areas, so a "
+            f"to {args.chunk} buildings, {args.jobs} at a time, taken round-robin over the areas, "
+            "so a "
             "method out of time has the first buildings of every area, the same buildings for "
             "every method; its row says 'k of n' under 'within budget' and is measured on those, "
             f"beside the {BASELINE} RMSE on the same buildings")

@@ -85,11 +85,10 @@ def run_one(path: Path, args) -> dict:
     """Generate one input with LoD2 stripped; the figures of that run."""
     import json
 
+    from cityweaver import log
+    from cityweaver.generate import GenerateOptions, RoofParams, generate_stream
     from cityweaver.io.cityjson import write_stream
     from cityweaver.io.cityjson.schema import validate_file
-    from cityweaver.generate import GenerateOptions, generate_stream
-    from cityweaver import log
-    from cityweaver.generate import RoofParams
     from cityweaver.io.inputs import open_buildings
 
     opts = GenerateOptions(drop_lods=("2",), max_rounds=args.max_rounds,

@@ -32,10 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from cityweaver.data.tokenizer import MeshTokenizer
 from cityweaver.model import step, transformer
 from cityweaver.model.checkpoint import config_by_name, load_model
 from cityweaver.model.sample import sample, teacher_forced
-from cityweaver.data.tokenizer import MeshTokenizer
 from cityweaver.model.transformer import STEP_PRECISIONS, MeshGenerator
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,9 +95,9 @@ def _report(label: str, fig: tuple[float, float, int], extra: str = "") -> None:
 
 def quality(model: MeshGenerator, dataset: Path, n: int, precisions: list[str]) -> None:
     """Validation CE / accuracy of the sampler's logits per precision, and ``evaluate``'s."""
-    from cityweaver.train.settings import TrainSettings
-    from cityweaver.train.losses import evaluate
     from cityweaver.train.batches import load_split, usable_indices
+    from cityweaver.train.losses import evaluate
+    from cityweaver.train.settings import TrainSettings
 
     ds = load_split(dataset, "val")
     idx = usable_indices(ds, model.cfg.max_len)[0][:n]
@@ -112,7 +112,7 @@ def quality(model: MeshGenerator, dataset: Path, n: int, precisions: list[str]) 
         t = time.process_time()
         logits = teacher_forced(model, seqs, plens, imgs, precision=prec)
         lg = torch.cat(logits)
-        tgt = torch.from_numpy(np.concatenate([q[n:] for q, n in zip(seqs, plens)]))
+        tgt = torch.from_numpy(np.concatenate([q[n:] for q, n in zip(seqs, plens, strict=True)]))
         ce = float(torch.nn.functional.cross_entropy(lg, tgt))
         acc = float((lg.argmax(-1) == tgt).float().mean())
         print(f"sampler logits, {prec:5s}: CE {ce:.4f}, accuracy {acc:.4f} ({len(tgt)} tokens, "
@@ -128,7 +128,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=16, help="buildings per batch")
     ap.add_argument("--candidates", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=3, help="best of this many runs")
-    ap.add_argument("--precision", nargs="+", default=list(STEP_PRECISIONS), choices=STEP_PRECISIONS)
+    ap.add_argument("--precision", nargs="+", default=list(STEP_PRECISIONS),
+                    choices=STEP_PRECISIONS)
     ap.add_argument("--quality", type=Path, help="dataset: print validation CE per precision")
     ap.add_argument("--samples", type=int, default=400, help="validation samples (--quality)")
     args = ap.parse_args()

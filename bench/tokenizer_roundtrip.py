@@ -15,12 +15,11 @@ from collections import defaultdict
 
 import numpy as np
 
-from cityweaver.io.files import expand_inputs
-
-from cityweaver.geo.areas import source_label
-from cityweaver.errors import InputError
-from cityweaver.geometry import mesh_from_feature
 from cityweaver.data.tokenizer import MeshTokenizer
+from cityweaver.errors import InputError
+from cityweaver.geo.areas import source_label
+from cityweaver.geometry import mesh_from_feature
+from cityweaver.io.files import expand_inputs
 from cityweaver.io.inputs import open_buildings
 
 

@@ -25,16 +25,18 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from cityweaver.quality.calibration import SOURCES, source_files
-from cityweaver.quality.validate import BATCH, FeatureReport, validate_features
+from corpus_sources import SOURCES, source_files
+
 from cityweaver.io.inputs import open_buildings
+from cityweaver.quality.validate import BATCH, FeatureReport, validate_features
 
 TOL = 1e-9
 
 
 def _record(r: FeatureReport) -> dict[str, Any]:
     """Everything a report decides, in JSON (NaN as None)."""
-    clean = lambda xs: [None if not math.isfinite(x) else x for x in xs]
+    def clean(xs):
+        return [None if not math.isfinite(x) else x for x in xs]
     return {"errors": r.errors, "warnings": r.warnings, "primitives": r.primitives,
             "bmqi": r.bmqi.as_dict() if r.bmqi is not None else None,
             "measures": {f"{o}|{g}": {k: clean(v.tolist()) for k, v in m.items()}
@@ -50,7 +52,8 @@ def _diff(a: Any, b: Any, path: str = "") -> list[str]:
     if isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             return [f"{path}: length {len(a)} != {len(b)}"]
-        return [d for i, (x, y) in enumerate(zip(a, b)) for d in _diff(x, y, f"{path}[{i}]")]
+        return [d for i, (x, y) in enumerate(zip(a, b, strict=True))
+                for d in _diff(x, y, f"{path}[{i}]")]
     if isinstance(a, float) and isinstance(b, float | int) and not isinstance(b, bool):
         return [] if abs(a - b) <= TOL else [f"{path}: {a!r} != {b!r}"]
     return [] if a == b else [f"{path}: {a!r} != {b!r}"]

@@ -10,7 +10,7 @@ import pytest
 from cityweaver.geometry import footprint, mesh_from_geometry
 from cityweaver.quality import bmqi
 from cityweaver.quality.breakage import BREAKAGES, box_out, tilt_wall
-from cityweaver.quality.calibration import Calibration, iter_meshes, source_files
+from cityweaver.quality.calibration import Calibration, iter_meshes
 
 
 def _gabled(w=10.0, d=8.0, h=6.0, ridge=3.0):
@@ -77,11 +77,13 @@ def test_calibration_on_real_ground_truth(corpus):
     ≥ 0.95, and ≥ 99 % of (original, broken copy) pairs ranked right. The whole corpus:
     bench/bmqi_calibration.py."""
     plateau = ["27100_osaka-shi/52350301_bldg_6697_op.gml", "17206_kaga-shi/54363371_bldg_6697.gml",
-               "13111_ota-ku/53392633_bldg_6697_2_op.gml", "14201_yokosuka-shi/52397519_bldg_6697_op.gml"]
+               "13111_ota-ku/53392633_bldg_6697_2_op.gml",
+               "14201_yokosuka-shi/52397519_bldg_6697_op.gml"]
+    cj = corpus / "cityjson"
     samples = {"plateau": ([corpus / "plateau" / p for p in plateau], 12),
-               "3dbag": (source_files(corpus, "3dbag"), 12),
-               "rotterdam": (source_files(corpus, "rotterdam")[:1], 12),
-               "vienna": (source_files(corpus, "vienna"), 12)}
+               "3dbag": ([cj / "3dbag/5870_ext.jsonl", cj / "3dbag/tile_901_trimmed.jsonl"], 12),
+               "rotterdam": ([cj / "rotterdam/3-20-DELFSHAVEN.city.json"], 12),
+               "vienna": ([cj / "vienna/vienna.jsonl"], 12)}
     total = Calibration()
     for source, (files, n) in samples.items():
         cal = Calibration()

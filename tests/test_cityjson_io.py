@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from cityweaver.io.cityjson import read_cityjson, write_stream
-from cityweaver.io.features import ListStream
 from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.io.features import ListStream
 
 REAL = [
     "cityjson/rotterdam/3-20-DELFSHAVEN.city.json",
@@ -30,7 +30,7 @@ def test_round_trip_is_schema_valid_and_keeps_geometry(corpus, tmp_path, rel, se
     assert validate_file(out) == []
     back = list(read_cityjson(out))
     assert [f.id for f in back] == [f.id for f in features]
-    for a, b in zip(features[:50], back[:50]):
+    for a, b in zip(features[:50], back[:50], strict=True):
         # millimetre quantisation: every original vertex comes back within half a millimetre
         if len(a.vertices):
             d = np.abs(np.sort(a.vertices, axis=0) - np.sort(b.vertices, axis=0)).max() \

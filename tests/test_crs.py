@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pyproj import Transformer
 
+from cityweaver.errors import InputError
 from cityweaver.geo.crs import (
     ADV_CRS,
     Reprojector,
@@ -17,7 +18,6 @@ from cityweaver.geo.crs import (
     parse_srs_name,
     zone_epsg,
 )
-from cityweaver.errors import InputError
 
 
 @pytest.mark.parametrize("name, epsg", [

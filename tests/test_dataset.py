@@ -18,9 +18,9 @@ from cityweaver.data.shards import (
     read_manifest,
     read_shard,
 )
+from cityweaver.data.tokenizer import PART_FLOOR, MeshTokenizer, NormBox
 from cityweaver.imagery.crop import CropWindow, footprint_mask
 from cityweaver.imagery.render import GREENNESS_THRESHOLD
-from cityweaver.data.tokenizer import PART_FLOOR, MeshTokenizer, NormBox
 
 ARRAYS = {"tokens": np.int32, "offsets": np.int64, "prompt_len": np.int32, "box": np.float64,
           "image": np.uint8, "has_image": np.bool_, "id": np.dtype("<U96"),
@@ -79,7 +79,7 @@ def test_decoded_samples_give_the_buildings_back(sample_dataset, samples) -> Non
     meshes = _meshes_by_id(sorted(samples.glob("*.gml")))
     tok = MeshTokenizer(128)
     checked = 0
-    for tokens, pl, _img, _has, box, sid, n_faces in iter_samples(sample_dataset, "train"):
+    for tokens, _pl, _img, _has, box, sid, n_faces in iter_samples(sample_dataset, "train"):
         mesh = meshes[sid]
         nb = NormBox.from_array(box)
         dec = tok.decode(tokens, nb)
@@ -311,7 +311,8 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     minimal = build_dataset(src, tmp_path / "b", BuildOptions(progress=False, validate="minimal"))
     skipped = shell["validation"]["error_codes_skipped"]
     assert skipped and all(300 <= int(c) < 1000 for c in skipped)
-    n = lambda m: m["counts"]["train"] + m["counts"]["val"]
+    def n(m):
+        return m["counts"]["train"] + m["counts"]["val"]
     extra = shell["skipped"]["invalid_geometry"] - minimal["skipped"]["invalid_geometry"]
     assert extra > 0 and n(minimal) - n(shell) == extra
     assert "validate" in shell["invalid_geometry_check"]
@@ -323,12 +324,13 @@ def test_face_cap_follows_the_model_context(samples) -> None:
     from cityweaver.data.samples import MAX_LEN, face_cap, prepare
     from cityweaver.model.transformer import ModelConfig
 
-    assert MAX_LEN == ModelConfig().max_len
+    assert ModelConfig().max_len == MAX_LEN
     assert face_cap(None) == (MAX_LEN - 3) // 9 == 227
     assert face_cap(200) == 200 and face_cap(10_000) == 227
     assert face_cap(None, 4096) == 454 and face_cap(300, 4096) == 300  # the base config
     tok = MeshTokenizer(128)
-    kept_of = lambda m: int(tok.encode_mesh(m).n_groups.sum())
+    def kept_of(m):
+        return int(tok.encode_mesh(m).n_groups.sum())
     mesh = max((m for m in _meshes_by_id(sorted(samples.glob("*.gml"))).values()
                 if kept_of(m) <= 227), key=lambda m: len(m.faces))
     kept = kept_of(mesh)

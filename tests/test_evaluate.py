@@ -16,13 +16,13 @@ from click.testing import CliRunner
 from PIL import Image
 from scipy.stats import spearmanr
 
-from cityweaver.io.cityjson import write_stream
-from cityweaver.io.features import Feature, ListStream
-from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
 from cityweaver.geo.areas import area_name
-from cityweaver.geometry.extrude import prism_feature
 from cityweaver.geometry import footprint, mesh_from_feature
+from cityweaver.geometry.extrude import prism_feature
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.io.features import Feature, ListStream
 from cityweaver.io.inputs import open_buildings
 
 DELFSHAVEN = "cityjson/rotterdam/3-20-DELFSHAVEN.city.json"

@@ -21,8 +21,8 @@ def load_experiment():
 
 
 def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
-    from cityweaver.io.cityjson.schema import validate_file
     from cityweaver.evaluate.plots import SIZES
+    from cityweaver.io.cityjson.schema import validate_file
 
     exp = load_experiment()
     area = corpus / "cityjson" / "3dbag" / "tile_901_trimmed.jsonl"
@@ -93,7 +93,8 @@ def test_pieces_round_robin_and_partial_rows(corpus: Path, tmp_path: Path) -> No
     assert run.coverage(areas[1].name) == "4 of 5"
     assert any("generate exited 2" in p for p in run.problems)
     s = run.evaluation.summary()["overall"]
-    assert s["pairs"] == 9 and s["ground_truth_lod2"] == 10 and s["status"]["missing_generated"] == 1
+    assert s["pairs"] == 9 and s["ground_truth_lod2"] == 10
+    assert s["status"]["missing_generated"] == 1
     table = exp.overall_table({"procedural": run})
     assert table.splitlines()[2].startswith("| procedural | 9 / 10 |")
     assert table.splitlines()[2].endswith("| 9 of 10 |")

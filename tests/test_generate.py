@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from cityweaver.io.cityjson import read_cityjson
-from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
+from cityweaver.errors import InputError
 from cityweaver.generate import GenerateOptions, generate_stream
 from cityweaver.generate.targets import building_input, generation_targets
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.io.features import ListStream
 from cityweaver.io.inputs import open_buildings
 
 MINATO = "cityjson/plateau/13103_minato-ku/japanese.city.json"
@@ -47,7 +49,7 @@ def _check_generated(doc: dict, method: str | None = None) -> int:
         types = {x["type"] for x in s["semantics"]["surfaces"]}
         assert {"GroundSurface", "WallSurface", "RoofSurface"} <= types
         assert len(s["semantics"]["values"][0]) == len(s["boundaries"][0])
-        assert CW_KEYS <= set(obj["attributes"]), oid
+        assert set(obj["attributes"]) >= CW_KEYS, oid
         if method:
             assert obj["attributes"]["cw_method"] == method
         n += 1
@@ -278,3 +280,42 @@ def test_jobs_give_the_same_city_as_one_process(samples):
     assert s1.summary.by_method == s2.summary.by_method
     # same draws: the token count of 10 x 2 sampled sequences would differ with other seeds
     assert s1.counters["tokens"] == s2.counters["tokens"] > 0
+
+
+@pytest.mark.parametrize("epsg", [4258, 4937, 4326, 6697])
+def test_every_geographic_crs_is_refused(samples, epsg):
+    """ETRS89 (4258, 3D 4937) and WGS 84 are geographic too, not only the JGD2011 codes:
+    generate needs metres (geo.crs.is_geographic decides, for every command)."""
+    feats = list(open_buildings([str(samples / "51357382_bldg_6697_op.gml")]))
+    gen = generate_stream(ListStream(feats, epsg=epsg), method="lod1")
+    with pytest.raises(InputError, match="geographic"):
+        list(gen)
+
+
+def test_generate_stream_leaves_the_callers_options_alone(samples):
+    opts = GenerateOptions(max_rounds=3)
+    gen = generate_stream(open_buildings([str(samples / "51357382_bldg_6697_op.gml")]),
+                          method="lod1", options=opts)
+    assert opts.method == "model" and gen.options.method == "lod1"
+    assert gen.options.max_rounds == 3
+
+
+@pytest.mark.parametrize("args", [
+    ["--method", "procedural", "--roof", "hip", "--pitch", "35", "--seed", "3"],
+    ["--images", "TILES", "--max-rounds", "2", "--candidates", "2", "--seed", "5",
+     "--max-faces", "60"],
+])
+def test_a_run_repeats_from_its_own_header(samples, tmp_path, args):
+    """cw_generate holds every option: generating again with the options read back from an
+    output's header writes the very same bytes (model runs included: the seed is there)."""
+    src = str(samples / "osaka_51357382.city.json")
+    args = [str(samples / "tiles") if a == "TILES" else a for a in args]
+    first = tmp_path / "first.city.json"
+    res = _run(["generate", src, *args, "-o", str(first), "-q"])
+    assert res.exit_code == 0, res.output
+    header = json.loads(first.read_text())["metadata"]["cw_generate"]
+    options = GenerateOptions.from_header(header)
+    assert options.header() == header and set(header) >= {"seed", "precision", "max_faces"}
+    again = tmp_path / "again.city.json"
+    write_stream(generate_stream(open_buildings([src]), options=options), str(again))
+    assert again.read_bytes() == first.read_bytes()

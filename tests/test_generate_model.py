@@ -13,24 +13,22 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 
-from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
-from cityweaver.generate.candidates import shell_from_candidate
-from cityweaver.generate.targets import BuildingInput
-from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
-from cityweaver.geometry.shell import is_closed
 from cityweaver.data import tokenizer
 from cityweaver.generate.baselines import clean_footprint, procedural_shell
-from cityweaver.generate.candidates import snap_step
+from cityweaver.generate.candidates import shell_from_candidate, snap_step
 from cityweaver.generate.options import RoofParams
+from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.shell import is_closed
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.io.cityjson.schema import validate_file
 from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
-
 
 
 def _triangles(shell) -> tuple[np.ndarray, np.ndarray]:
     """Fan-triangulate a shell's (convex, hole-free) polygons, as a model would emit faces."""
     tris, types = [], []
-    for rings, t in zip(shell.polygons, shell.types):
+    for rings, t in zip(shell.polygons, shell.types, strict=True):
         r = rings[0]
         tris += [shell.vertices[[r[0], r[k], r[k + 1]]] for k in range(1, len(r) - 1)]
         types += [t] * (len(r) - 2)
@@ -61,7 +59,7 @@ def test_tokenised_building_comes_back_closed_on_the_exact_footprint(fp, shape, 
     out = shell_from_candidate(gen, b, step)
     assert is_closed(out)
     # the floor is the exact footprint, at the exact ground height
-    floor = [r for r, t in zip(out.polygons, out.types) if t == SURFACE_GROUND]
+    floor = [r for r, t in zip(out.polygons, out.types, strict=True) if t == SURFACE_GROUND]
     assert len(floor) == 1
     fv = out.vertices[floor[0][0]]
     assert np.allclose(fv[:, 2], 3.2)
@@ -252,5 +250,31 @@ def test_a_closed_solid_encloses_its_floor_and_a_missing_roof_face_does_not(fp, 
     area = clean_footprint(fp).area  # the floor the shell stands on
     assert encloses_floor(verts, faces[body], area)
     roof = np.flatnonzero(types == SURFACE_ROOF)
-    holed = np.delete(faces, roof[drop % len(roof)], axis=0)[np.delete(body, roof[drop % len(roof)])]
+    gone = roof[drop % len(roof)]
+    holed = np.delete(faces, gone, axis=0)[np.delete(body, gone)]
     assert not encloses_floor(verts, holed, area)
+
+
+def test_round_seeds_follow_the_chunk_and_rounds_run_only_counts(random_model):
+    """The seed of a round is seed + chunk * max_rounds + round - 1, whatever ran before in
+    the process; ``rounds_run`` is a plain counter that seeding never overwrites."""
+    from cityweaver.generate import GenerateOptions
+    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate.runner import ModelRunner
+
+    runner = ModelRunner(random_model)
+    method = ModelMethod(GenerateOptions(max_rounds=2, patience=0, candidates=1, max_faces=4,
+                                         seed=7), runner)
+    seeds: list[int | None] = []
+    sample_round = runner.round
+
+    def spy(inputs, images, options, seed):
+        seeds.append(seed)
+        return sample_round(inputs, images, options, seed)
+
+    runner.round = spy  # type: ignore[method-assign]
+    b = BuildingInput("b", box(0, 0, 10, 6), 4.0, 7.0)
+    method.run([b], None, 3)
+    assert seeds == [13, 14] and runner.rounds_run == 2
+    method.run([b], None, 0)
+    assert seeds == [13, 14, 7, 8] and runner.rounds_run == 4

@@ -10,7 +10,6 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.io.cityjson import read_cityjson
 from cityweaver.geometry import (
     SNAP_TOLERANCE,
     SURFACE_GROUND,
@@ -21,6 +20,7 @@ from cityweaver.geometry import (
     mesh_from_geometry,
     triangulate_polygon,
 )
+from cityweaver.io.cityjson import read_cityjson
 
 
 def _frame(tilt: float, azim: float) -> np.ndarray:
@@ -128,7 +128,7 @@ def test_semantics_and_parts_from_real_rotterdam(corpus):
     assert len(feats) > 800
     meshes = [mesh_from_feature(f) for f in feats[:60]]
     assert all(m is not None and m.semantic for m in meshes)
-    for f, m in zip(feats[:60], meshes):
+    for f, m in zip(feats[:60], meshes, strict=True):
         assert (m.face_type == SURFACE_ROOF).any() and (m.face_type == SURFACE_WALL).any()
         # triangles cover each polygon's area (Newell) exactly
         geom = f.root["geometry"][0]
@@ -143,7 +143,7 @@ def test_semantics_and_parts_from_real_rotterdam(corpus):
 def test_3dbag_buildingparts_combined_and_lod_choice(corpus):
     """3DBAG: Building has LoD0 only, its BuildingPart LoD1.2/1.3/2.2 → the 2.2 solid is used,
     closed, semantic; min_lod above every geometry → None."""
-    feats = [f for f in read_cityjson(corpus / "cityjson/3dbag/5870_ext.jsonl")][:20]
+    feats = list(read_cityjson(corpus / "cityjson/3dbag/5870_ext.jsonl"))[:20]
     for f in feats:
         m = mesh_from_feature(f)
         if m is None:

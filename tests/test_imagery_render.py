@@ -36,7 +36,7 @@ def _true_footprints(path, tile, index) -> np.ndarray:
                 x, y = np.asarray(ring.coords)[:, 0], np.asarray(ring.coords)[:, 1]
                 lon, lat = tr.transform(x, y)
                 col, row = tile.to_pixel(np.asarray(lon), np.asarray(lat))
-                draw.polygon(list(zip(col + 0.5, row + 0.5)), fill=value)
+                draw.polygon(list(zip(col + 0.5, row + 0.5, strict=True)), fill=value)
     return np.asarray(mask, dtype=bool)
 
 
@@ -93,7 +93,8 @@ def test_render_ortho_png_rotterdam_without_crs(corpus, tmp_path, fmt) -> None:
 
     s = render_ortho([corpus / "cityjson/rotterdam/rotterdam_subset.json"], tmp_path, gsd=1.0,
                      fmt=fmt)
-    assert s.tiles and all(p.suffix == ".png" and p.stem.startswith("tile_local_E") for p in s.tiles)
+    assert s.tiles
+    assert all(p.suffix == ".png" and p.stem.startswith("tile_local_E") for p in s.tiles)
     assert all(p.with_suffix(".pgw").is_file() and not p.with_suffix(".prj").exists()
                for p in s.tiles)
     index = TileIndex(tmp_path)

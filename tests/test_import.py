@@ -15,10 +15,10 @@ from click.testing import CliRunner
 from lxml import etree
 from pyproj import Transformer
 
+from cityweaver.cli import main
 from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson import read_cityjson, write_stream
 from cityweaver.io.cityjson.schema import validate_file
-from cityweaver.cli import main
 
 XLINK = "{http://www.w3.org/1999/xlink}href"
 GML = "http://www.opengis.net/gml"
@@ -132,7 +132,7 @@ def test_lod_options(samples: Path) -> None:
     assert sum(v == ["2"] for v in highest.values()) == 3
 
 
-# ---- attributes --------------------------------------------------------------------------------------
+# ---- attributes ------------------------------------------------------------------------
 
 def test_uro_attributes_and_no_value(corpus: Path) -> None:
     path = corpus / "plateau/35215_shunan-shi/51311568_bldg_6697_op.gml"
@@ -197,7 +197,7 @@ def test_folder_with_codelists_beside_udx(samples: Path, tmp_path: Path) -> None
     assert feats[0].root["attributes"]["usage"] == "文教厚生施設"
 
 
-# ---- CLI ---------------------------------------------------------------------------------------------
+# ---- CLI -------------------------------------------------------------------------------
 
 def test_cli_output_file_and_summary(samples: Path, tmp_path: Path) -> None:
     out = tmp_path / "osaka.city.json"

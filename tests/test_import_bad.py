@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.cli import main
+from cityweaver.io.cityjson.schema import validate_file
 
 
 def run(tmp_path: Path, *inputs: str) -> tuple[int, str, Path]:

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cityweaver.io.citygml import read_citygml
 from cityweaver.errors import InputError
+from cityweaver.io.citygml import read_citygml
 
 OSAKA = "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"  # 4 MB: four runs, appearance
 MEMBER_END = b"</core:cityObjectMember>"

@@ -19,8 +19,8 @@ from hypothesis import strategies as st
 
 from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson import CityJSONWriter, write_stream
-from cityweaver.io.features import Feature
 from cityweaver.io.cityjson.writer import unique_rows
+from cityweaver.io.features import Feature
 
 
 def dumps(value: object) -> str:

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cityweaver.geo import meshcode
 from cityweaver.errors import InputError
+from cityweaver.geo import meshcode
 
 
 def test_known_codes() -> None:

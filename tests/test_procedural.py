@@ -12,13 +12,6 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
-from cityweaver.io.cityjson import write_stream
-from cityweaver.io.features import ListStream
-from cityweaver.io.features import Feature
-from cityweaver.io.cityjson.schema import validate_file
-from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
-from cityweaver.geometry.shell import compact, is_closed, shell_from_triangles, solid_geometry
-from cityweaver.generate.options import RoofParams
 from cityweaver.generate.baselines import (
     FootprintError,
     choose_shape,
@@ -26,6 +19,12 @@ from cityweaver.generate.baselines import (
     lod1_shell,
     procedural_shell,
 )
+from cityweaver.generate.options import RoofParams
+from cityweaver.geometry.shell import compact, is_closed, shell_from_triangles, solid_geometry
+from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.io.cityjson import write_stream
+from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.io.features import Feature, ListStream
 
 
 def _poly_area_3d(v: np.ndarray, ring: list[int]) -> np.ndarray:
@@ -40,7 +39,7 @@ def _check_shell(shell, footprint: Polygon, ground: float, height: float) -> Non
     assert v[:, 2].min() == pytest.approx(ground)
     assert v[:, 2].max() == pytest.approx(ground + height, abs=1e-6)
     areas = {t: np.zeros(3) for t in (SURFACE_GROUND, SURFACE_WALL, SURFACE_ROOF)}
-    for rings, t in zip(shell.polygons, shell.types):
+    for rings, t in zip(shell.polygons, shell.types, strict=True):
         areas[t] += sum(_poly_area_3d(v, r) for r in rings)  # holes run the other way
     # floor faces down with the footprint's area, roof projects onto the same area facing up
     assert -areas[SURFACE_GROUND][2] == pytest.approx(footprint.area, rel=1e-6)
@@ -60,7 +59,8 @@ def convex_footprints(draw) -> Polygon:
     n = draw(st.integers(3, 9))
     pts = draw(st.lists(st.tuples(st.floats(0, 30), st.floats(0, 30)), min_size=n, max_size=n))
     hull = Polygon(pts).convex_hull
-    if not isinstance(hull, Polygon) or hull.area < 20 or hull.minimum_rotated_rectangle.length < 10:
+    if (not isinstance(hull, Polygon) or hull.area < 20
+            or hull.minimum_rotated_rectangle.length < 10):
         hull = box(0, 0, 12, 8)
     return orient(hull, 1.0)
 
@@ -88,7 +88,8 @@ def test_gable_on_a_rectangle_has_two_roof_planes_and_gable_walls():
     assert shape == "gable"
     assert shell.types.count(SURFACE_ROOF) == 2
     # the two short walls (x = 0 and x = 12) rise to the ridge: pentagons
-    pentagons = [r for r, t in zip(shell.polygons, shell.types) if t == SURFACE_WALL and len(r[0]) == 5]
+    pentagons = [r for r, t in zip(shell.polygons, shell.types, strict=True)
+                 if t == SURFACE_WALL and len(r[0]) == 5]
     assert len(pentagons) == 2
     ridge = shell.vertices[shell.vertices[:, 2] > 8.999]
     assert np.allclose(ridge[:, 1], 3.5)  # ridge along the long axis, mid-way
@@ -157,7 +158,7 @@ def test_non_convex_footprints_get_valid_straight_skeleton_hip_roofs(fp, height,
     shell, shape = procedural_shell(fp, 3.0, height, params)
     assert shape == "hip"  # exact right angles: CGAL keeps every corner, faces are planar
     _check_shell(shell, clean_footprint(fp), 3.0, height)
-    roofs = [r for r, t in zip(shell.polygons, shell.types) if t == SURFACE_ROOF]
+    roofs = [r for r, t in zip(shell.polygons, shell.types, strict=True) if t == SURFACE_ROOF]
     assert len(roofs) >= len(clean_footprint(fp).exterior.coords) - 1 - 2  # collinear merges
     assert all(_poly_area_3d(shell.vertices, r[0])[2] > 0 for r in roofs)  # facing up
     assert _validator_codes(shell) == []
@@ -181,8 +182,8 @@ def test_an_l_shape_gets_the_textbook_skeleton_roof():
 def _non_convex_roofs(paths: list[str]) -> list[str]:
     """Roof shapes the non-convex, courtyard-free footprints of real files get; each solid
     is checked with the validator on the way."""
-    from cityweaver.generate.targets import building_input, generation_targets
     from cityweaver.generate.baselines import is_convex
+    from cityweaver.generate.targets import building_input, generation_targets
     from cityweaver.geometry.extrude import ring_coords
     from cityweaver.io.inputs import open_buildings
 
@@ -232,7 +233,7 @@ def test_triangles_merge_into_polygons_and_stay_closed():
     """A triangulated box (as the model would emit it) comes back as 6 quads."""
     shell = lod1_shell(box(0, 0, 8, 5), 0.0, 4.0)
     tris, types = [], []
-    for rings, t in zip(shell.polygons, shell.types):
+    for rings, t in zip(shell.polygons, shell.types, strict=True):
         r = rings[0]
         tris += [[r[0], r[k], r[k + 1]] for k in range(1, len(r) - 1)]
         types += [t] * (len(r) - 2)

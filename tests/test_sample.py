@@ -9,10 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cityweaver.data.shards import load_split
+from cityweaver.data.tokenizer import BOS, EOS, SEP, MeshTokenizer
 from cityweaver.model.checkpoint import load_model
 from cityweaver.model.sample import sample, teacher_forced
-from cityweaver.data.tokenizer import MeshTokenizer
-from cityweaver.data.tokenizer import BOS, EOS, SEP
 from cityweaver.model.transformer import STEP_PRECISIONS, MeshGenerator, ModelConfig
 
 torch.set_num_threads(1)

@@ -142,7 +142,7 @@ def test_invariant_to_face_order(mesh, rnd) -> None:
     perm = list(range(len(tris)))
     rnd.shuffle(perm)
     shift = np.array([rnd.randrange(3) for _ in perm])
-    rolled = np.stack([np.roll(t, -s, axis=0) for t, s in zip(tris[perm], shift)])
+    rolled = np.stack([np.roll(t, -s, axis=0) for t, s in zip(tris[perm], shift, strict=True)])
     a = tok.encode_triangles(tris, types)
     b = tok.encode_triangles(rolled, types[perm])
     assert np.array_equal(a.ids, b.ids) and a.prompt_len == b.prompt_len

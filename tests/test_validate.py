@@ -12,13 +12,13 @@ import sys
 import numpy as np
 import pytest
 
-from cityweaver.io.cityjson import read_cityjson, write_stream
-from cityweaver.io.features import Feature, ListStream
-from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.geometry import SURFACE_WALL, flatten_geometry, footprint, mesh_from_feature
+from cityweaver.io.cityjson import read_cityjson, write_stream
+from cityweaver.io.cityjson.schema import validate_file
+from cityweaver.io.features import Feature, ListStream
+from cityweaver.io.inputs import open_buildings
 from cityweaver.quality.breakage import _outer_walls, _wall_frame
 from cityweaver.quality.validate import validate_feature, validate_features
-from cityweaver.io.inputs import open_buildings
 
 OSAKA = "52350301_bldg_6697_op.gml"
 
@@ -231,7 +231,7 @@ def test_batch_reports_equal_one_by_one(osaka, corpus):
     batch = validate_features(feats)
     assert sum(r is not None for r in batch) > 60
     codes = set()
-    for f, b in zip(feats, batch):
+    for f, b in zip(feats, batch, strict=True):
         one = validate_feature(f)
         assert (b is None) == (one is None)
         if one is not None:

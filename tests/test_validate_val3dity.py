@@ -147,7 +147,7 @@ def test_batched_checks_equal_one_by_one(corpus):
     assert len(items) > 60
     batched = check_geometries([(g, v) for v, g in items])
     codes = set()
-    for (v, g), b in zip(items, batched):
+    for (v, g), b in zip(items, batched, strict=True):
         one = check_geometry(g, v)
         assert b.errors == one.errors
         codes |= {e["code"] for e in one.errors}

@@ -40,7 +40,8 @@ from cityweaver.data.build import BuildOptions, build_dataset
 @quiet_option("No progress, warnings or summary on stderr.")
 @handle_errors
 def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_crs: str | None,
-            max_faces: int | None, max_len: int, split: float, bins: int, mode: str, image_size: int, margin: float,
+            max_faces: int | None, max_len: int, split: float, bins: int, mode: str,
+            image_size: int, margin: float,
             mask_outside: bool, validate_mode: str, quiet: bool) -> None:
     """Build a training dataset from every LoD2 building of INPUT (CityGML, CityJSON, folders).
 

@@ -15,8 +15,13 @@ from cityweaver.cli.common import (
     handle_errors,
     quiet_option,
 )
-from cityweaver.generate import METHODS, GenerateOptions, ModelUnavailable, RoofParams
-from cityweaver.generate import generate_stream
+from cityweaver.generate import (
+    METHODS,
+    GenerateOptions,
+    ModelUnavailable,
+    RoofParams,
+    generate_stream,
+)
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.inputs import open_buildings
 

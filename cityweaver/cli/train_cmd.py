@@ -19,7 +19,8 @@ from cityweaver.train.trainer import train as run_training
 @click.option("--config", "config", default="tiny", show_default=True,
               help="Model config: tiny, small, base, or a JSON file.")
 @click.option("--steps", type=click.IntRange(min=1), help="Optimizer steps (default: one epoch).")
-@click.option("--epochs", type=click.FloatRange(min=0, min_open=True), help="Epochs instead of steps.")
+@click.option("--epochs", type=click.FloatRange(min=0, min_open=True),
+              help="Epochs instead of steps.")
 @click.option("--resume", is_flag=True, help="Continue the run in RUN_DIR exactly.")
 @click.option("--init", "init", type=click.Path(exists=True),
               help="Start from this trained model's weights (same --config), with a fresh "

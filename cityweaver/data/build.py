@@ -58,7 +58,8 @@ VALIDATE_MODES = ("shell", "strict", "minimal")
 REPAIR_RULE = (
     "buildings skipped as invalid_geometry are repaired where possible "
     "(cityweaver.geometry.repair): T-junctions split (a vertex lying within {tol} m of a "
-    "neighbour's unpaired edge is inserted into that edge; no coordinate changes), then each opening bounded by one loop of unpaired edges closed by "
+    "neighbour's unpaired edge is inserted into that edge; no coordinate changes), then each "
+    "opening bounded by one loop of unpaired edges closed by "
     "one polygon (the loop reversed: GroundSurface facing down at the base, WallSurface near "
     "vertical, RoofSurface facing up, OuterFloorSurface facing down above the base); kept "
     "only when the repaired building passes the minimal check and the validator finds no "
@@ -98,7 +99,7 @@ class _Build:
         self.skip_examples: list[dict[str, str]] = []
         self.files: list[dict[str, Any]] = []
         self.failed_files: list[dict[str, str]] = []
-        self.stats = Counter()
+        self.stats: Counter[str] = Counter()
         self.codes_seen: Counter = Counter()
         self.seen: set[tuple[str, str]] = set()  # (area, id): ~100 bytes a building
         self.codes_fatal: Counter = Counter()
@@ -227,8 +228,9 @@ class _Build:
         """
         self.repair_tried += 1
         try:
-            fix = repair_feature(feature, {(e.get("object"), e.get("geometry"))
-                                           for e in errors if e["code"] == SHELL_NOT_CLOSED})
+            open_shells = {(e.get("object"), e.get("geometry"))
+                           for e in errors if e["code"] == SHELL_NOT_CLOSED}
+            fix = repair_feature(feature, open_shells)
             mesh = mesh_from_feature(fix.feature, min_lod=2) if fix.changed else None
         except (ValueError, IndexError, KeyError, TypeError):
             return "repair_error"
@@ -236,14 +238,14 @@ class _Build:
             return "nothing_to_repair"
         if check_mesh(mesh) is not None:
             return "minimal_check"
-        errors = self.validator_errors(fix.feature)
-        if errors is None:
+        after = self.validator_errors(fix.feature)
+        if after is None:
             return "validator_failure"
-        if self.fatal(sorted({int(e["code"]) for e in errors}), mesh):
+        if self.fatal(sorted({int(e["code"]) for e in after}), mesh):
             return "still_invalid"
         changed = set(fix.geometries)
         if any(int(e["code"]) < 300 and (e.get("object"), e.get("geometry")) in changed
-               for e in errors):
+               for e in after):
             return "polygon_errors"
         return fix, mesh
 

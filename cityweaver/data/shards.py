@@ -56,7 +56,7 @@ class ShardWriter:
         rows, self._rows = self._rows, []
         s = self.image_size
         tokens = [np.asarray(r["tokens"], dtype=np.int32) for r in rows]
-        arrays = {
+        arrays: dict[str, np.ndarray] = {
             "tokens": np.concatenate(tokens),
             "offsets": np.concatenate([[0], np.cumsum([len(t) for t in tokens])]).astype(np.int64),
             "prompt_len": np.array([r["prompt_len"] for r in rows], dtype=np.int32),
@@ -71,7 +71,8 @@ class ShardWriter:
         self.folder.mkdir(parents=True, exist_ok=True)
         name = f"shard-{len(self.shards):05d}.npz"
         with open(self.folder / name, "wb") as fh:  # the whole folder is renamed at the end
-            np.savez_compressed(fh, **arrays)
+            save: Any = np.savez_compressed  # numpy's stub reads the names as its flags
+            save(fh, **arrays)
         self.shards.append({"file": f"{self.folder.name}/{name}", "n": len(rows)})
 
 
@@ -198,7 +199,7 @@ def collate(samples: Sequence[Sample], pad: int = PAD) -> dict[str, Any]:
             "id": [s.id for s in samples]}
 
 
-def iter_samples(dataset_dir: str | Path, split: str) -> Iterator[tuple[np.ndarray, ...]]:
+def iter_samples(dataset_dir: str | Path, split: str) -> Iterator[tuple[Any, ...]]:
     """Every sample of a split as numpy tuples (see :meth:`ShardData.raw`), no torch needed."""
     data = ShardData(dataset_dir, split)
     for i in range(len(data)):

@@ -291,7 +291,7 @@ def _as_int_array(ids: Any) -> np.ndarray:
 def _degenerate(q: np.ndarray) -> np.ndarray:
     """Triangles with a repeated vertex or zero area (collinear), on integer coordinates."""
     e1, e2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
-    return ~np.cross(e1, e2).any(axis=1)
+    return np.asarray(~np.cross(e1, e2).any(axis=1))
 
 
 def _rotate_to_lowest(q: np.ndarray, bins: int) -> np.ndarray:
@@ -304,7 +304,8 @@ def _rotate_to_lowest(q: np.ndarray, bins: int) -> np.ndarray:
 
 def _signed_area_xy(tris: np.ndarray) -> np.ndarray:
     a, b, c = tris[:, 0, :2], tris[:, 1, :2], tris[:, 2, :2]
-    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
+    return 0.5 * ((b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                  - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0]))
 
 
 def box_of_triangles(tris: np.ndarray, face_type: np.ndarray) -> NormBox:

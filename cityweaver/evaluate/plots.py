@@ -10,7 +10,8 @@
 
 matplotlib is a dependency, imported only here and only when a figure is drawn (so other
 commands do not pay for its import), through its object API with the Agg canvas (no
-pyplot state, no display needed). Figure sizes are fixed (``SIZES``, pixels) so that reports lay out the same every time.
+pyplot state, no display needed). Figure sizes are fixed (``SIZES``, pixels) so that reports
+lay out the same every time.
 """
 
 from __future__ import annotations

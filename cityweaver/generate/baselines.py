@@ -36,6 +36,7 @@ ROOF_SHAPES = ("auto", "hip", "gable", "flat")
 MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
 MIN_AREA = 0.05  # square metres: smaller footprints (slivers) get no solid
 MIN_HOLE = 1.0  # square metres: smaller courtyards are dropped
+DEFAULT_ROOF = RoofParams()
 
 
 class FootprintError(ValueError):
@@ -89,7 +90,7 @@ def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
     s = poly @ a - b
     out: list[np.ndarray] = []
     nxt_p, nxt_s = np.roll(poly, -1, axis=0), np.roll(s, -1)
-    for p, sp, q, sq in zip(poly, s, nxt_p, nxt_s):
+    for p, sp, q, sq in zip(poly, s, nxt_p, nxt_s, strict=True):
         if sp <= 0:
             out.append(p)
         if (sp < 0 < sq) or (sq < 0 < sp):
@@ -272,10 +273,11 @@ def skeleton_roof(ring: np.ndarray, ground_z: float, height: float,
     if sk is None:
         return None
     v, roof_faces = sk
-    ring = _skeleton_ring(ring, v)
-    se = None if ring is None else _slope_and_eave(float(v[:, 2].max()), ground_z, height, params)
-    if se is None:
+    kept = _skeleton_ring(ring, v)
+    se = None if kept is None else _slope_and_eave(float(v[:, 2].max()), ground_z, height, params)
+    if kept is None or se is None:
         return None
+    ring = kept
     slope, eave = se
     k = len(ring)
     shell = Shell(np.vstack([np.c_[ring, np.full(k, ground_z)], np.c_[ring, np.full(k, eave)],
@@ -297,7 +299,7 @@ def _roof_faces_ok(shell: Shell) -> bool:
     CGAL merges the faces of (nearly) collinear edges into one, which can leave a face a
     centimetre out of plane or touching itself; such a roof is rebuilt flat instead.
     """
-    for rings, t in zip(shell.polygons, shell.types):
+    for rings, t in zip(shell.polygons, shell.types, strict=True):
         if t != SURFACE_ROOF:
             continue
         p = shell.vertices[rings[0]]
@@ -310,7 +312,8 @@ def _roof_faces_ok(shell: Shell) -> bool:
     return True
 
 
-def _top_of_edge(roof_pts: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float = 1e-6) -> np.ndarray:
+def _top_of_edge(roof_pts: np.ndarray, a: np.ndarray, b: np.ndarray,
+                 tol: float = 1e-6) -> np.ndarray:
     """Indices of roof points above edge a-b (on its vertical plane), ordered from a to b."""
     d = b - a
     length = float(np.linalg.norm(d))
@@ -325,7 +328,7 @@ def _top_of_edge(roof_pts: np.ndarray, a: np.ndarray, b: np.ndarray, tol: float 
 
 
 def procedural_shell(footprint: Polygon, ground_z: float, height: float,
-                     params: RoofParams = RoofParams()) -> tuple[Shell, str]:
+                     params: RoofParams = DEFAULT_ROOF) -> tuple[Shell, str]:
     """The procedural LoD2.0 shell and the roof shape it got ('hip', 'gable' or 'flat')."""
     poly = clean_footprint(footprint)
     _check_height(height)
@@ -376,7 +379,8 @@ class ProceduralMethod(_Baseline):
     name = "procedural"
 
     def shell(self, b: BuildingInput) -> Shell:
-        return procedural_shell(b.footprint, b.ground_z, b.height, self.options.roof)[0]
+        footprint, ground_z, height = b.usable()
+        return procedural_shell(footprint, ground_z, height, self.options.roof)[0]
 
 
 class LoD1Method(_Baseline):
@@ -385,4 +389,4 @@ class LoD1Method(_Baseline):
     name = "lod1"
 
     def shell(self, b: BuildingInput) -> Shell:
-        return lod1_shell(b.footprint, b.ground_z, b.height)
+        return lod1_shell(*b.usable())

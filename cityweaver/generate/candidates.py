@@ -27,9 +27,9 @@ SNAP_SLACK = 1.1  # snapping tolerance / quantisation step: a bin and a tenth
 def snap_step(tokenizer: MeshTokenizer, b: BuildingInput) -> np.ndarray:
     """Snapping tolerance per axis (metres) for the candidates of building ``b``: the bin size
     of the box its prompt was encoded in (footprint bounds, ground to height)."""
-    x0, y0, x1, y1 = b.footprint.bounds
-    box = NormBox.from_footprint(np.array([[x0, y0], [x1, y1]]), b.ground_z or 0.0,
-                                 b.height or 0.0)
+    footprint, ground_z, height = b.usable()
+    x0, y0, x1, y1 = footprint.bounds
+    box = NormBox.from_footprint(np.array([[x0, y0], [x1, y1]]), ground_z, height)
     return SNAP_SLACK * tokenizer.bin_size(box)
 
 
@@ -44,11 +44,12 @@ def shell_from_candidate(tris: np.ndarray, b: BuildingInput, step: np.ndarray) -
     ground ring, not "vertical faces"), coplanar same-type triangles are merged and
     T-junctions closed.
     """
-    poly = clean_footprint(b.footprint)
+    footprint, ground_z, _ = b.usable()
+    poly = clean_footprint(footprint)
     ring = np.asarray(poly.exterior.coords)[:-1, :2]
-    v = snap_to_footprint(tris.reshape(-1, 3), ring, b.ground_z, xy_tol=float(step[:2].max()),
+    v = snap_to_footprint(tris.reshape(-1, 3), ring, ground_z, xy_tol=float(step[:2].max()),
                           z_tol=float(step[2]))
-    floor_shell = floor(poly, b.ground_z)
+    floor_shell = floor(poly, ground_z)
     nf = len(floor_shell.vertices)
     verts = np.vstack([floor_shell.vertices, v])
     gen_faces = np.arange(len(v)).reshape(-1, 3) + nf

@@ -26,16 +26,19 @@ from cityweaver.io.features import Feature
 
 def attach(feature: Feature, oid: str, outcome: Outcome, options: GenerateOptions) -> Feature:
     """Add the outcome's lod "2.0" Solid and cw_* attributes to object ``oid`` (in place)."""
+    shell = outcome.shell
+    if shell is None:
+        raise ValueError(f"{oid}: no solid to attach ({outcome.message})")
     obj = dict(feature.city_objects[oid])
     geoms = [g for g in obj.get("geometry") or [] if str(g.get("lod")) != "2.0"]
     if options.replace_lods:
         geoms = []
     base = len(feature.vertices)
-    geoms.append(solid_geometry(outcome.shell, offset=base))
+    geoms.append(solid_geometry(shell, offset=base))
     obj["geometry"] = geoms
     obj["attributes"] = {**(obj.get("attributes") or {}), **cw_attributes(outcome)}
     feature.city_objects[oid] = obj
-    feature.vertices = np.vstack([feature.vertices.reshape(-1, 3), outcome.shell.vertices])
+    feature.vertices = np.vstack([feature.vertices.reshape(-1, 3), shell.vertices])
     return feature
 
 

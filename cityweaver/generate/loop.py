@@ -94,7 +94,7 @@ class ModelMethod(Method):
                          "the procedural baseline is used")
                 break
             ran[todo] = rnd
-            for i, cs in zip(todo, cands, strict=True):
+            for i, cs in zip(todo.tolist(), cands, strict=True):
                 passed, closed = self._take_best(seen[i], cs, rnd, best, i, inputs[i])
                 dry[i] = 0 if closed else dry[i] + 1
                 done[i] = passed or (opts.patience > 0 and dry[i] >= opts.patience)
@@ -134,7 +134,7 @@ class ModelMethod(Method):
         for cand in cands:
             try:
                 shell = shell_from_candidate(cand, b, step)
-            except Exception:  # noqa: BLE001, S112 - a broken candidate is just a failed one
+            except Exception:  # noqa: BLE001 - a broken candidate is just a failed one
                 continue
             if shell is None or len(shell.polygons) < 4 or not is_closed(shell):
                 continue  # cannot pass validation (302/303): spare the BMQI and validator

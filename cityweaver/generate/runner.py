@@ -109,8 +109,8 @@ class ModelRunner:
         arrays (k, 3, 3)."""
         prompts, boxes = [], []
         for b in inputs:
-            ids, box = self.tokenizer.encode_prompt(clean_footprint(b.footprint), b.ground_z,
-                                                    b.height)
+            footprint, ground_z, height = b.usable()
+            ids, box = self.tokenizer.encode_prompt(clean_footprint(footprint), ground_z, height)
             prompts.append(ids)
             boxes.append(box)
         self.rounds_run += 1

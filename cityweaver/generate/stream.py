@@ -68,11 +68,13 @@ class Summary:
                  "  by method: " + ", ".join(f"{k} {v}" for k, v in sorted(self.by_method.items()))
                  + (f" (of which {self.fallbacks} model fallbacks)" if self.fallbacks else "")]
         if self.rounds and any(k for k in self.rounds):
-            lines.append("  rounds: " + ", ".join(f"{k}: {v}" for k, v in sorted(self.rounds.items())))
+            lines.append("  rounds: " + ", ".join(f"{k}: {v}"
+                                                  for k, v in sorted(self.rounds.items())))
         if self.bmqi:
             h, _ = np.histogram(self.bmqi, bins=BMQI_BINS)
             edges = ["<0.5", "0.5-0.7", "0.7-0.8", "0.8-0.9", "0.9-0.95", ">=0.95"]
-            lines.append(f"  BMQI: mean {np.mean(self.bmqi):.3f}, median {np.median(self.bmqi):.3f}; "
+            lines.append(f"  BMQI: mean {np.mean(self.bmqi):.3f}, "
+                         f"median {np.median(self.bmqi):.3f}; "
                          + ", ".join(f"{e}: {n}" for e, n in zip(edges, h, strict=True)))
         lines.append(f"  with validator errors: {self.with_errors}")
         return "\n".join(lines)

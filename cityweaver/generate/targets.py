@@ -42,6 +42,13 @@ class BuildingInput:
     problem: str | None = None  # why it cannot be generated (None = usable)
     warnings: tuple[str, ...] = ()  # what was repaired or guessed on the way
 
+    def usable(self) -> tuple[Polygon | MultiPolygon, float, float]:
+        """(footprint, ground height, height) of a building without a ``problem``; a method
+        only ever gets such buildings (:func:`cityweaver.generate.chunks.process_chunk`)."""
+        if self.footprint is None or self.ground_z is None or self.height is None:
+            raise ValueError(f"{self.object_id}: {self.problem or 'not usable'}")
+        return self.footprint, self.ground_z, self.height
+
 
 def polygons(geometry: dict[str, Any]) -> Iterator[tuple[list[list[int]], str | None]]:
     """Every polygon (rings of vertex ids) of a geometry with its semantic surface type."""
@@ -51,7 +58,7 @@ def polygons(geometry: dict[str, Any]) -> Iterator[tuple[list[list[int]], str | 
     surfaces = sem.get("surfaces") or []
     values = sem.get("values")
     depth = {"MultiSurface": 0, "CompositeSurface": 0, "Solid": 1,
-             "MultiSolid": 2, "CompositeSolid": 2}.get(gtype)
+             "MultiSolid": 2, "CompositeSolid": 2}.get(str(gtype))
     if depth is None:
         return
     yield from _walk(bounds, values, surfaces, depth)
@@ -126,7 +133,7 @@ def _from_solid(geoms: list[dict], verts: np.ndarray) -> tuple[Any, float | None
             continue
         zmin = float(min(verts[r[0], 2].min() for r in rings))
         nz = _normals_z(rings, verts)
-        base = [r for r, z in zip(rings, nz) if z < -0.7
+        base = [r for r, z in zip(rings, nz, strict=True) if z < -0.7
                 and verts[r[0], 2].max() - zmin < 0.5]
         if base:
             return _union([_poly2d(r, verts) for r in base]), zmin, f"lod{_lod_rank(g)} base"
@@ -143,16 +150,16 @@ def _repair(footprint: Any) -> Polygon | None:
     """Largest polygon of make_valid(footprint): a self-intersecting ring split at its crossings."""
     fixed = shapely.make_valid(footprint)
     parts = [g for g in getattr(fixed, "geoms", [fixed]) if isinstance(g, Polygon)]
-    parts += [p for g in getattr(fixed, "geoms", []) if isinstance(g, MultiPolygon) for p in g.geoms]
+    parts += [p for g in getattr(fixed, "geoms", []) if isinstance(g, MultiPolygon)
+              for p in g.geoms]
     best = max(parts, key=lambda g: g.area, default=None)
     return best if best is not None and best.area > 0.5 else None
 
 
 def _height_attribute(attrs: dict[str, Any]) -> float | None:
-    h = attrs.get("measuredHeight")
     try:
-        h = float(h)
-    except (TypeError, ValueError):
+        h = float(attrs["measuredHeight"])
+    except (KeyError, TypeError, ValueError):
         return None
     return h if math.isfinite(h) and h > 0 else None
 

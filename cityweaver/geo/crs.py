@@ -153,7 +153,8 @@ def _parse_adv(name: str) -> SourceCRS | None:
         vertical = v or vertical
     if not horizontal:
         return None
-    return SourceCRS(name, COMPOUND.get((horizontal, vertical), horizontal), horizontal, vertical)
+    compound = COMPOUND.get((horizontal, vertical), horizontal) if vertical else horizontal
+    return SourceCRS(name, compound, horizontal, vertical)
 
 
 def _single_epsg(text: str) -> int | None:
@@ -172,7 +173,8 @@ def parse_srs_name(name: str, path: str | None = None) -> SourceCRS:
         return adv
     compound = re.match(r"^urn:(?:x-)?ogc:def:crs,(.+)$", text, re.IGNORECASE)
     if compound:
-        codes = [int(c) for c in re.findall(r"crs:EPSG:[\d.]*:(\d+)", compound.group(1), re.IGNORECASE)]
+        codes = [int(c) for c in re.findall(r"crs:EPSG:[\d.]*:(\d+)", compound.group(1),
+                                            re.IGNORECASE)]
         if len(codes) == 2 and all(_known(c) for c in codes):
             return SourceCRS(text, COMPOUND.get((codes[0], codes[1]), codes[0]), codes[0],
                              codes[1])
@@ -265,6 +267,7 @@ class Reprojector:
         # (the fancy index already makes it; astype would copy it once more)
         xyz = np.ascontiguousarray(pts.T[[1, 0, 2] if self.swap_input else [0, 1, 2]],
                                    dtype=np.float64)
+        assert self._tr is not None  # None only for the identity, handled above
         self._tr.transform(xyz[0], xyz[1], xyz[2], inplace=True)
         return np.ascontiguousarray(xyz.T)
 

@@ -108,7 +108,8 @@ def _candidate_pairs(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, upper: 
     """
     gap = np.maximum(np.maximum(lo[None] - points[:, None], points[:, None] - hi[None]), 0.0)
     bound = upper * (1.0 + 1e-9) + 1e-9
-    return np.nonzero(np.einsum("ijk,ijk->ij", gap, gap) <= (bound * bound)[:, None])
+    pi, ti = np.nonzero(np.einsum("ijk,ijk->ij", gap, gap) <= (bound * bound)[:, None])
+    return pi, ti
 
 
 def point_surface_distance(points: np.ndarray, tris: np.ndarray,

@@ -46,13 +46,13 @@ def ground_polygons(meshes: list[BuildingMesh]) -> tuple[np.ndarray, np.ndarray]
         return np.zeros(0, object), np.zeros(0, np.int64)
     v_off = np.cumsum([0] + [len(m.vertices) for m in meshes])[:-1]
     p_off = np.cumsum([0] + [len(m.poly_type) for m in meshes])[:-1]
-    ring_poly = np.concatenate([s.ring_poly + o for s, o in zip(sss, p_off)])
+    ring_poly = np.concatenate([s.ring_poly + o for s, o in zip(sss, p_off, strict=True)])
     ring_len = np.concatenate([s.ring_len for s in sss])
     ground = np.concatenate([m.poly_type for m in meshes]) == SURFACE_GROUND
     sel = ground[ring_poly]
     if not sel.any():
         return np.zeros(0, object), np.zeros(0, np.int64)
-    rv = np.concatenate([s.ring_verts + o for s, o in zip(sss, v_off)])
+    rv = np.concatenate([s.ring_verts + o for s, o in zip(sss, v_off, strict=True)])
     xy = np.concatenate([m.vertices[:, :2] for m in meshes])[rv[np.repeat(sel, ring_len)]]
     ring_id = np.repeat(np.arange(sel.sum()), ring_len[sel])
     polys, poly_of_ring = np.unique(ring_poly[sel], return_inverse=True)

@@ -31,7 +31,13 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geometry.mesh import BUILDING_TYPES, CLASSIFY, SNAP_TOLERANCE, lod_value, snap_points
+from cityweaver.geometry.mesh import (
+    BUILDING_TYPES,
+    CLASSIFY,
+    SNAP_TOLERANCE,
+    lod_value,
+    snap_points,
+)
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.geometry.tjunctions import (
     T_JUNCTION_TOL,
@@ -106,7 +112,7 @@ def boundary_loops(open_edges: np.ndarray) -> list[np.ndarray] | None:
     if len(np.unique(src)) < len(src) or len(np.unique(dst)) < len(dst) \
             or not np.array_equal(np.sort(src), np.sort(dst)):
         return None
-    nxt = dict(zip(src.tolist(), dst.tolist()))
+    nxt = dict(zip(src.tolist(), dst.tolist(), strict=True))
     loops, seen = [], set()
     for start in src.tolist():
         if start in seen:
@@ -232,8 +238,8 @@ def repair_geometry(geometry: dict[str, Any], vertices: np.ndarray, snap: float 
         if not rep.changed:
             continue
         inserted += rep.t_junctions
-        for s, before, after in zip(shell, polys, rep.polygons):
-            for i, (r0, r1) in enumerate(zip(before, after)):
+        for s, before, after in zip(shell, polys, rep.polygons, strict=True):
+            for i, (r0, r1) in enumerate(zip(before, after, strict=True)):
                 if len(r1) != len(r0):  # only rings that got vertices are rewritten
                     s[i] = original[r1].tolist()
         for ring, stype in rep.filled:
@@ -251,7 +257,7 @@ def _drop_repeats(ring: np.ndarray) -> np.ndarray:
     return ring[ring != np.roll(ring, -1)]
 
 
-def repair_feature(feature: Any, only: set[tuple[str, int]] | None = None, min_lod: float = 2,
+def repair_feature(feature: Any, only: set[tuple[Any, Any]] | None = None, min_lod: float = 2,
                    snap: float = SNAP_TOLERANCE, tol: float = T_JUNCTION_TOL) -> FeatureRepair:
     """A copy of the building with every solid LoD≥``min_lod`` geometry of its Building /
     BuildingPart objects repaired, or only the (object id, geometry index) pairs in ``only``

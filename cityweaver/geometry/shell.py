@@ -72,7 +72,7 @@ def compact(shell: Shell, tol: float = WELD_TOL) -> Shell:
     uniq, inv = weld(shell.vertices, tol)
     polys: list[list[list[int]]] = []
     types: list[int] = []
-    for rings, t in zip(shell.polygons, shell.types):
+    for rings, t in zip(shell.polygons, shell.types, strict=True):
         new = [_clean_ring([int(inv[i]) for i in r]) for r in rings]
         if len(new[0]) < 3:
             continue

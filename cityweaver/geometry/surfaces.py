@@ -104,7 +104,8 @@ class _Builder:
         self.n_local = 0
 
     def arrays(self) -> dict[str, np.ndarray]:
-        i64 = lambda x: np.asarray(x, dtype=np.int64)
+        def i64(x):
+            return np.asarray(x, dtype=np.int64)
         return {"ring_verts": i64(self.verts), "ring_len": i64(self.ring_len),
                 "ring_poly": i64(self.ring_poly), "poly_solid": i64(self.solid),
                 "poly_shell": i64(self.shell), "poly_face": i64(self.face),
@@ -123,7 +124,7 @@ class _Builder:
         a = self.arrays()
         zeros = np.zeros(len(self.face), np.int64)
         out = []
-        for (v0, r0, p0), (v1, r1, p1) in zip(self.bounds[:-1], self.bounds[1:]):
+        for (v0, r0, p0), (v1, r1, p1) in zip(self.bounds[:-1], self.bounds[1:], strict=True):
             out.append(SurfaceSet(a["ring_verts"][v0:v1], a["ring_len"][r0:r1],
                                   a["ring_poly"][r0:r1], a["poly_solid"][p0:p1],
                                   a["poly_shell"][p0:p1], a["poly_face"][p0:p1],
@@ -133,7 +134,7 @@ class _Builder:
 
 def _semantic_types(geometry: dict[str, Any]) -> list[int]:
     surfaces = (geometry.get("semantics") or {}).get("surfaces") or []
-    return [SEMANTIC_CODES.get(s.get("type"), SURFACE_OTHER) if isinstance(s, dict)
+    return [SEMANTIC_CODES.get(str(s.get("type")), SURFACE_OTHER) if isinstance(s, dict)
             else SURFACE_OTHER for s in surfaces]
 
 

@@ -206,7 +206,9 @@ def plan_tiles(tris: np.ndarray, epsg: int | None, gsd: float
         xy = np.stack([lon, lat], axis=-1).reshape(-1, 3, 2)
         ix = np.floor((xy[..., 0] - 100.0) / _CELL_LON).astype(np.int64)
         iy = np.floor(xy[..., 1] / _CELL_LAT).astype(np.int64)
-        make = lambda j, i: _mesh_tile(int(j), int(i), gsd)
+
+        def make(j: int, i: int) -> TileGrid:
+            return _mesh_tile(int(j), int(i), gsd)
     else:
         if is_geographic(epsg):
             raise InputError(f"render-ortho outside Japan needs a projected CRS, not EPSG:{epsg}")
@@ -390,7 +392,7 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
         summary.no_geometry += scene.no_geometry
         summary.failed += scene.failed
     for _name, (tile, chunks) in sorted(plan_scenes(scenes, gsd, summary).items()):
-        uv, z, rgb = (np.concatenate(a) for a in zip(*chunks))
+        uv, z, rgb = (np.concatenate(a) for a in zip(*chunks, strict=True))
         img = render_tile(tile, uv, z, rgb, seed)
         summary.tiles.append(write_tile(tile, img, out, fmt))
         summary.pixels += tile.width * tile.height

@@ -75,10 +75,10 @@ def read_world_file(path: str | Path) -> np.ndarray:
         raise InputError("a world file holds 6 numbers", str(path)) from None
     if len(vals) != 6:
         raise InputError(f"a world file holds 6 numbers, found {len(vals)}", str(path))
-    a, d, b, e, c, f = vals
-    if a * e - b * d == 0:
+    a, d, b, e_, c, f = vals
+    if a * e_ - b * d == 0:
         raise InputError("world file describes a degenerate (zero-area) pixel", str(path))
-    return np.array([[a, b, c], [d, e, f]])
+    return np.array([[a, b, c], [d, e_, f]])
 
 
 def world_file_text(affine: np.ndarray) -> str:
@@ -148,8 +148,8 @@ def _geotiff_pillow(path: Path) -> tuple[np.ndarray, int | None] | None:
         affine = np.array([[a, b, c + half * (a + b)], [d, e, f + half * (d + e)]])
     elif scale and tie and len(tie) >= 6:
         sx, sy = float(scale[0]), float(scale[1])
-        i, j, x, y = (float(v) for v in (tie[0], tie[1], tie[3], tie[4]))
-        affine = np.array([[sx, 0.0, x + (half - i) * sx], [0.0, -sy, y - (half - j) * sy]])
+        ti, tj, x, y = (float(v) for v in (tie[0], tie[1], tie[3], tie[4]))
+        affine = np.array([[sx, 0.0, x + (half - ti) * sx], [0.0, -sy, y - (half - tj) * sy]])
     else:
         return None
     epsg = geo.get(3072) or geo.get(2048)
@@ -164,7 +164,8 @@ def _geotiff(path: Path) -> tuple[np.ndarray, Any, int, int] | None:
     if rasterio is not None:
         with rasterio.open(path) as ds:
             t = ds.transform
-            affine = np.array([[t.a, t.b, t.c + (t.a + t.b) / 2], [t.d, t.e, t.f + (t.d + t.e) / 2]])
+            affine = np.array([[t.a, t.b, t.c + (t.a + t.b) / 2],
+                               [t.d, t.e, t.f + (t.d + t.e) / 2]])
             crs = parse_crs(ds.crs.to_wkt()) if ds.crs else None
             return affine, crs, ds.width, ds.height
     got = _geotiff_pillow(path)
@@ -247,15 +248,13 @@ class TileIndex:
         if self.unplaced and self.warn:
             log.warn(f"{len(self.unplaced)} image(s) in {self.root} have no world file, "
                      f"GeoTIFF tags or mesh-code name and are ignored")
-        self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {}
+        members: dict[str, tuple[Any, list[int]]] = {}
         for i, t in enumerate(self.tiles):
-            key = _crs_key(t.crs)
-            crs, idx, _ = self._groups.get(key, (t.crs, [], None))
-            idx.append(i)
-            self._groups[key] = (crs, idx, None)
-        for key, (crs, idx, _) in self._groups.items():
-            b = np.array([self.tiles[i].bounds for i in idx]).reshape(-1, 4)
-            self._groups[key] = (crs, idx, b)
+            members.setdefault(_crs_key(t.crs), (t.crs, []))[1].append(i)
+        # CRS key → (CRS, tile indices, their bounds (k, 4))
+        self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {
+            key: (crs, idx, np.array([self.tiles[i].bounds for i in idx]).reshape(-1, 4))
+            for key, (crs, idx) in members.items()}
         self._pixels: collections.OrderedDict[Path, np.ndarray] = collections.OrderedDict()
         self._transformers: dict[tuple[str, str], Any] = {}
 

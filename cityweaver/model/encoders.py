@@ -91,6 +91,8 @@ class CLIPEncoder(NoImageMixin):
         if freeze:
             self.clip.requires_grad_(False)
         self.image_size = int(self.clip.config.image_size)
+        self.mean: torch.Tensor  # buffers (moved with the module), registered below
+        self.std: torch.Tensor
         self.proj = nn.Linear(self.clip.config.hidden_size, d_model)
         self.register_buffer("mean", torch.tensor(CLIP_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(CLIP_STD).view(1, 3, 1, 1), persistent=False)

@@ -154,7 +154,8 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
     constraint's relative tolerance (module docstring; None = off).
     """
     if precision not in STEP_PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, not {precision!r}")
+        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, "
+                         f"not {precision!r}")
     if precision != "fp32" and not use_cache:
         raise ValueError("reduced precision is a property of the KV-cache step: use_cache=True")
     model.eval()
@@ -174,7 +175,7 @@ def sample(model: MeshGenerator, prompts: Sequence[np.ndarray],
         mem_rows = memory[torch.tensor([where[i] for i, _ in chunk], device=device)]
         seqs = _decode_chunk(model, [ps[i] for i, _ in chunk], mem_rows, rules, top_p,
                              temperature, max_faces, gen, use_cache, precision, area_balance)
-        for r, s in zip(batch, seqs):
+        for r, s in zip(batch, seqs, strict=True):
             out[r] = s
     return out
 
@@ -345,7 +346,8 @@ def teacher_forced(model: MeshGenerator, sequences: Sequence[np.ndarray],
     logits against the sequence, per precision. Rows are batched by length.
     """
     if precision not in STEP_PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, not {precision!r}")
+        raise ValueError(f"precision must be one of {', '.join(STEP_PRECISIONS)}, "
+                         f"not {precision!r}")
     model.eval()
     device = next(model.parameters()).device
     seqs = [np.asarray(q, dtype=np.int64).reshape(-1) for q in sequences]

@@ -12,7 +12,8 @@ written with plain functional calls on tensors gathered once per cache and run b
 no-ops, per-call position tables and Python calls is as large as the matrix-vector products
 themselves).
 
-The step runs in one of :data:`STEP_PRECISIONS`, chosen per cache (``new_cache(length, precision)``):
+The step runs in one of :data:`STEP_PRECISIONS`, chosen per cache
+(``new_cache(length, precision)``):
 ``fp32`` is the module path's arithmetic; ``bf16`` (bf16 weights and activations in the
 matrix products, oneDNN's AMX/avx512_bf16 kernels when several rows share a step) and ``int8``
 (weight-only int8 with per-output-channel scales, bf16 activations: a quarter of the weight
@@ -30,7 +31,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import torch
 import torch.nn.functional as F
@@ -47,7 +48,8 @@ from cityweaver.model.step import (
 
 # the token ids are the tokenizer's; re-exported here for the sampler and the tests
 
-STEP_PRECISIONS = ("fp32", "bf16", "int8", "int4")  # of the one-token step, see MeshDecoder.new_cache
+# of the one-token step, see MeshDecoder.new_cache (training's are TRAIN_PRECISIONS)
+STEP_PRECISIONS = ("fp32", "bf16", "int8", "int4")
 N_SLOTS = 10  # 9 coordinate slots of a triangle (x, y, z of 3 vertices) + "special token"
 
 
@@ -173,15 +175,16 @@ class SelfAttention(nn.Module):
             q, k = apply_rope(q, *rope), apply_rope(k, *rope)
         causal = mask is None and cache is None
         if cache is not None:
-            if cache.k is None:
+            ck, cv = cache.k, cache.v
+            if ck is None or cv is None:
                 # uninitialised: attention only ever reads the filled positions [0, start + t)
                 shape = (b, self.n_heads, max_len, d // self.n_heads)
-                cache.k = k.new_empty(shape, dtype=cache.dtype)
-                cache.v = v.new_empty(shape, dtype=cache.dtype)
-            cache.k[:, :, start:start + t] = k
-            cache.v[:, :, start:start + t] = v
+                ck = cache.k = k.new_empty(shape, dtype=cache.dtype)
+                cv = cache.v = v.new_empty(shape, dtype=cache.dtype)
+            ck[:, :, start:start + t] = k
+            cv[:, :, start:start + t] = v
             # type_as: a no-op for an fp32 cache; a reduced-precision one is read back in fp32
-            k, v = cache.k[:, :, :start + t].type_as(q), cache.v[:, :, :start + t].type_as(q)
+            k, v = ck[:, :, :start + t].type_as(q), cv[:, :, :start + t].type_as(q)
             if mask is None and t > 1:
                 causal = True  # prefill from an empty cache: plain causal attention
         # no attention dropout: on CPU it forces the unfused path (dropout stays on residuals)
@@ -206,9 +209,11 @@ class CrossAttention(nn.Module):
                 cache: LayerCache | None) -> torch.Tensor:
         b, t, d = x.shape
         q = self.q(x).view(b, t, self.n_heads, d // self.n_heads).transpose(1, 2)
-        if cache is not None and cache.cross_k is not None:
+        if cache is not None and cache.cross_k is not None and cache.cross_v is not None:
             k, v = cache.cross_k.type_as(q), cache.cross_v.type_as(q)
         else:
+            if memory is None:
+                raise ValueError("cross-attention needs image memory (or a filled cache)")
             k, v = self.memory_kv(memory)
             if cache is not None:
                 cache.cross_k, cache.cross_v = k.to(cache.dtype), v.to(cache.dtype)
@@ -248,6 +253,8 @@ class MeshDecoder(nn.Module):
         self.slot = nn.Embedding(2 * N_SLOTS, cfg.d_model)
         self.pos = nn.Embedding(cfg.max_len, cfg.d_model) if cfg.positions == "learned" else None
         hd = cfg.d_model // cfg.n_heads
+        self.inv_freq: torch.Tensor  # buffers (moved with the module), registered here
+        self.pair_swap: torch.Tensor
         self.register_buffer("inv_freq", 1.0 / 10000 ** (torch.arange(0, hd, 2).float() / hd),
                              persistent=False)
         # index that swaps each (even, odd) pair of a head: one gather in decode_step's RoPE
@@ -272,7 +279,7 @@ class MeshDecoder(nn.Module):
         dtype = torch.float32 if precision == "fp32" else torch.bfloat16
         cache = KVCache(self.cfg.n_layers, min(length or self.cfg.max_len, self.cfg.max_len),
                         dtype)
-        cache.blocks = [self._block_tensors(blk, precision) for blk in self.blocks]
+        cache.blocks = [self._block_tensors(cast(Block, blk), precision) for blk in self.blocks]
         cache.step = compiled_blocks(cache.blocks)
         return cache
 
@@ -296,12 +303,14 @@ class MeshDecoder(nn.Module):
     def _block_tensors(self, blk: Block, precision: str) -> BlockTensors:
         """Gather a block's tensors once per cache, so a step skips ``nn.Module`` lookups."""
         a, c, (fc1, _, fc2, _) = blk.attn, blk.cross, blk.mlp
-        lins = [self.prepared(m, precision) for m in (a.qkv, a.out, c.q, c.out, fc1, fc2)]
+        lins = [self.prepared(cast(nn.Linear, m), precision)
+                for m in (a.qkv, a.out, c.q, c.out, fc1, fc2)]
         # bf16's erf GELU costs ~0.1 ms a block on this CPU; the tanh form differs from it by
         # < 1e-3, below bf16's resolution of the activations
         low = precision != "fp32"
-        return BlockTensors(blk.ln1.weight, blk.ln1.bias, *lins[:2], blk.ln2.weight,
-                            blk.ln2.bias, *lins[2:4], blk.ln3.weight, blk.ln3.bias, *lins[4:],
+        qkv, out, cq, cout, l1, l2 = lins
+        return BlockTensors(blk.ln1.weight, blk.ln1.bias, qkv, out, blk.ln2.weight,
+                            blk.ln2.bias, cq, cout, blk.ln3.weight, blk.ln3.bias, l1, l2,
                             blk.ln1.eps, torch.bfloat16 if low else torch.float32,
                             "tanh" if low else "none")
 
@@ -339,6 +348,8 @@ class MeshDecoder(nn.Module):
             cos_sin = (cos.index_select(0, positions).view(shape).to(dt),
                        sin.index_select(0, positions).view(shape).to(dt), self.pair_swap)
         buffers = [[lc.k, lc.v, lc.cross_k, lc.cross_v] for lc in cache.layers]
+        if cache.step is None:
+            raise ValueError("decode_step needs a cache made by new_cache")
         x = cache.step(x.to(dt), buffers, start, cos_sin, mask, self.cfg.n_heads)
         cache.length = start + 1
         x = torch.layer_norm(x.float(), x.shape[-1:], self.ln_f.weight, self.ln_f.bias,

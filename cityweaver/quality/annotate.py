@@ -58,7 +58,8 @@ def _annotate_geometry(geom: dict[str, Any], chk_sem: np.ndarray, meas: dict[str
                 new[si]["cw_outside_footprint_m"] = _round(outside[sel].max())
         g["semantics"] = {**sem, "surfaces": new}
         return g
-    new, flat = [], []
+    split: list[dict[str, Any]] = []
+    flat: list[int | None] = []
     for p, si in enumerate(chk_sem.tolist()):
         if si < 0 or si >= len(surfaces):
             flat.append(None)
@@ -67,9 +68,9 @@ def _annotate_geometry(geom: dict[str, Any], chk_sem: np.ndarray, meas: dict[str
         if np.isfinite(tilt[p]):
             s["cw_tilt_deg"] = _round(tilt[p])
         s["cw_outside_footprint_m"] = _round(outside[p])
-        flat.append(len(new))
-        new.append(s)
-    g["semantics"] = {"surfaces": new, "values": _values_shape(geom, flat)}
+        flat.append(len(split))
+        split.append(s)
+    g["semantics"] = {"surfaces": split, "values": _values_shape(geom, flat)}
     return g
 
 

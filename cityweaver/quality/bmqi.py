@@ -103,7 +103,8 @@ class _Meshes(FaceGeometry):
         v_off = np.cumsum([0] + [len(m.vertices) for m in meshes])
         nf = [len(m.faces) for m in meshes]
         return cls(np.concatenate([m.vertices for m in meshes]).reshape(-1, 3),
-                   np.concatenate([m.faces + o for m, o in zip(meshes, v_off)]).reshape(-1, 3),
+                   np.concatenate([m.faces + o for m, o in zip(meshes, v_off, strict=False)]
+                                  ).reshape(-1, 3),
                    np.concatenate([m.face_type for m in meshes]),
                    np.repeat(np.arange(len(meshes)), nf),
                    np.repeat(np.arange(len(meshes)), np.diff(v_off)), len(meshes))
@@ -289,10 +290,10 @@ def score_many(meshes: list[BuildingMesh | None], footprints: list[BaseGeometry 
     out = [zero] * len(meshes)
     if not live:
         return out
-    ms = [meshes[k] for k in live]
+    ms = [m for m in meshes if m is not None and len(m.faces)]  # the live ones, in order
     fps = [footprints[k] for k in live]
     own = [k for k, fp in enumerate(fps) if fp is None]
-    for k, fp in zip(own, _footprints([ms[k] for k in own])):
+    for k, fp in zip(own, _footprints([ms[k] for k in own]), strict=True):
         fps[k] = fp
     m = _Meshes.of(ms)
     terms = np.stack([_s_adj(m), _s_smo(m), _s_geom(m)], axis=1)

@@ -103,7 +103,7 @@ def box_out(mesh: BuildingMesh, beyond: float = 2.0, fp: BaseGeometry | None = N
     kinds = [SURFACE_GROUND, SURFACE_ROOF] + [SURFACE_WALL] * 4
     tris, types, polys = [], [], []
     first_poly = int(mesh.face_poly.max()) + 1 if len(mesh.face_poly) else 0
-    for k, (q, kind) in enumerate(zip(quads, kinds)):
+    for k, (q, kind) in enumerate(zip(quads, kinds, strict=True)):
         tris += [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]
         types += [kind, kind]
         polys += [first_poly + k] * 2

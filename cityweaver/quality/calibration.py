@@ -1,6 +1,7 @@
 """BMQI calibration: ground-truth LoD2 buildings score high, broken copies rank below them.
 
-Used by ``tests/test_bmqi.py`` (a sample) and ``bench/bmqi_calibration.py`` (the whole corpus).
+Used by ``tests/test_bmqi.py`` (a sample) and ``bench/bmqi_calibration.py`` (the whole corpus,
+whose folders ``bench/corpus_sources.py`` names).
 """
 
 from __future__ import annotations
@@ -12,25 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from cityweaver.geometry import BuildingMesh, footprint, mesh_from_feature
+from cityweaver.io.inputs import open_buildings
 from cityweaver.quality import bmqi
 from cityweaver.quality.breakage import BREAKAGES
-from cityweaver.io.inputs import open_buildings
-
-# source name -> glob patterns under the corpus folder
-SOURCES: dict[str, list[str]] = {
-    "plateau": ["plateau/*/*.gml"],
-    "plateau-cityjson": ["cityjson/plateau/*/*.json"],
-    "rotterdam": ["cityjson/rotterdam/*.json"],
-    "3dbag": ["cityjson/3dbag/5870_ext.jsonl", "cityjson/3dbag/tile_901_trimmed.jsonl"],
-    "denhaag": ["cityjson/denhaag/*.json*"],
-    "vienna": ["cityjson/vienna/*.jsonl"],
-    "zurich": ["cityjson/zurich/*.json"],
-    "nrw": ["citygml-de/nrw/*.gml"],
-}
-
-
-def source_files(corpus: Path, source: str) -> list[Path]:
-    return sorted(p for pat in SOURCES[source] for p in corpus.glob(pat))
 
 
 def iter_meshes(files: list[Path], limit: int | None = None) -> Iterator[tuple[str, BuildingMesh]]:

@@ -56,7 +56,8 @@ def check_geometries(items: list[tuple[dict[str, Any], np.ndarray]],
     primary: list[int] = []
     dups: list[tuple[int, int]] = []
     seen: dict[tuple, int] = {}
-    for i, ((_, vertices), ss) in enumerate(zip(items, flatten_each([g for g, _ in items]))):
+    flat = flatten_each([g for g, _ in items])
+    for i, ((_, vertices), ss) in enumerate(zip(items, flat, strict=True)):
         outs[i].surfaces = ss
         if ss.n_polys == 0 or len(ss.ring_verts) == 0:
             outs[i].add(902, "", "geometry has no surface")
@@ -111,7 +112,8 @@ def _batch(items: list[tuple[dict[str, Any], np.ndarray]], outs: list[GeometryCh
     pts, snapped = snap_groups(verts[used % (len(verts) + 1)], used_g, snap)
     pts_g = np.empty(len(pts), np.int64)
     pts_g[snapped] = used_g
-    cat = lambda name: np.concatenate([getattr(s, name) for s in sss])
+    def cat(name):
+        return np.concatenate([getattr(s, name) for s in sss])
     ss = SurfaceSet(snapped[inv.reshape(-1)], cat("ring_len"), cat("ring_poly") + ring_off,
                     cat("poly_solid"), cat("poly_shell"), cat("poly_face"), cat("poly_sem"),
                     cat("poly_type"), np.repeat(np.arange(len(sss)), npo))
@@ -124,7 +126,8 @@ def _distribute(b: CheckBatch, primary: list[int], bad: np.ndarray
                 ) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per-geometry normals, masks and mesh parts out of the batch; returns, per item, the
     (faces in batch point indices, face → local polygon, bad-polygon mask) for the shells."""
-    mp = b.mesh_parts
+    mp, normals = b.mesh_parts, b.normals
+    assert mp is not None and normals is not None  # made by polygon_checks
     faces, fpoly, rings = mp["faces"], mp["face_poly"], mp["rings"]
     fb = np.searchsorted(fpoly, b.poly_start)
     rb = np.searchsorted(rings.ring_poly, b.poly_start)
@@ -133,7 +136,7 @@ def _distribute(b: CheckBatch, primary: list[int], bad: np.ndarray
     for k, i in enumerate(primary):
         o, ss = b.outs[k], b.outs[k].surfaces
         p0, p1, v0 = int(b.poly_start[k]), int(b.poly_start[k + 1]), int(b.vert_start[k])
-        o.normals, o.poly_ok = b.normals[p0:p1], ~bad[p0:p1]
+        o.normals, o.poly_ok = normals[p0:p1], ~bad[p0:p1]
         f, fp = faces[fb[k]:fb[k + 1]], fpoly[fb[k]:fb[k + 1]] - p0
         o.mesh_parts = {"vertices": b.pts[v0:int(b.vert_start[k + 1])], "faces": f - v0,
                         "face_poly": fp,
@@ -153,12 +156,13 @@ def _reuse(out: GeometryCheck, done: GeometryCheck, ss: SurfaceSet, gtype: str) 
         out.errors.append({**done.errors[i], "id": where, "surface": path})
         out.poly_errors.append((len(out.errors) - 1, p))
     out.normals, out.poly_ok = done.normals, done.poly_ok
-    mp = done.mesh_parts
+    mp, ok = done.mesh_parts, done.poly_ok
+    assert mp is not None and ok is not None  # a checked geometry's (see _distribute)
     r = mp["rings"]
     out.mesh_parts = {**mp, "rings": SurfaceSet(r.ring_verts, r.ring_len, r.ring_poly,
                                                 ss.poly_solid, ss.poly_shell, ss.poly_face,
                                                 ss.poly_sem, ss.poly_type, ss.poly_geom)}
-    return ~done.poly_ok
+    return ~ok
 
 
 __all__ = ["DESCRIPTIONS", "IMPLEMENTED", "NOT_IMPLEMENTED", "PLANARITY_D2P_TOL",

@@ -106,11 +106,13 @@ def _orient(normal: np.ndarray, pts: np.ndarray, ss: SurfaceSet, rv: np.ndarray,
 
 def _project(b: CheckBatch, pts: np.ndarray, ring_of: np.ndarray) -> np.ndarray:
     """2-D coordinates of every ring point in its polygon's fitted plane."""
-    ss = b.ss
-    u, v, _ = plane_frames(b.normals)
+    ss, normals = b.ss, b.normals
+    assert normals is not None  # fitted first, in polygon_checks
+    u, v, _ = plane_frames(normals)
     pp = ss.ring_poly[ring_of]
     # bincount sums in input order like np.add.at (same values), at a fraction of its cost
-    ctr = np.stack([np.bincount(pp, pts[:, k], ss.n_polys) for k in range(3)], axis=1)
+    ctr: np.ndarray = np.stack([np.bincount(pp, pts[:, k], ss.n_polys) for k in range(3)],
+                               axis=1)
     ctr /= np.maximum(np.bincount(pp, minlength=ss.n_polys), 1)[:, None]
     d = pts - ctr[pp]
     return np.stack([np.einsum("ij,ij->i", d, u[pp]), np.einsum("ij,ij->i", d, v[pp])], axis=1)
@@ -176,7 +178,7 @@ def _check_rings(b: CheckBatch, pts: np.ndarray, start: np.ndarray, bad: np.ndar
     if xy is None:
         xy = _project(b, pts, np.repeat(np.arange(len(ss.ring_len)), ss.ring_len))
     first = np.searchsorted(ss.ring_poly, multi)
-    for p, r0 in zip(multi.tolist(), first.tolist()):
+    for p, r0 in zip(multi.tolist(), first.tolist(), strict=True):
         geo = [xy[start[r]:start[r] + ss.ring_len[r]] for r in range(r0, r0 + int(nr[p]))]
         code, info = _ring_relations(geo)
         if code:
@@ -231,7 +233,9 @@ def _check_normals(b: CheckBatch, faces: np.ndarray, fpoly: np.ndarray, bad: np.
     cr = cross(bb - a, c - a)
     ln = np.linalg.norm(cr, axis=1)
     ok = ln > 2e-12 * np.maximum(np.einsum("ij,ij->i", bb - a, bb - a), 1e-300) + 1e-12
-    cosang = np.einsum("ij,ij->i", cr, b.normals[fpoly]) / np.where(ln > 0, ln, 1)
+    normals = b.normals
+    assert normals is not None
+    cosang = np.einsum("ij,ij->i", cr, normals[fpoly]) / np.where(ln > 0, ln, 1)
     dev = ok & (cosang < np.cos(np.radians(n_tol)))
     worst = np.zeros(b.ss.n_polys)
     np.maximum.at(worst, fpoly[dev], np.degrees(np.arccos(np.clip(cosang[dev], -1, 1))))
@@ -266,7 +270,7 @@ def _cdt_deviation(b: CheckBatch, p: int) -> float:
         return 180.0
     # GEOS keeps the input coordinates exactly: match triangle corners back by value
     lookup = dict(zip(map(tuple, np.concatenate(ring_xy).tolist()),
-                      np.concatenate(idx).tolist()))
+                      np.concatenate(idx).tolist(), strict=True))
     coords = shapely.get_coordinates(tri.geoms if hasattr(tri, "geoms") else [tri])
     n_tri = len(coords) // 4
     ids = [lookup.get(c) for c in map(tuple, coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2)
@@ -274,7 +278,9 @@ def _cdt_deviation(b: CheckBatch, p: int) -> float:
     if n_tri == 0 or any(i is None for i in ids):
         return 180.0
     f = np.asarray(ids, dtype=np.int64).reshape(-1, 3)
-    return 0.0 if len(f) == 0 else _max_deviation(b.pts, f, b.normals[p])
+    normals = b.normals
+    assert normals is not None
+    return 0.0 if len(f) == 0 else _max_deviation(b.pts, f, normals[p])
 
 
 def _max_deviation(pts: np.ndarray, f: np.ndarray, normal: np.ndarray) -> float:

@@ -40,7 +40,7 @@ class GeometryCheck:
     """Errors of one geometry plus per-polygon measurements reused by the LoD2 checks."""
 
     errors: list[dict[str, Any]] = field(default_factory=list)
-    surfaces: SurfaceSet | None = None
+    surfaces: SurfaceSet = field(default_factory=SurfaceSet)
     normals: np.ndarray | None = None     # (P, 3) fitted unit normal per polygon
     poly_ok: np.ndarray | None = None     # (P,) no 1xx/2xx error
     mesh_parts: dict[str, Any] | None = None  # snapped vertices, triangles: reused for BMQI

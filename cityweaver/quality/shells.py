@@ -16,7 +16,6 @@ from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.geometry.triangulate import cross
 from cityweaver.quality.records import GeometryCheck
 
-
 _SHELL_KEY = 1 << 40  # batch entry * _SHELL_KEY + solid * 100000 + shell: one key per shell
 
 
@@ -27,7 +26,8 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
     sss = [outs[i].surfaces for i, *_ in entries]
     npo = np.array([s.n_polys for s in sss])
     p_off = np.concatenate([[0], np.cumsum(npo)])
-    cat = lambda name: np.concatenate([getattr(s, name) for s in sss])
+    def cat(name):
+        return np.concatenate([getattr(s, name) for s in sss])
     psolid, pshell = cat("poly_solid"), cat("poly_shell")
     key = np.repeat(np.arange(len(sss)), npo) * _SHELL_KEY + psolid * 100000 + pshell
     keys, p0, shell_of_poly = np.unique(key, return_index=True, return_inverse=True)
@@ -42,7 +42,7 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
     few = ~shell_bad & is_solid & (n_poly_sh < 4)
     active = ~shell_bad & ~few
     f = np.concatenate([e[1] for e in entries])
-    fs = shell_of_poly[np.concatenate([e[2] + o for e, o in zip(entries, p_off)])]
+    fs = shell_of_poly[np.concatenate([e[2] + o for e, o in zip(entries, p_off, strict=False)])]
     keep = active[fs]
     t = _topology(pts, f[keep], fs[keep], n_sh)
     # exterior shells (index 0) must enclose a positive volume, interior ones a negative one

@@ -110,8 +110,8 @@ def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
     ptype = chk.surfaces.poly_type.copy()
     if (ptype >= 0).all():
         return ptype
-    if mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries):
-        k = list(zip(mesh.objects, mesh.geometries)).index((oid, gi))
+    if mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries, strict=True):
+        k = list(zip(mesh.objects, mesh.geometries, strict=True)).index((oid, gi))
         guess = mesh.poly_type[mesh.poly_object == k]
     elif chk.mesh_parts is not None:
         mp = chk.mesh_parts
@@ -144,8 +144,8 @@ def _lod2_findings(entries: list[tuple[GeometryCheck, str, np.ndarray, int]],
     p_off = np.concatenate([[0], np.cumsum(n_p)])
     normals = np.concatenate([chk.normals for chk, *_ in entries])
     tilt = np.degrees(np.arcsin(np.clip(np.abs(normals[:, 2]), 0.0, 1.0)))
-    rv = np.concatenate([ss.ring_verts + off for ss, (*_, off) in zip(sss, entries)])
-    rp = np.concatenate([ss.ring_poly + o for ss, o in zip(sss, p_off)])
+    rv = np.concatenate([ss.ring_verts + off for ss, (*_, off) in zip(sss, entries, strict=True)])
+    rp = np.concatenate([ss.ring_poly + o for ss, o in zip(sss, p_off, strict=False)])
     n_pts = np.bincount(rp, np.concatenate([ss.ring_len for ss in sss]), p_off[-1])
     outside = np.zeros(p_off[-1])
     has = np.flatnonzero(n_pts > 0)
@@ -182,10 +182,11 @@ def _building_meshes(features: list[Any], min_lod: float,
     every multi-part building of the batch in one :func:`snap_groups` call)."""
     out: list[Any] = [None] * len(features)
     multi: list[tuple[int, list[dict[str, Any]]]] = []
-    for k, (feature, chk) in enumerate(zip(features, checks)):
+    for k, (feature, chk) in enumerate(zip(features, checks, strict=True)):
         picked = feature_geometries(feature, min_lod)
-        parts = [chk[g].mesh_parts if g in chk else None for g in picked]
-        if not picked or any(p is None for p in parts):
+        found = [chk[g].mesh_parts if g in chk else None for g in picked]
+        parts = [p for p in found if p is not None]
+        if not picked or len(parts) < len(found):
             out[k] = mesh_from_feature(feature, min_lod)
             continue
         if len(parts) > 1:
@@ -216,13 +217,15 @@ def _combined_mesh(parts: list[dict[str, Any]], merged: np.ndarray, remap: np.nd
     """One mesh of several parts' triangles, their vertices ``remap``-ped onto ``merged``."""
     v_off = np.cumsum([0] + [len(p["vertices"]) for p in parts])
     p_off = np.cumsum([0] + [p["rings"].n_polys for p in parts])
-    faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off)])]
-    fpoly = np.concatenate([p["face_poly"] + o for p, o in zip(parts, p_off)])
+    faces = remap[np.concatenate([p["faces"] + o for p, o in zip(parts, v_off, strict=False)])]
+    fpoly = np.concatenate([p["face_poly"] + o for p, o in zip(parts, p_off, strict=False)])
     rs = [p["rings"] for p in parts]
-    cat = lambda name: np.concatenate([getattr(r, name) for r in rs])
-    rings = SurfaceSet(remap[np.concatenate([r.ring_verts + o for r, o in zip(rs, v_off)])],
+    def cat(name):
+        return np.concatenate([getattr(r, name) for r in rs])
+    rings = SurfaceSet(remap[np.concatenate([r.ring_verts + o
+                                             for r, o in zip(rs, v_off, strict=False)])],
                        cat("ring_len"),
-                       np.concatenate([r.ring_poly + o for r, o in zip(rs, p_off)]),
+                       np.concatenate([r.ring_poly + o for r, o in zip(rs, p_off, strict=False)]),
                        cat("poly_solid"), cat("poly_shell"), cat("poly_face"), cat("poly_sem"),
                        cat("poly_type"),
                        np.repeat(np.arange(len(parts)), [r.n_polys for r in rs]))
@@ -244,7 +247,7 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     of their points to the footprints are each computed in one batch, which is what makes
     validation fast (per building, each would cost a few hundred small numpy calls)."""
     geoms = [validated_geometries(f, min_lod) for f in features]
-    items = [(g, f.vertices) for f, gs in zip(features, geoms) for _, _, g in gs]
+    items = [(g, f.vertices) for f, gs in zip(features, geoms, strict=True) for _, _, g in gs]
     done = iter(check_geometries(items))
     checks = [{(oid, gi): next(done) for oid, gi, _ in gs} for gs in geoms]
     todo = [k for k, gs in enumerate(geoms) if gs]
@@ -253,7 +256,7 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     has = [m is not None and len(m.faces) > 0 for m in meshes]
     fps: list[Any] = [None] * len(todo)
     for k, fp in zip([k for k, h in enumerate(has) if h],
-                     footprints([m for m, h in zip(meshes, has) if h])):
+                     footprints([m for m, h in zip(meshes, has, strict=True) if h]), strict=True):
         fps[k] = fp
     scores = bmqi.score_many(meshes, fps)
     xy = [features[k].vertices[:, :2] for k in todo]
@@ -270,7 +273,7 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     reports = [_feature_report(features[k], geoms[k], checks[k], meshes[i],
                                scores[i] if meshes[i] is not None else None) for i, k in
                enumerate(todo)]
-    for (i, oid, gi, _), meas in zip(lod2, measures):
+    for (i, oid, gi, _), meas in zip(lod2, measures, strict=True):
         reports[i].measures[(oid, gi)] = meas
     for i, k in enumerate(todo):
         out[k] = reports[i]
@@ -305,7 +308,8 @@ def validate_stream(stream: Iterable[Any], tilt_tol: float = 1.0, protrusion_tol
     """(feature, report or None) for every feature of a stream, in order, ``BATCH`` at a time."""
     it = iter(stream)
     while chunk := list(islice(it, BATCH)):
-        yield from zip(chunk, validate_features(chunk, tilt_tol, protrusion_tol, min_lod))
+        reports = validate_features(chunk, tilt_tol, protrusion_tol, min_lod)
+        yield from zip(chunk, reports, strict=True)
 
 
 def parameters(tilt_tol: float, protrusion_tol: float, min_lod: float) -> dict[str, Any]:

@@ -62,8 +62,6 @@ from cityweaver.train.settings import (
 )
 
 
-
-
 class Dist:
     """torchrun's environment, or a single process."""
 
@@ -136,7 +134,7 @@ class Trainer:
             self._load_checkpoint(self.resume_from)
         elif s.init:
             self._load_init(Path(s.init))
-        self.net = self.model
+        self.net: torch.nn.Module = self.model
         if self.dist.world > 1:
             from torch.nn.parallel import DistributedDataParallel as DDP
 
@@ -182,9 +180,9 @@ class Trainer:
         decay = [(n, p) for n, p in params if p.dim() >= 2]
         other = [(n, p) for n, p in params if p.dim() < 2]
         self.names = [n for n, _ in decay + other]
-        decay, other = [p for _, p in decay], [p for _, p in other]
-        return torch.optim.AdamW([{"params": decay, "weight_decay": self.s.weight_decay},
-                                  {"params": other, "weight_decay": 0.0}],
+        return torch.optim.AdamW([{"params": [p for _, p in decay],
+                                   "weight_decay": self.s.weight_decay},
+                                  {"params": [p for _, p in other], "weight_decay": 0.0}],
                                  lr=self.s.lr, betas=(0.9, 0.95), fused=False, foreach=False)
 
     # -- checkpoints
@@ -196,6 +194,7 @@ class Trainer:
         return self.run_dir / json.loads(latest.read_text())["dir"]
 
     def _check_resume_settings(self) -> None:
+        assert self.resume_from is not None
         saved = read_config(self.resume_from)["training"]
         keys = ("config", "steps", "epochs", "batch_size", "grad_accum", "seed", "lr", "min_lr",
                 "warmup", "use_images", "image_encoder", "augment", "max_train_len", "init")
@@ -309,11 +308,13 @@ class Trainer:
         s = self.s
         self.run_dir.mkdir(parents=True, exist_ok=True)
         if self.dist.main:
-            log.info(f"cityweaver train: {self.cfg.name} ({self.model.num_parameters() / 1e6:.2f} M "
-                 f"params) on {self.device} "
-                 f"({resolve_precision(s.precision, self.device)}), {len(self.train_idx)} train / {len(self.val_idx)} "
-                 f"val samples, {self.total} steps, batch {s.batch_size}×{s.grad_accum}"
-                 f"×{self.dist.world}")
+            params = self.model.num_parameters() / 1e6
+            log.info(f"cityweaver train: {self.cfg.name} ({params:.2f} M "
+                     f"params) on {self.device} "
+                     f"({resolve_precision(s.precision, self.device)}), "
+                     f"{len(self.train_idx)} train / {len(self.val_idx)} "
+                     f"val samples, {self.total} steps, batch {s.batch_size}×{s.grad_accum}"
+                     f"×{self.dist.world}")
         self.model.train()
         t0, seen, last = time.time(), 0.0, {}
         start_step = self.step

@@ -42,9 +42,9 @@ class CodelistResolver:
         self.by_space: dict[str, dict[str, str] | None] = {}  # codeSpace text → table
 
     def label(self, code_space: str, code: str) -> str | None:
-        table = self.by_space.get(code_space, False)
-        if table is False:
-            table = self.by_space[code_space] = self._table(code_space)
+        if code_space not in self.by_space:
+            self.by_space[code_space] = self._table(code_space)
+        table = self.by_space[code_space]
         return None if table is None else table.get(code.strip())
 
     def _table(self, code_space: str) -> dict[str, str] | None:

@@ -7,6 +7,7 @@ inside the zip or on disk). Zip members are streamed with ``ZipFile.open``; noth
 
 from __future__ import annotations
 
+import functools
 import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,8 +51,8 @@ def _zip_sources(path: Path) -> list[GMLSource]:
     if not names:
         raise InputError("zip archive has no CityGML (.gml) file", str(path))
     sizes = {i.filename: i.file_size for i in infos}
-    return [GMLSource(f"{path}!{n}", (lambda n=n: zf.open(n)), sizes[n],
-                      (lambda n=n: zip_resolver(zf, n))) for n in names]
+    return [GMLSource(f"{path}!{n}", functools.partial(zf.open, n), sizes[n],
+                      functools.partial(zip_resolver, zf, n)) for n in names]
 
 
 def documents(inputs: list[str]) -> list[GMLSource]:

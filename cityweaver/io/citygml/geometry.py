@@ -273,7 +273,7 @@ class GeometryBuilder:
             raise InputError("surface references nest too deep (xlink cycle?)", self.path,
                              el.sourceline)
         tag = el.tag
-        if tag == T_POLYGON or tag == T_TRIANGLE:
+        if tag in (T_POLYGON, T_TRIANGLE):
             rings = self.polygon(el, reverse)
             if rings is not None:
                 yield el.get(GML_ID), rings
@@ -341,13 +341,13 @@ class GeometryBuilder:
         parsed = _parse_all(lists)
         polygon = self._polygon
         for i, node in enumerate(nodes):
-            rings = polygon(node, lists[i], parsed[i] if parsed is not None else None)
-            if rings is not None:
-                gid = gids[i]
-                if gid is False:
-                    gid = node.get(GML_ID)
-                surfaces.append(rings)
-                sem.append(semantic_of.get(gid) if gid else None)
+            found_rings = polygon(node, lists[i], parsed[i] if parsed is not None else None)
+            if found_rings is not None:
+                key = gids[i]
+                poly_id = node.get(GML_ID) if key is False else key
+                surfaces.append(found_rings)
+                sem.append(semantic_of.get(poly_id) if isinstance(poly_id, str) and poly_id
+                           else None)
         return surfaces, sem
 
     def solid(self, solid: etree._Element) -> tuple[list[list[Rings]], list[list[str | None]]]:

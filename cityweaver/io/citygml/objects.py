@@ -23,6 +23,7 @@ from cityweaver.io.citygml.geometry import (
     T_SURFACE_MEMBER,
     XLINK_HREF,
     GeometryBuilder,
+    Rings,
     semantics,
 )
 from cityweaver.io.citygml.tags import BLDG_NS, CORE_NS, GEN_NS, local_name, namespace, split_tag
@@ -218,12 +219,13 @@ class ObjectConverter:
                     by_lod.setdefault(lod, []).append((stype, prop, gids))
                     # in C; an id-less polygon's None / "" key is never looked up
                     self.geom.semantic_of.update(dict.fromkeys(gids, stype))
-                    known.update(zip(gids, polygons))  # what xlinks resolve to (see geometry)
+                    # what xlinks resolve to (see geometry)
+                    known.update(zip(gids, polygons, strict=True))
                 elif lod == "opening":
                     for opening in prop:
                         if isinstance(opening.tag, str):
                             self._semantic_index([opening])
-        known.pop(None, None)  # like the full index: no id, no target
+        known.pop(None, None)  # type: ignore[call-overload]  # gids holds None for id-less
         known.pop("", None)
         return by_lod
 
@@ -298,6 +300,7 @@ class ObjectConverter:
         if body is None:
             return None
         name = local_name(body.tag)
+        sems: list[Any]  # per shell (Solid) or per solid and shell, the surfaces' types
         if name == "Solid":
             shells, sems = self.geom.solid(body)
             if not shells:
@@ -305,7 +308,8 @@ class ObjectConverter:
             g: dict[str, Any] = {"type": "Solid", "lod": str(lod), "boundaries": shells}
             self.stats["surfaces"] += sum(len(s) for s in shells)
         elif name in ("CompositeSolid", "MultiSolid"):
-            solids, sems = [], []
+            solids: list[list[list[Rings]]] = []
+            sems = []
             for member in body.iter(f"{{{GML}}}Solid"):
                 sh, se = self.geom.solid(member)
                 if sh:

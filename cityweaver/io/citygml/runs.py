@@ -101,10 +101,11 @@ def _escape(value: str) -> str:
 
 
 def top_level_members(root: etree._Element, tags: list[str]) -> list[etree._Element] | None:
-    """The ``tags`` elements (the reader's ``ITER_TAGS``) of a parsed run when they are just the root's children
-    (members, appearance members), found by one C-level ``iter``: then document order is
-    ``iterparse``'s order. None when anything is nested (the head's envelope, an Orientable
-    surface, a member in a member): ``iterwalk``'s end events give that order.
+    """The ``tags`` elements (the reader's ``ITER_TAGS``) of a parsed run when they are just
+    the root's children (members, appearance members), found by one C-level ``iter``: then
+    document order is ``iterparse``'s order. None when anything is nested (the head's
+    envelope, an Orientable surface, a member in a member): ``iterwalk``'s end events give that
+    order.
     """
     tagged = list(root.iter(tags))
     if len(tagged) == len(root) and all(map(operator.is_, tagged, root)):

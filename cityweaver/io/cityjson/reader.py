@@ -3,8 +3,8 @@
 Documents are split into one Feature per top-level CityObject (an object without ``parents``)
 with all its descendants; vertices are de-quantised with ``transform`` and re-indexed per
 feature. CityJSON 1.x is upgraded on read: the differences that matter here are the optional
-``transform``, the CRS spelling and numeric ``lod`` values (strings in 2.0), handled below. CityJSONSeq is read line by line, so a
-sequence of any length streams in flat memory.
+``transform``, the CRS spelling and numeric ``lod`` values (strings in 2.0), handled below.
+CityJSONSeq is read line by line, so a sequence of any length streams in flat memory.
 """
 
 from __future__ import annotations
@@ -17,9 +17,9 @@ from typing import IO, Any
 
 import numpy as np
 
-from cityweaver.io.features import Feature
-from cityweaver.io.cityjson.writer import map_boundaries
 from cityweaver.errors import InputError
+from cityweaver.io.cityjson.writer import map_boundaries
+from cityweaver.io.features import Feature
 
 SUPPORTED_VERSIONS = ("1.0", "1.1", "2.0")
 
@@ -159,7 +159,8 @@ class CityJSONStream:
             try:
                 feat = json.loads(line)
             except json.JSONDecodeError as e:
-                raise InputError(f"malformed JSON in CityJSONSeq: {e.msg}", self.path, lineno)
+                raise InputError(f"malformed JSON in CityJSONSeq: {e.msg}", self.path,
+                                 lineno) from None
             if feat.get("type") != "CityJSONFeature":
                 raise InputError(f"expected a CityJSONFeature, got {feat.get('type')!r}",
                                  self.path, lineno)

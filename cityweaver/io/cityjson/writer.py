@@ -13,10 +13,12 @@ anything else (other types, exponent floats, nan) is encoded by ``json`` as befo
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import tempfile
 from collections.abc import Iterable
+from types import TracebackType
 from typing import IO, Any, Self
 
 import numpy as np
@@ -160,15 +162,16 @@ class CityJSONWriter:
         self.extra_metadata = dict(metadata or {})
         self.epsg = epsg
         self.count = 0
-        self._out_cm = None
+        self._out_cm: contextlib.AbstractContextManager[IO[str]] | None = None
         self._out: IO[str] | None = None
         self._to_stdout = target is None or str(target) == "-"
         self._objects: IO[str] | None = None
         self._verts: IO[str] | None = None
         self._nverts = 0
         self._nobjects = 0
-        self._translate: np.ndarray | None = None
-        self._scale: np.ndarray | None = None
+        self._started = False  # the header (seq) and the transform are made at the first feature
+        self._translate = np.zeros(3)
+        self._scale = np.ones(3)
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)
 
@@ -181,10 +184,11 @@ class CityJSONWriter:
             self._verts = tempfile.TemporaryFile("w+", encoding="utf-8")
         return self
 
-    def __exit__(self, exc_type, exc, tb) -> bool:
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
         try:
             if exc_type is None:
-                if self._translate is None:
+                if not self._started:
                     self._start(np.zeros((0, 3)))
                 if not self.seq:
                     self._finish_document()
@@ -194,13 +198,12 @@ class CityJSONWriter:
                     fh.close()
             assert self._out_cm is not None
             self._out_cm.__exit__(exc_type, exc, tb)
-        return False
 
     # public ---------------------------------------------------------------------------
     def write(self, feature: Feature) -> None:
         """Quantise and write one feature (in seq mode to stdout, flushed at once)."""
         verts = np.asarray(feature.vertices, dtype=np.float64).reshape(-1, 3)
-        if self._translate is None:
+        if not self._started:
             self._start(verts)
         if len(verts) and not self.seq:  # the extent is in the document's header only
             self._lo = np.minimum(self._lo, verts.min(axis=0))
@@ -246,17 +249,18 @@ class CityJSONWriter:
 
     def _emit(self, text: str | tuple[str, str], n_objects: int, n_verts: int) -> None:
         """Write one feature's text: a seq line, or spooled members and vertices."""
-        if self.seq:
-            self._out.write(text + "\n")
+        if isinstance(text, str):  # seq
+            out = _opened(self._out)
+            out.write(text + "\n")
             if self._to_stdout:  # a reader at the other end of a pipe; a file is renamed
-                self._out.flush()  # into place at the end, so flushing it buys nothing
+                out.flush()  # into place at the end, so flushing it buys nothing
             return
         members, verts_text = text
         if members:
-            self._objects.write(("," if self._nobjects else "") + members)
+            _opened(self._objects).write(("," if self._nobjects else "") + members)
         self._nobjects += n_objects
         if verts_text:
-            self._verts.write(("," if self._nverts else "") + verts_text)
+            _opened(self._verts).write(("," if self._nverts else "") + verts_text)
         self._nverts += n_verts
 
     # internals --------------------------------------------------------------------------
@@ -289,6 +293,7 @@ class CityJSONWriter:
         return out
 
     def _start(self, first_vertices: np.ndarray) -> None:
+        self._started = True
         geographic = is_geographic(self.epsg)
         self._scale = np.array(GEOGRAPHIC_SCALE if geographic else (METRIC_SCALE,) * 3)
         if len(first_vertices):
@@ -300,8 +305,9 @@ class CityJSONWriter:
             header = self._header()
             header["CityObjects"] = {}
             header["vertices"] = []
-            self._out.write(json.dumps(header, ensure_ascii=False, separators=(",", ":")) + "\n")
-            self._out.flush()
+            out = _opened(self._out)
+            out.write(json.dumps(header, ensure_ascii=False, separators=(",", ":")) + "\n")
+            out.flush()
 
     def _header(self) -> dict[str, Any]:
         metadata: dict[str, Any] = {}
@@ -320,14 +326,21 @@ class CityJSONWriter:
     def _finish_document(self) -> None:
         header = self._header()
         head = json.dumps(header, ensure_ascii=False, separators=(",", ":"))
-        out = self._out
+        out, objects, verts = _opened(self._out), _opened(self._objects), _opened(self._verts)
         out.write(head[:-1] + ',"CityObjects":{')
-        self._objects.seek(0)
-        shutil.copyfileobj(self._objects, out)
+        objects.seek(0)
+        shutil.copyfileobj(objects, out)
         out.write('},"vertices":[')
-        self._verts.seek(0)
-        shutil.copyfileobj(self._verts, out)
+        verts.seek(0)
+        shutil.copyfileobj(verts, out)
         out.write("]}\n")
+
+
+def _opened(fh: IO[str] | None) -> IO[str]:
+    """A file of the writer, which exists between ``__enter__`` and ``__exit__`` only."""
+    if fh is None:
+        raise RuntimeError("CityJSONWriter is used outside its with-block")
+    return fh
 
 
 def write_stream(stream: FeatureStream | Iterable[Feature], target: str | None, seq: bool = False,
