@@ -51,7 +51,7 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
     Examples:
       cityweaver render-ortho data/samples -o tiles
       cityweaver dataset data/samples --images tiles -o ds
-      cityweaver dataset ../shared/corpus/plateau ../shared/corpus/cityjson -o ds --max-faces 150
+      cityweaver dataset plateau_download/ cityjson_folder/ -o ds --max-faces 150
     """
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
                         max_len=max_len, split=split, bins=bins, mode=mode,
