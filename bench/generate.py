@@ -53,7 +53,7 @@ DEFAULT_SETS = [
 
 def _had_lod2(feature) -> set[str]:
     """Buildings / parts to generate that carry LoD2 geometry in the input."""
-    from cityweaver.generate.targets import generation_targets
+    from cityweaver.geometry.targets import generation_targets
 
     return {oid for oid in generation_targets(feature)
             if any(str(g.get("lod", "")).startswith("2")

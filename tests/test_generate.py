@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from cityweaver.cli import main
 from cityweaver.errors import InputError
 from cityweaver.generate import GenerateOptions, generate_stream
-from cityweaver.generate.targets import building_input, generation_targets
+from cityweaver.geometry.targets import building_input, generation_targets
 from cityweaver.io.cityjson import read_cityjson, write_stream
 from cityweaver.io.cityjson.schema import validate_file
 from cityweaver.io.features import ListStream

@@ -15,12 +15,13 @@ from shapely.geometry import Polygon, box
 
 from cityweaver.cli import main
 from cityweaver.data import tokenizer
-from cityweaver.generate.baselines import clean_footprint, procedural_shell
+from cityweaver.generate.baselines import procedural_shell
 from cityweaver.generate.candidates import shell_from_candidate, snap_step
 from cityweaver.generate.options import RoofParams
-from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.footprint import clean_footprint
 from cityweaver.geometry.shell import is_closed
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.targets import BuildingInput
 from cityweaver.io.cityjson.schema import validate_file
 from tests.test_procedural import convex_footprints, orthogonal_non_convex_footprints
 

@@ -10,8 +10,8 @@ from hypothesis import strategies as st
 from PIL import Image
 
 from cityweaver.geo import meshcode
+from cityweaver.geometry.raster import zbuffer
 from cityweaver.imagery.crop import CropWindow, building_crop, crop
-from cityweaver.imagery.render import zbuffer
 from cityweaver.imagery.tiles import TileIndex, open_tile, read_world_file, world_file_text
 
 

@@ -12,14 +12,9 @@ from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
-from cityweaver.generate.baselines import (
-    FootprintError,
-    choose_shape,
-    clean_footprint,
-    lod1_shell,
-    procedural_shell,
-)
+from cityweaver.generate.baselines import choose_shape, lod1_shell, procedural_shell
 from cityweaver.generate.options import RoofParams
+from cityweaver.geometry.footprint import FootprintError, clean_footprint
 from cityweaver.geometry.shell import compact, is_closed, shell_from_triangles, solid_geometry
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
 from cityweaver.io.cityjson import write_stream
@@ -183,8 +178,8 @@ def _non_convex_roofs(paths: list[str]) -> list[str]:
     """Roof shapes the non-convex, courtyard-free footprints of real files get; each solid
     is checked with the validator on the way."""
     from cityweaver.generate.baselines import is_convex
-    from cityweaver.generate.targets import building_input, generation_targets
     from cityweaver.geometry.extrude import ring_coords
+    from cityweaver.geometry.targets import building_input, generation_targets
     from cityweaver.io.inputs import open_buildings
 
     params, shapes = RoofParams(), []

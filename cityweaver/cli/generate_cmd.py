@@ -31,27 +31,31 @@ from cityweaver.io.inputs import open_buildings
 @click.option("--images", type=click.Path(), default=None,
               help="Folder of aerial tiles (world files / GeoTIFF / mesh-code names).")
 @click.option("--model", "model_path", type=click.Path(), default=None,
-              help="Checkpoint folder (default: the shipped cityweaver/models/default/).")
+              help="Model folder (default: the method's shipped one, cityweaver/models/roof/ "
+                   "for model, cityweaver/models/mesh/ for mesh).")
 @click.option("-o", "--output", default=None, help="Output file (default: stdout).")
 @click.option("--seq", is_flag=True, help="Write CityJSONSeq (one feature per line).")
 @click.option("--method", type=click.Choice(METHODS), default=None,
-              help="model (default when a model is available), procedural or lod1.")
+              help="model: the roof model (default when it is available); mesh: the paper's "
+                   "triangle-token model; procedural: hip/gable/flat by footprint; lod1: the "
+                   "footprint extruded to the height.")
 @click.option("--max-rounds", type=click.IntRange(1, 100), default=10, show_default=True,
-              help="Sampling rounds per building before keeping the best candidate.")
+              help="mesh: sampling rounds per building before keeping the best candidate.")
 @click.option("--patience", type=click.IntRange(0, 100), default=1, show_default=True,
-              help="Give a building up to the procedural fallback after this many rounds in a "
-                   "row in which none of its candidates closed a solid (0 = always run "
-                   "--max-rounds).")
+              help="mesh: give a building up to the procedural fallback after this many "
+                   "rounds in a row in which none of its candidates closed a solid (0 = always "
+                   "run --max-rounds).")
 @click.option("--simplify", type=click.FloatRange(0, 10), default=1.0, show_default=True,
-              help="Footprint corners closer than this many quantisation steps to the line "
+              help="mesh: footprint corners closer than this many quantisation steps to the line "
                    "through their neighbours are dropped before the model sees the footprint "
                    "(0 = off); the model's solid stands on that footprint.")
 @click.option("--candidates", type=click.IntRange(1, 64), default=4, show_default=True,
-              help="Candidates sampled per building and round (one batch).")
+              help="model: best-ranked fitted roofs scored per building; mesh: candidates "
+                   "sampled per building and round (one batch).")
 @click.option("--bmqi-threshold", type=click.FloatRange(0, 1), default=0.95, show_default=True,
               help="Stop at the first valid candidate with at least this BMQI.")
 @click.option("--top-p", type=click.FloatRange(0, 1, min_open=True), default=0.95,
-              show_default=True, help="Nucleus sampling mass.")
+              show_default=True, help="mesh: nucleus sampling mass.")
 @click.option("--temperature", type=click.FloatRange(0, min_open=True), default=1.0,
               show_default=True)
 @click.option("--roof", type=click.Choice(["auto", "hip", "gable", "flat"]), default="auto",
@@ -86,6 +90,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
       cityweaver generate city.city.json --images tiles/ -o city_lod2.city.json
       cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
       cityweaver generate city.city.json --images tiles/ --jobs 4 -o city_lod2.city.json
+      cityweaver generate city.city.json --images tiles/ --method mesh -o paper.city.json
 
     Without --method, the model is used when one is available; otherwise the procedural
     baseline is used, with a warning and exit code 1.
@@ -106,7 +111,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
         gen = generate_stream(open_buildings(list(inputs)), images=images, method=chosen,
                               model=model_path, options=options)
     except ModelUnavailable as e:
-        if method == "model" or model_path is not None:
+        if method in ("model", "mesh") or model_path is not None:
             click.echo(f"cityweaver: error: {e}", err=True)
             sys.exit(EXIT_USAGE)
         # no explicit choice: say clearly that the baseline is used instead, and exit 1
@@ -115,8 +120,9 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
         fell_back = True
     else:
         fell_back = False
-    if images and gen.options.method != "model":
-        click.echo("cityweaver: note: --images is only used by --method model", err=True)
+    if images and gen.options.method not in ("model", "mesh"):
+        click.echo("cityweaver: note: --images is only used by --method model and mesh",
+                   err=True)
     s = gen.summary
     write_stream(gen if quiet else Progress(
         gen, "generate", count=lambda: s.buildings,

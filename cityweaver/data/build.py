@@ -276,7 +276,7 @@ def build_dataset(inputs: Sequence[str | Path], out_dir: str | Path,
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
     try:
         manifest = _build_into(files, tmp, opts)
-        _replace_dir(tmp, out)
+        replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -370,7 +370,7 @@ def _validity_rule(mode: str) -> str:
     return f"{base}; and cityweaver.quality.validate reports no {which}"
 
 
-def _replace_dir(tmp: Path, out: Path) -> None:
+def replace_dir(tmp: Path, out: Path) -> None:
     """Move the finished build into place; an old dataset there is removed after."""
     if out.exists():
         old = out.with_name(f".{out.name}.old-{os.getpid()}")

@@ -28,6 +28,7 @@ from cityweaver.evaluate.metrics import (
     compare_meshes,
     summarise,
 )
+from cityweaver.evaluate.roofs import roof_fields, roof_summary
 from cityweaver.geo.areas import area_name
 from cityweaver.geometry import footprint, lod_value, mesh_from_feature
 from cityweaver.io.features import Feature
@@ -136,6 +137,7 @@ def evaluate_pair(feature: Any, ref: Reference, samples: int = SAMPLES,
     if gen is None:
         return {**row, "status": STATUS_NO_MESH_GENERATED}
     row.update(compare_meshes(gen, gt, samples, seed))
+    row.update(roof_fields(feature, gen, ref.feature, gt))
     row["status"] = STATUS_OK
     row["bmqi_generated"] = float(bmqi.score(gen, ref.footprint()).bmqi)
     row["bmqi_ground_truth"] = ref.bmqi()
@@ -168,9 +170,14 @@ class Evaluation:
 
     def summary(self) -> dict[str, dict[str, Any]]:
         """Per area and ``overall``: counts and mean / median of every metric."""
-        out = {area: summarise([r for r in self.rows if r["area"] == area])
-               for area in self.areas}
-        out["overall"] = summarise(self.rows)
+        groups = {area: [r for r in self.rows if r["area"] == area] for area in self.areas}
+        groups["overall"] = self.rows
+        out = {}
+        for area, rows in groups.items():
+            out[area] = summarise(rows)
+            roofs = roof_summary(rows)
+            if roofs:
+                out[area]["roofs"] = roofs
         return out
 
 

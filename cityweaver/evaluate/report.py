@@ -15,6 +15,7 @@ from cityweaver.evaluate.metrics import (
     STATUS_MISSING_GROUND_TRUTH,
     STATUS_NO_MESH_GENERATED,
 )
+from cityweaver.evaluate.roofs import roof_markdown
 from cityweaver.io.atomic import atomic_output
 from cityweaver.io.jsonable import jsonable
 from cityweaver.quality import bmqi
@@ -97,6 +98,7 @@ def markdown_report(ev: Evaluation, plots: Sequence[str] = ()) -> str:
         "",
         markdown_table(ev),
         "",
+        *_roof_section(ev),
         ("RMSE: sqrt(mean(d²)) of exact point-to-surface distances of area-uniform samples, both "
          "directions. Chamfer: mean of the two directions' mean distances. Hausdorff: largest "
          "sampled distance. BMQI uses the ground-truth footprint."),
@@ -109,6 +111,17 @@ def markdown_report(ev: Evaluation, plots: Sequence[str] = ()) -> str:
     if plots:
         parts += ["", "## Figures", ""] + [f"![{Path(p).stem}]({p})" for p in plots]
     return "\n".join(parts) + "\n"
+
+
+def _roof_section(ev: Evaluation) -> list[str]:
+    lines = roof_markdown(ev.summary())
+    if not lines:
+        return []
+    return ["## Roofs", "",
+            ("Pitched: over 30 % of the roof area tilts more than 5° (ground truth and generated "
+             "alike). Type accuracy where the ground truth carries a roof type (AdV roofType: "
+             "flat, shed, gable, hip, other). Written: cw_roof_type of the generated buildings."),
+            "", *lines, ""]
 
 
 def json_report(ev: Evaluation) -> dict[str, Any]:

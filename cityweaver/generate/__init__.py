@@ -10,8 +10,13 @@ straight skeleton; ``lod1``, plain extrusion (both in :mod:`.baselines`). Every 
 """
 
 from cityweaver.generate.methods import METHODS, ModelUnavailable
-from cityweaver.generate.options import DEFAULT_MODEL, GenerateOptions, RoofParams
+from cityweaver.generate.options import (
+    DEFAULT_MESH_MODEL,
+    DEFAULT_ROOF_MODEL,
+    GenerateOptions,
+    RoofParams,
+)
 from cityweaver.generate.stream import GenerateStream, generate_stream
 
-__all__ = ["DEFAULT_MODEL", "METHODS", "GenerateOptions", "GenerateStream", "ModelUnavailable",
-           "RoofParams", "generate_stream"]
+__all__ = ["DEFAULT_MESH_MODEL", "DEFAULT_ROOF_MODEL", "METHODS", "GenerateOptions",
+           "GenerateStream", "ModelUnavailable", "RoofParams", "generate_stream"]

@@ -20,67 +20,19 @@ import math
 from typing import Any
 
 import numpy as np
-import shapely
-from shapely.geometry import MultiPolygon, Polygon
-from shapely.geometry.polygon import orient
+from shapely.geometry import Polygon
 
 from cityweaver.generate.methods import Method
 from cityweaver.generate.options import RoofParams
 from cityweaver.generate.scoring import Outcome, safe_score
-from cityweaver.generate.targets import BuildingInput
 from cityweaver.geometry.extrude import add_walls, prism, ring_coords
+from cityweaver.geometry.footprint import MIN_EDGE, FootprintError, clean_footprint
 from cityweaver.geometry.shell import Shell, compact, fix_t_junctions
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF
+from cityweaver.geometry.targets import BuildingInput
 
 ROOF_SHAPES = ("auto", "hip", "gable", "flat")
-MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
-MIN_AREA = 0.05  # square metres: smaller footprints (slivers) get no solid
-MIN_HOLE = 1.0  # square metres: smaller courtyards are dropped
 DEFAULT_ROOF = RoofParams()
-
-
-class FootprintError(ValueError):
-    """A footprint no solid can be built on (empty, self-intersecting, zero height...)."""
-
-
-def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Polygon:
-    """A valid, counter-clockwise polygon without collinear/duplicate corners (within ``tol``).
-
-    A MultiPolygon keeps its largest part (one solid per building); a self-intersecting
-    polygon is an error, not silently repaired, because its "area" is ambiguous.
-    """
-    if footprint is None or footprint.is_empty:
-        raise FootprintError("empty footprint")
-    if isinstance(footprint, MultiPolygon):
-        footprint = max(footprint.geoms, key=lambda g: g.area)
-    if not footprint.is_valid:
-        raise FootprintError("footprint is not a valid polygon (self-intersection?)")
-    footprint = _drop_bad_holes(footprint)
-    # corners closer than MIN_EDGE would make slivers the millimetre grid cannot keep apart
-    short = shapely.remove_repeated_points(footprint, MIN_EDGE)
-    poly = orient(short.simplify(tol, preserve_topology=True), sign=1.0)
-    if not isinstance(poly, Polygon) or poly.is_empty or poly.area < MIN_AREA or not poly.is_valid:
-        raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
-    return poly
-
-
-def _drop_bad_holes(poly: Polygon) -> Polygon:
-    """Without courtyards under MIN_HOLE m² or touching the outline or each other.
-
-    Such holes are digitising artefacts, and one touching the outline at a point would make
-    the solid non-manifold there (val3dity 303) although the polygon itself is valid.
-    """
-    if not poly.interiors:
-        return poly
-    outer = shapely.LinearRing(poly.exterior.coords)
-    keep: list[shapely.LinearRing] = []
-    for ring in poly.interiors:
-        r = shapely.LinearRing(ring.coords)
-        if (Polygon(r).area < MIN_HOLE or r.distance(outer) < MIN_EDGE
-                or any(r.distance(k) < MIN_EDGE for k in keep)):
-            continue
-        keep.append(r)
-    return Polygon(poly.exterior.coords, [k.coords for k in keep])
 
 
 def _clip(poly: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
@@ -355,7 +307,8 @@ def _check_height(height: float) -> None:
 class _Baseline(Method):
     """A non-learned method: one solid per building from its footprint and height, scored."""
 
-    def shell(self, b: BuildingInput) -> Shell:
+    def shell(self, b: BuildingInput) -> tuple[Shell, str]:
+        """The solid and the name of its roof (cw_roof_type)."""
         raise NotImplementedError
 
     def run(self, inputs: list[BuildingInput], epsg: int | None, chunk: int) -> list[Outcome]:
@@ -364,10 +317,10 @@ class _Baseline(Method):
     def outcome(self, b: BuildingInput) -> Outcome:
         """The building's solid and its scores, or why there is none."""
         try:
-            shell = self.shell(b)
+            shell, roof = self.shell(b)
         except FootprintError as e:
             return Outcome(None, self.name, message=str(e))
-        out = Outcome(shell, self.name, rounds=0)
+        out = Outcome(shell, self.name, rounds=0, roof_type=roof)
         if self.options.score:
             out.bmqi, out.errors = safe_score(shell, clean_footprint(b.footprint), b.object_id)
         return out
@@ -378,9 +331,9 @@ class ProceduralMethod(_Baseline):
 
     name = "procedural"
 
-    def shell(self, b: BuildingInput) -> Shell:
+    def shell(self, b: BuildingInput) -> tuple[Shell, str]:
         footprint, ground_z, height = b.usable()
-        return procedural_shell(footprint, ground_z, height, self.options.roof)[0]
+        return procedural_shell(footprint, ground_z, height, self.options.roof)
 
 
 class LoD1Method(_Baseline):
@@ -388,5 +341,5 @@ class LoD1Method(_Baseline):
 
     name = "lod1"
 
-    def shell(self, b: BuildingInput) -> Shell:
-        return lod1_shell(*b.usable())
+    def shell(self, b: BuildingInput) -> tuple[Shell, str]:
+        return lod1_shell(*b.usable()), "flat"

@@ -14,12 +14,12 @@ import mapbox_earcut as earcut
 import numpy as np
 
 from cityweaver.data.tokenizer import MeshTokenizer, NormBox
-from cityweaver.generate.baselines import clean_footprint
-from cityweaver.generate.targets import BuildingInput
 from cityweaver.geometry.extrude import floor
+from cityweaver.geometry.footprint import clean_footprint
 from cityweaver.geometry.mesh import classify_polygons
 from cityweaver.geometry.shell import Shell, compact, fix_t_junctions, shell_from_triangles
 from cityweaver.geometry.surfaces import SURFACE_GROUND
+from cityweaver.geometry.targets import BuildingInput
 
 SNAP_SLACK = 1.1  # snapping tolerance / quantisation step: a bin and a tenth
 

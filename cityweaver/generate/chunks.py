@@ -1,9 +1,10 @@
 """One chunk of features through a method: the unit of work, in process or in a worker.
 
 :func:`process_chunk` reads each Building / BuildingPart's footprint and height
-(:mod:`cityweaver.generate.targets`), runs the method on the usable ones, attaches each
-solid as a ``lod "2.0"`` Solid with its ``cw_*`` attributes, and passes the rest through
-unchanged with a warning. The result keeps the outcomes' scores but not their shells, so a
+(:mod:`cityweaver.geometry.targets`), runs the method on the usable ones, attaches each
+solid as a ``lod "2.0"`` Solid with its ``cw_*`` attributes, and writes the rest without
+their input LoD2 and with ``cw_method: "failed"`` and the reason (:func:`mark_failed`), with a
+warning. The result keeps the outcomes' scores but not their shells, so a
 chunk done in a worker process travels back small.
 """
 
@@ -19,8 +20,8 @@ from cityweaver import log
 from cityweaver.generate.methods import Method
 from cityweaver.generate.options import GenerateOptions
 from cityweaver.generate.scoring import Outcome
-from cityweaver.generate.targets import BuildingInput, building_input, generation_targets
 from cityweaver.geometry.shell import solid_geometry
+from cityweaver.geometry.targets import BuildingInput, building_input, generation_targets
 from cityweaver.io.features import Feature
 
 
@@ -55,7 +56,26 @@ def cw_attributes(o: Outcome) -> dict[str, Any]:
            "cw_errors": [int(e) for e in o.errors]}
     if o.fallback:
         out["cw_fallback"] = True
+    if o.roof_type is not None:
+        out["cw_roof_type"] = o.roof_type
+    out.update(o.extra)
     return out
+
+
+FAILED = "failed"
+
+
+def mark_failed(feature: Feature, oid: str, reason: str, options: GenerateOptions) -> None:
+    """An object no solid could be made for: its input LoD2+ geometries are dropped (they
+    would pass for the generated result: evaluate would score the input against itself), all
+    of them with ``replace_lods``; ``cw_method`` says "failed" and ``cw_failure`` why."""
+    obj = dict(feature.city_objects[oid])
+    geoms = [g for g in obj.get("geometry") or []
+             if not options.replace_lods and str(g.get("lod", ""))[:1] in ("0", "1")]
+    obj["geometry"] = geoms
+    obj["attributes"] = {**(obj.get("attributes") or {}), "cw_method": FAILED,
+                         "cw_failure": reason}
+    feature.city_objects[oid] = obj
 
 
 def drop_lods(feature: Feature, prefixes: tuple[str, ...]) -> None:
@@ -90,7 +110,7 @@ def process_chunk(method: Method, chunk: list[Feature], index: int,
     """Generate every usable building of one chunk of features, in place.
 
     ``index`` is the chunk's place in the run: the model's seeds follow it (see
-    :meth:`cityweaver.generate.loop.ModelMethod.round_seed`), so a run gives the same
+    :meth:`cityweaver.generate.loop.MeshMethod.round_seed`), so a run gives the same
     buildings whether its chunks run in one process or in several.
     """
     before = method.counters()
@@ -103,7 +123,8 @@ def process_chunk(method: Method, chunk: list[Feature], index: int,
                 log.warn(f"{oid}: {w}")
             if b.problem:
                 failed += 1
-                log.warn(f"{oid}: {b.problem}; passed through unchanged")
+                log.warn(f"{oid}: {b.problem}; written without a solid (cw_method: failed)")
+                mark_failed(feature, oid, b.problem, method.options)
                 continue
             jobs.append((feature, b))
     for feature in chunk:  # inputs are read: now the stripped LoDs may go
@@ -113,7 +134,9 @@ def process_chunk(method: Method, chunk: list[Feature], index: int,
     for (feature, b), o in zip(jobs, outcomes, strict=True):
         if o.shell is None:
             failed += 1
-            log.warn(f"{b.object_id}: {o.message}; passed through unchanged")
+            reason = o.message or "no solid"
+            log.warn(f"{b.object_id}: {reason}; written without a solid (cw_method: failed)")
+            mark_failed(feature, b.object_id, reason, method.options)
             continue
         attach(feature, b.object_id, o, method.options)
         o.shell = None

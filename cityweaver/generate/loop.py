@@ -1,4 +1,4 @@
-"""``--method model``: the recurrent BMQI-guided loop (paper §3.2.3).
+"""``--method mesh``: the paper's triangle-token model in its recurrent BMQI-guided loop (§3.2.3).
 
 Each round samples ``candidates`` sequences per building (many buildings in one batch),
 decodes them to metres at the building's place, snaps the floor to the footprint, merges
@@ -11,7 +11,7 @@ candidates closed a solid in ``patience`` rounds in a row is given up to that fa
 the model has not learned it, and more draws rarely change that (on 40 validation buildings,
 rounds 2-10 closed a candidate for none of the 24 that round 1 did not). The model is given
 the footprint with its near-collinear corners dropped (``simplify``, see
-:meth:`ModelMethod._model_input`), and its solid stands on that footprint.
+:meth:`MeshMethod._model_input`), and its solid stands on that footprint.
 """
 
 from __future__ import annotations
@@ -24,20 +24,23 @@ import numpy as np
 
 from cityweaver import log
 from cityweaver.data.tokenizer import NormBox
-from cityweaver.generate.baselines import FootprintError, ProceduralMethod, clean_footprint
+from cityweaver.generate.baselines import ProceduralMethod
 from cityweaver.generate.candidates import shell_from_candidate, snap_step
 from cityweaver.generate.methods import Method
 from cityweaver.generate.options import GenerateOptions
 from cityweaver.generate.runner import ModelRunner
 from cityweaver.generate.scoring import Outcome, safe_score
-from cityweaver.generate.targets import BuildingInput
-from cityweaver.geometry.shell import is_closed
+from cityweaver.geometry.footprint import FootprintError, clean_footprint
+from cityweaver.geometry.mesh import mesh_from_geometry
+from cityweaver.geometry.roof_types import is_pitched
+from cityweaver.geometry.shell import is_closed, solid_geometry
+from cityweaver.geometry.targets import BuildingInput
 
 
-class ModelMethod(Method):
+class MeshMethod(Method):
     """The shipped (or a given) model in the BMQI loop, the procedural roof as its fallback."""
 
-    name = "model"
+    name = "mesh"
 
     def __init__(self, options: GenerateOptions, runner: ModelRunner | None = None) -> None:
         super().__init__(options)
@@ -79,7 +82,9 @@ class ModelMethod(Method):
         images = self.runner.crops(epsg, inputs)
         seen = [self._model_input(b) for b in inputs]
         best: list[Outcome | None] = [None] * len(inputs)
-        done = np.zeros(len(inputs), dtype=bool)
+        # a footprint no prompt can be made of goes straight to the fallback: one such
+        # building must not stop the sampling of its whole chunk
+        done = np.array([not _promptable(b) for b in seen], dtype=bool)
         ran = np.zeros(len(inputs), dtype=int)  # rounds each building took part in
         dry = np.zeros(len(inputs), dtype=int)  # rounds in a row without a closed candidate
         for rnd in range(1, opts.max_rounds + 1):
@@ -145,7 +150,7 @@ class ModelMethod(Method):
             current = best[i]
             cur_value = current.bmqi.bmqi if current is not None and current.bmqi else -1.0
             if current is None or (not errors, value) > (not current.errors, cur_value):
-                best[i] = Outcome(shell, "model", rnd, result, errors)
+                best[i] = Outcome(shell, "mesh", rnd, result, errors)
             if not errors and value >= self.options.bmqi_threshold:
                 kept = best[i]
                 assert kept is not None
@@ -159,10 +164,21 @@ class ModelMethod(Method):
     def _finish(self, b: BuildingInput, o: Outcome | None, ran: int) -> Outcome:
         """Keep the model's best valid solid; if no round gave one, the procedural fallback."""
         if o is not None and o.shell is not None and not o.errors:
+            mesh = mesh_from_geometry(solid_geometry(o.shell), o.shell.vertices)
+            o.roof_type = "pitched" if is_pitched(mesh) else "flat"
             return o
         fb = self.fallback.outcome(b)
         fb.fallback, fb.rounds = True, ran
         return fb
 
 
-__all__ = ["ModelMethod"]
+def _promptable(b: BuildingInput) -> bool:
+    """Whether the building's footprint cleans into a polygon the tokenizer can prompt with."""
+    try:
+        clean_footprint(b.usable()[0])
+    except (FootprintError, ValueError):
+        return False
+    return True
+
+
+__all__ = ["MeshMethod"]

@@ -1,6 +1,6 @@
 """The generation methods: one registry line per method, one module per method.
 
-A method turns a chunk of :class:`~cityweaver.generate.targets.BuildingInput` into one
+A method turns a chunk of :class:`~cityweaver.geometry.targets.BuildingInput` into one
 :class:`~cityweaver.generate.scoring.Outcome` each. To add one, write a module with a
 :class:`Method` subclass and add its line to :data:`REGISTRY`; the command line's
 ``--method`` choices, the library's checks and the ``--jobs`` workers all read the registry.
@@ -17,10 +17,11 @@ from typing import Any
 from cityweaver.errors import InputError
 from cityweaver.generate.options import GenerateOptions
 from cityweaver.generate.scoring import Outcome
-from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.targets import BuildingInput
 
 REGISTRY: dict[str, str] = {  # name → "module:class"
-    "model": "cityweaver.generate.loop:ModelMethod",
+    "model": "cityweaver.generate.roofs:RoofMethod",
+    "mesh": "cityweaver.generate.loop:MeshMethod",
     "procedural": "cityweaver.generate.baselines:ProceduralMethod",
     "lod1": "cityweaver.generate.baselines:LoD1Method",
 }

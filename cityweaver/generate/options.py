@@ -15,7 +15,9 @@ from typing import Any
 from cityweaver.errors import InputError
 from cityweaver.io.jsonable import jsonable
 
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default"
+MODELS = Path(__file__).resolve().parents[1] / "models"
+DEFAULT_ROOF_MODEL = MODELS / "roof"  # --method model: the roof model
+DEFAULT_MESH_MODEL = MODELS / "mesh"  # --method mesh: the paper's triangle-token model
 
 
 @dataclass(frozen=True)
@@ -43,7 +45,7 @@ class GenerateOptions:
     """Everything the generate command can choose (the CLI maps its options onto this)."""
 
     method: str = "model"
-    model: str | None = None          # checkpoint folder; None = the shipped DEFAULT_MODEL
+    model: str | None = None          # checkpoint folder; None = the method's shipped one
     images: str | None = None         # folder of aerial tiles (the model's image input)
     max_rounds: int = 10
     patience: int = 1                 # rounds in a row without a closed candidate; 0 = off
@@ -66,8 +68,10 @@ class GenerateOptions:
 
     @property
     def model_path(self) -> Path:
-        """The checkpoint the model method loads."""
-        return Path(self.model) if self.model else DEFAULT_MODEL
+        """The checkpoint the method loads: ``model``, else the method's shipped one."""
+        if self.model:
+            return Path(self.model)
+        return DEFAULT_MESH_MODEL if self.method == "mesh" else DEFAULT_ROOF_MODEL
 
     def header(self) -> dict[str, Any]:
         """Every field as plain JSON (``metadata.cw_generate`` of the output)."""
@@ -88,4 +92,4 @@ class GenerateOptions:
         return cls(**values)
 
 
-__all__ = ["DEFAULT_MODEL", "GenerateOptions", "RoofParams"]
+__all__ = ["DEFAULT_MESH_MODEL", "DEFAULT_ROOF_MODEL", "GenerateOptions", "RoofParams"]

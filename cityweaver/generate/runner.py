@@ -19,10 +19,10 @@ import torch
 from cityweaver import log
 from cityweaver.data.tokenizer import PART_GENERATED, MeshTokenizer
 from cityweaver.errors import InputError
-from cityweaver.generate.baselines import clean_footprint
 from cityweaver.generate.methods import ModelUnavailable
 from cityweaver.generate.options import GenerateOptions
-from cityweaver.generate.targets import BuildingInput
+from cityweaver.geometry.footprint import clean_footprint
+from cityweaver.geometry.targets import BuildingInput
 from cityweaver.imagery.crop import building_crop
 from cityweaver.imagery.tiles import TileIndex, parse_crs
 from cityweaver.model.checkpoint import load_model

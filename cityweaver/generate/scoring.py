@@ -30,6 +30,8 @@ class Outcome:
     errors: list[int] = field(default_factory=list)
     fallback: bool = False
     message: str | None = None
+    roof_type: str | None = None  # what the solid's roof is (cw_roof_type)
+    extra: dict[str, object] = field(default_factory=dict)  # the method's own cw_* attributes
 
 
 def score_shell(shell: Shell, footprint: object, oid: str = "x"

@@ -157,10 +157,11 @@ def generate_stream(stream: Iterable[Feature], images: str | Path | None = None,
                     options: GenerateOptions | None = None) -> GenerateStream:
     """The library entry point (docs/ARCHITECTURE.md): a stream of features with LoD2.0 added.
 
-    ``method``, ``images`` and ``model`` (default: the shipped ``cityweaver/models/default/``)
-    override the fields of ``options`` of the same name; the caller's options object is never
-    changed. ``method="model"`` raises :class:`~.methods.ModelUnavailable` when the model
-    cannot be loaded; callers decide whether to fall back.
+    ``method``, ``images`` and ``model`` (default: the method's shipped model,
+    ``cityweaver/models/roof/`` or ``cityweaver/models/mesh/``) override the fields of
+    ``options`` of the same name; the caller's options object is never changed.
+    ``method="model"`` or ``"mesh"`` raises :class:`~.methods.ModelUnavailable` when the
+    model cannot be loaded; callers decide whether to fall back.
     """
     options = options or GenerateOptions()
     changes: dict[str, Any] = {}

@@ -11,12 +11,17 @@ from __future__ import annotations
 
 import numpy as np
 import shapely
+from shapely.geometry import MultiPolygon, Polygon
 from shapely.geometry.base import BaseGeometry
+from shapely.geometry.polygon import orient
 
 from cityweaver.geometry.mesh import SNAP_TOLERANCE, BuildingMesh
 from cityweaver.geometry.surfaces import SURFACE_GROUND
 
 MIN_PROJECTED_AREA = 1e-8  # m²: projected triangles smaller than this are vertical, skipped
+MIN_EDGE = 0.05  # metres: shorter footprint edges are dropped
+MIN_AREA = 0.05  # square metres: smaller footprints (slivers) get no solid
+MIN_HOLE = 1.0  # square metres: smaller courtyards are dropped
 
 
 def projected_union(vertices: np.ndarray, faces: np.ndarray, grid: float = SNAP_TOLERANCE
@@ -90,3 +95,54 @@ def footprints(meshes: list[BuildingMesh], grid: float = SNAP_TOLERANCE) -> list
                 fp = shapely.make_valid(fp)
         out.append(fp)
     return out
+
+class FootprintError(ValueError):
+    """A footprint no solid can be built on (empty, self-intersecting, zero height...)."""
+
+
+def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Polygon:
+    """A valid, counter-clockwise polygon without collinear/duplicate corners (within ``tol``).
+
+    A MultiPolygon keeps its largest part (one solid per building); a self-intersecting
+    polygon is an error, not silently repaired, because its "area" is ambiguous.
+    """
+    if footprint is None or footprint.is_empty:
+        raise FootprintError("empty footprint")
+    if isinstance(footprint, MultiPolygon):
+        footprint = max(footprint.geoms, key=lambda g: g.area)
+    if not footprint.is_valid:
+        raise FootprintError("footprint is not a valid polygon (self-intersection?)")
+    footprint = _drop_bad_holes(footprint)
+    # corners closer than MIN_EDGE would make slivers the millimetre grid cannot keep apart
+    short = shapely.remove_repeated_points(footprint, MIN_EDGE)
+    poly = orient(short.simplify(tol, preserve_topology=True), sign=1.0)
+    if isinstance(poly, Polygon) and not poly.is_valid:
+        # dropping a short edge pinched a narrow part: keep the footprint's own corners
+        poly = orient(footprint.simplify(tol, preserve_topology=True), sign=1.0)
+    if not isinstance(poly, Polygon) or poly.is_empty or not poly.is_valid:
+        raise FootprintError(f"footprint cannot be cleaned into a simple polygon "
+                             f"({footprint.area:.2f} m²)")
+    if poly.area < MIN_AREA:
+        raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
+    return poly
+
+
+def _drop_bad_holes(poly: Polygon) -> Polygon:
+    """Without courtyards under MIN_HOLE m² or touching the outline or each other.
+
+    Such holes are digitising artefacts, and one touching the outline at a point would make
+    the solid non-manifold there (val3dity 303) although the polygon itself is valid.
+    """
+    if not poly.interiors:
+        return poly
+    outer = shapely.LinearRing(poly.exterior.coords)
+    keep: list[shapely.LinearRing] = []
+    for ring in poly.interiors:
+        r = shapely.LinearRing(ring.coords)
+        if (Polygon(r).area < MIN_HOLE or r.distance(outer) < MIN_EDGE
+                or any(r.distance(k) < MIN_EDGE for k in keep)):
+            continue
+        keep.append(r)
+    return Polygon(poly.exterior.coords, [k.coords for k in keep])
+
+

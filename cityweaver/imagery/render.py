@@ -37,39 +37,52 @@ from cityweaver.errors import InputError
 from cityweaver.geo import meshcode
 from cityweaver.geo.crs import is_geographic
 from cityweaver.geometry import SURFACE_GROUND, mesh_from_feature
+from cityweaver.geometry.raster import plane_coefficients, zbuffer
+from cityweaver.imagery.style import (
+    FAMILIES,
+    Style,
+    building_colours,
+    cast_shadows,
+    clutter,
+    finish,
+    ground,
+    light,
+    random_style,
+    texture,
+)
 from cityweaver.imagery.tiles import MESH_CRS, parse_crs, world_file_text
 from cityweaver.io.atomic import atomic_output
 from cityweaver.io.files import expand_inputs
 from cityweaver.io.inputs import open_buildings
 
-SUN_AZIMUTH_DEG = 135.0  # from north, clockwise: the sun in the south-east (a morning flight)
-SUN_ELEVATION_DEG = 45.0
-AMBIENT = 0.35
-ROOF_PALETTE = np.array([[150, 150, 150], [118, 118, 124], [86, 86, 92], [160, 92, 72],
-                         [96, 106, 132], [176, 166, 146]], dtype=np.float32)
-GROUND_RGB = np.array([100, 118, 86], dtype=np.float32)
 GREENNESS_THRESHOLD = 11.0  # ground is above, every (noisy) roof below
 GRID_TILE_M = 1000.0
 MIN_ABS_NZ = 0.02  # faces steeper than this are walls: invisible from straight above
-CHUNK = 1 << 22  # candidate pixels per rasterisation step (bounds memory)
 MAX_TILE_PIXELS = 250e6  # ~1 km tiles: --gsd below ~0.06 m would not fit in memory
 
 
 @dataclass
 class Scene:
-    """Visible (non-vertical, non-ground) triangles of many buildings, with their colours."""
+    """Visible (non-vertical, non-ground) triangles of many buildings, with their normals.
+
+    Colours and light are applied per tile (:func:`render_tile`), so that each tile, or each
+    crop, can have its own :class:`~cityweaver.imagery.style.Style`.
+    """
 
     epsg: int | None
-    tris: list[np.ndarray] = field(default_factory=list)  # (k, 3, 3) in the source CRS
-    rgb: list[np.ndarray] = field(default_factory=list)  # (k, 3) float32
+    tris: list[np.ndarray] = field(default_factory=list)     # (k, 3, 3) in the source CRS
+    normals: list[np.ndarray] = field(default_factory=list)  # (k, 3) metric, upward
+    ids: list[str] = field(default_factory=list)             # one per building
     buildings: int = 0
     no_geometry: int = 0
     failed: list[str] = field(default_factory=list)
 
-    def arrays(self) -> tuple[np.ndarray, np.ndarray]:
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(triangles, normals, owner building index) of the whole scene."""
         if not self.tris:
-            return np.zeros((0, 3, 3)), np.zeros((0, 3), np.float32)
-        return np.concatenate(self.tris), np.concatenate(self.rgb)
+            return np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0, np.int64)
+        owner = np.repeat(np.arange(len(self.tris)), [len(t) for t in self.tris])
+        return np.concatenate(self.tris), np.concatenate(self.normals), owner
 
 
 @dataclass
@@ -84,8 +97,7 @@ class RenderSummary:
 
 
 def sun_vector() -> np.ndarray:
-    az, el = math.radians(SUN_AZIMUTH_DEG), math.radians(SUN_ELEVATION_DEG)
-    return np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+    return Style().sun()
 
 
 def _metric(tris: np.ndarray, geographic: bool) -> np.ndarray:
@@ -97,19 +109,24 @@ def _metric(tris: np.ndarray, geographic: bool) -> np.ndarray:
     return (tris - tris.reshape(-1, 3)[0]) * scale
 
 
-def shade(tris: np.ndarray, building_id: str, geographic: bool = False
-          ) -> tuple[np.ndarray, np.ndarray]:
-    """(visible mask, colour (k, 3)) of a building's triangles under the fixed sun."""
+def upward_normals(tris: np.ndarray, geographic: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(visible mask, unit normals (k, 3) of the upper side) of triangles seen from above."""
     m = _metric(tris, geographic)
     n = np.cross(m[:, 1] - m[:, 0], m[:, 2] - m[:, 0])
     length = np.linalg.norm(n, axis=1)
     n = n / np.where(length > 0, length, 1.0)[:, None]
-    n *= np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]  # seen from above: the upper side
-    visible = (length > 0) & (n[:, 2] > MIN_ABS_NZ)
-    light = AMBIENT + (1 - AMBIENT) * np.clip(n @ sun_vector(), 0, 1)
-    h = zlib.crc32(building_id.encode("utf-8"))
-    base = ROOF_PALETTE[h % len(ROOF_PALETTE)] * (0.92 + 0.16 * ((h >> 8) % 101) / 100)
-    return visible, (light[:, None] * base[None, :]).astype(np.float32)
+    n *= np.where(n[:, 2] < 0, -1.0, 1.0)[:, None]
+    return (length > 0) & (n[:, 2] > MIN_ABS_NZ), n
+
+
+def shade(tris: np.ndarray, building_id: str, geographic: bool = False,
+          style: Style | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(visible mask, colour (k, 3)) of one building's triangles in ``style`` (default: the
+    fixed look)."""
+    style = style or Style()
+    visible, n = upward_normals(tris, geographic)
+    base = building_colours([building_id], style.family, 0)[0]
+    return visible, (light(n, style)[:, None] * base[None, :]).astype(np.float32)
 
 
 def collect_scenes(inputs: Sequence[str | Path], progress: bool = False) -> list[Scene]:
@@ -139,9 +156,10 @@ def _collect_file(path: str, scenes: dict[int | None, Scene]) -> None:
             continue
         keep = np.asarray(mesh.face_type) != SURFACE_GROUND
         tris = np.asarray(mesh.vertices)[np.asarray(mesh.faces)[keep]]
-        visible, rgb = shade(tris, feature.id, is_geographic(stream.epsg))
+        visible, normals = upward_normals(tris, is_geographic(stream.epsg))
         scene.tris.append(tris[visible])
-        scene.rgb.append(rgb[visible])
+        scene.normals.append(normals[visible])
+        scene.ids.append(feature.id)
         scene.buildings += 1
 
 
@@ -237,98 +255,63 @@ def plan_tiles(tris: np.ndarray, epsg: int | None, gsd: float
 
 
 # ----- rasterisation --------------------------------------------------------------------
-def zbuffer(uv: np.ndarray, z: np.ndarray, height: int, width: int,
-            chunk: int = CHUNK) -> np.ndarray:
-    """Index of the highest triangle covering each pixel centre, -1 where none (h, w) int32.
-
-    ``uv`` (k, 3, 2) continuous pixel coordinates, ``z`` (k, 3) heights. Candidate pixels of
-    each triangle's bounding box are enumerated in chunks, tested with barycentric
-    coordinates, and reduced to the maximum height per pixel.
-    """
-    best_z = np.full(height * width, -np.inf, dtype=np.float64)
-    best_t = np.full(height * width, -1, dtype=np.int32)
-    if not len(uv):
-        return best_t.reshape(height, width)
-    u, v = uv[..., 0], uv[..., 1]
-    i0 = np.clip(np.ceil(u.min(1) - 0.5), 0, width).astype(np.int64)
-    i1 = np.clip(np.floor(u.max(1) - 0.5), -1, width - 1).astype(np.int64)
-    j0 = np.clip(np.ceil(v.min(1) - 0.5), 0, height).astype(np.int64)
-    j1 = np.clip(np.floor(v.max(1) - 0.5), -1, height - 1).astype(np.int64)
-    ni, nj = i1 - i0 + 1, j1 - j0 + 1
-    area2 = (u[:, 1] - u[:, 0]) * (v[:, 2] - v[:, 0]) - (u[:, 2] - u[:, 0]) * (v[:, 1] - v[:, 0])
-    count = np.where((ni > 0) & (nj > 0) & (np.abs(area2) > 1e-12), ni * nj, 0)
-    bounds = _chunks(count, chunk)
-    for a, b in bounds:
-        _raster_chunk(a, b, count, i0, j0, ni, uv, z, area2, width, best_z, best_t)
-    return best_t.reshape(height, width)
-
-
-def _chunks(count: np.ndarray, chunk: int) -> list[tuple[int, int]]:
-    cum = np.cumsum(count)
-    out, a = [], 0
-    while a < len(count):
-        base = cum[a - 1] if a else 0
-        b = int(np.searchsorted(cum, base + chunk, side="right"))
-        b = max(b, a + 1)
-        out.append((a, b))
-        a = b
-    return out
-
-
-def _raster_chunk(a: int, b: int, count: np.ndarray, i0: np.ndarray, j0: np.ndarray,
-                  ni: np.ndarray, uv: np.ndarray, z: np.ndarray, area2: np.ndarray,
-                  width: int, best_z: np.ndarray, best_t: np.ndarray) -> None:
-    n = count[a:b]
-    total = int(n.sum())
-    if total == 0:
-        return
-    t = np.repeat(np.arange(a, b), n)
-    start = np.cumsum(n) - n
-    r = np.arange(total) - np.repeat(start, n)
-    px = i0[t] + r % ni[t]
-    py = j0[t] + r // ni[t]
-    cx, cy = px + 0.5, py + 0.5
-    u, v = uv[t, :, 0], uv[t, :, 1]
-    w1 = ((cx - u[:, 0]) * (v[:, 2] - v[:, 0]) - (u[:, 2] - u[:, 0]) * (cy - v[:, 0])) / area2[t]
-    w2 = ((u[:, 1] - u[:, 0]) * (cy - v[:, 0]) - (cx - u[:, 0]) * (v[:, 1] - v[:, 0])) / area2[t]
-    w0 = 1.0 - w1 - w2
-    eps = -1e-9
-    inside = (w0 >= eps) & (w1 >= eps) & (w2 >= eps)
-    t, px, py = t[inside], px[inside], py[inside]
-    zt = z[t]
-    zz = w0[inside] * zt[:, 0] + w1[inside] * zt[:, 1] + w2[inside] * zt[:, 2]
-    pid = py * width + px
-    order = np.lexsort((zz, pid))
-    ps = pid[order]
-    last = np.ones(len(ps), dtype=bool)
-    last[:-1] = ps[1:] != ps[:-1]
-    sel = order[last]
-    p, zs = pid[sel], zz[sel]
-    better = zs > best_z[p]
-    best_z[p[better]] = zs[better]
-    best_t[p[better]] = t[sel][better]
-
-
 def ground_texture(height: int, width: int, rng: np.random.Generator) -> np.ndarray:
-    """A muted green-grey ground with low-frequency variation, (h, w, 3) float32."""
-    from PIL import Image
-
-    coarse = rng.normal(0.0, 1.0, (height // 48 + 2, width // 48 + 2)).astype(np.float32)
-    low = np.asarray(Image.fromarray(coarse, mode="F").resize((width, height),
-                                                               Image.Resampling.BILINEAR))
-    return GROUND_RGB[None, None, :] + 7.0 * low[:, :, None]
+    """The default style's ground: a muted green-grey with low-frequency variation."""
+    return ground(height, width, 1.0, Style(), rng)
 
 
-def render_tile(tile: TileGrid, uv: np.ndarray, z: np.ndarray, rgb: np.ndarray,
-                seed: int = 0) -> np.ndarray:
-    """The tile's image (h, w, 3) uint8: shaded roofs over the ground, with mild noise."""
+@dataclass
+class TileTriangles:
+    """What a tile needs of its triangles: pixel positions, heights, normals, base colours."""
+
+    uv: np.ndarray      # (k, 3, 2) continuous pixel coordinates
+    z: np.ndarray       # (k, 3) heights, metres
+    normals: np.ndarray  # (k, 3) upward unit normals (metric)
+    base: np.ndarray    # (k, 3) unlit roof colour of each triangle's building
+    owner: np.ndarray   # (k,) building number (varies the tile-row period)
+
+    @classmethod
+    def join(cls, parts: Sequence[TileTriangles]) -> TileTriangles:
+        return cls(*(np.concatenate([getattr(p, f) for p in parts])
+                     for f in ("uv", "z", "normals", "base", "owner")))
+
+
+def render_tile(tile: TileGrid, tt: TileTriangles, seed: int = 0, style: Style | None = None,
+                pixel_m: float = 0.25) -> np.ndarray:
+    """The tile's image (h, w, 3) uint8: lit roofs over the ground, in ``style``.
+
+    ``pixel_m``: the pixel's size in metres (textures, clutter and shadows are in metres).
+    """
+    style = style or Style()
     rng = np.random.default_rng([seed, zlib.crc32(tile.name.encode())])
-    top = zbuffer(uv, z, tile.height, tile.width)
-    img = ground_texture(tile.height, tile.width, rng)
+    top = zbuffer(tt.uv, tt.z, tile.height, tile.width)
+    img = ground(tile.height, tile.width, pixel_m, style, rng)
     hit = top >= 0
-    img[hit] = rgb[top[hit]]
-    img += rng.integers(-5, 6, size=img.shape, dtype=np.int16)
-    return np.clip(img, 0, 255).astype(np.uint8)
+    k = top[hit]
+    rgb = (light(tt.normals, style)[:, None] * tt.base).astype(np.float32)
+    img[hit] = rgb[k]
+    if style.family != "default":
+        rows, cols = np.nonzero(hit)
+        if style.texture > 0:
+            img[hit] *= texture(tt.normals[k], cols * pixel_m, -rows * pixel_m, tt.owner[k],
+                                style)[:, None].astype(np.float32)
+        if style.clutter > 0:
+            clutter(img, hit, pixel_m, style, rng)
+        if style.shadows > 0:
+            img[cast_shadows(_pixel_heights(tt, top), pixel_m, style)] *= 1 - style.shadows
+    return finish(img, style, rng)
+
+
+def _pixel_heights(tt: TileTriangles, top: np.ndarray) -> np.ndarray:
+    """(h, w) height at each pixel centre: the top triangle's plane there, the lowest roof
+    height where there is none (the ground, near enough for shadows)."""
+    zmap = np.full(top.shape, float(tt.z.min()) if len(tt.z) else 0.0)
+    hit = top >= 0
+    if hit.any():
+        rows, cols = np.nonzero(hit)
+        coef = plane_coefficients(np.concatenate([tt.uv, tt.z[..., None]], axis=2))[top[hit]]
+        zmap[hit] = coef[:, 0] * (cols + 0.5) + coef[:, 1] * (rows + 0.5) + coef[:, 2]
+    return zmap
 
 
 def write_tile(tile: TileGrid, img: np.ndarray, out_dir: Path, fmt: str = "jpg") -> Path:
@@ -355,26 +338,33 @@ def write_tile(tile: TileGrid, img: np.ndarray, out_dir: Path, fmt: str = "jpg")
     return path
 
 
-def plan_scenes(scenes: Sequence[Scene], gsd: float, summary: RenderSummary
-                ) -> dict[str, tuple[TileGrid, list[tuple[np.ndarray, ...]]]]:
+def plan_scenes(scenes: Sequence[Scene], gsd: float, summary: RenderSummary, family: str,
+                seed: int) -> dict[str, tuple[TileGrid, list[TileTriangles]]]:
     """Triangles of every scene per output tile. Mesh-code tiles are shared by all scenes in
     Japan (each reprojected to lat/lon), so a PLATEAU file in one plane-rectangular CRS and a
     CityJSON file in another meet on one tile instead of overwriting each other."""
-    parts: dict[str, tuple[TileGrid, list[tuple[np.ndarray, ...]]]] = {}
+    parts: dict[str, tuple[TileGrid, list[TileTriangles]]] = {}
     for scene in scenes:
-        tris, rgb = scene.arrays()
+        tris, normals, owner = scene.arrays()
         summary.triangles += len(tris)
         if not len(tris):
             continue
+        base = building_colours(scene.ids, family, seed)[owner]
         for tile, sel, xy in plan_tiles(tris, scene.epsg, gsd):
             entry = parts.setdefault(tile.name, (tile, []))
-            entry[1].append((tile.uv(xy[..., 0], xy[..., 1]), tris[sel, :, 2], rgb[sel]))
+            entry[1].append(TileTriangles(tile.uv(xy[..., 0], xy[..., 1]), tris[sel, :, 2],
+                                          normals[sel], base[sel], owner[sel]))
     return parts
 
 
 def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float = 0.25,
-                 fmt: str = "jpg", seed: int = 0, progress: bool = False) -> RenderSummary:
-    """Render stand-in orthophoto tiles of every building in ``inputs`` into ``out_dir``."""
+                 fmt: str = "jpg", seed: int = 0, progress: bool = False,
+                 style: str | Style = "default") -> RenderSummary:
+    """Render stand-in orthophoto tiles of every building in ``inputs`` into ``out_dir``.
+
+    ``style``: a :class:`Style`, or a family name (``default``, ``train``: a style drawn per
+    tile from the seed and the tile's name, ``unseen``).
+    """
     if not gsd > 0:
         raise InputError(f"--gsd must be positive, not {gsd}")
     if (1000.0 / gsd) ** 2 > MAX_TILE_PIXELS:
@@ -391,9 +381,13 @@ def render_ortho(inputs: Sequence[str | Path], out_dir: str | Path, gsd: float =
         summary.buildings += scene.buildings
         summary.no_geometry += scene.no_geometry
         summary.failed += scene.failed
-    for _name, (tile, chunks) in sorted(plan_scenes(scenes, gsd, summary).items()):
-        uv, z, rgb = (np.concatenate(a) for a in zip(*chunks, strict=True))
-        img = render_tile(tile, uv, z, rgb, seed)
+    family = style.family if isinstance(style, Style) else style
+    if family not in FAMILIES:
+        raise InputError(f"unknown style {family!r} (choose {', '.join(FAMILIES)})")
+    for _name, (tile, chunks) in sorted(plan_scenes(scenes, gsd, summary, family, seed).items()):
+        tile_style = style if isinstance(style, Style) else random_style(
+            np.random.default_rng([seed, zlib.crc32(tile.name.encode())]), family)
+        img = render_tile(tile, TileTriangles.join(chunks), seed, tile_style, gsd)
         summary.tiles.append(write_tile(tile, img, out, fmt))
         summary.pixels += tile.width * tile.height
     summary.seconds = time.perf_counter() - t0
@@ -410,5 +404,4 @@ __all__ = [
     "render_tile",
     "shade",
     "sun_vector",
-    "zbuffer",
 ]

@@ -37,7 +37,7 @@ def config_by_name(name: str) -> ModelConfig:
     return ModelConfig.from_dict(json.loads(path.read_text()))
 
 
-def _atomic_write_bytes(path: Path, writer) -> None:
+def atomic_write_bytes(path: Path, writer) -> None:
     """Write via a temp file in the same folder, then rename (no truncated files on kill)."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -56,7 +56,7 @@ def write_json(path: Path, obj: Any) -> None:
         with open(tmp, "w") as fh:
             json.dump(obj, fh, indent=2, sort_keys=True)
             fh.write("\n")
-    _atomic_write_bytes(Path(path), w)
+    atomic_write_bytes(Path(path), w)
 
 
 def _state_tensors(model: MeshGenerator) -> dict[str, torch.Tensor]:
@@ -82,7 +82,7 @@ def save_model(model: MeshGenerator, directory: str | Path, extra: dict[str, Any
     model = getattr(model, "module", model)  # unwrap DDP
     cfg = model_config(model)
     tensors = _state_tensors(model)
-    _atomic_write_bytes(directory / "model.safetensors",
+    atomic_write_bytes(directory / "model.safetensors",
                         lambda tmp: save_file(tensors, tmp, metadata={"format": FORMAT}))
     meta = {"format": FORMAT, "model": cfg.to_dict(),
             "parameters": model.num_parameters(), **(extra or {})}
@@ -140,7 +140,7 @@ def save_optimizer(opt: torch.optim.Optimizer, names: list[str], path: Path,
                 tensors[f"{names[idx]}.{key}"] = val.detach().cpu().contiguous()
             else:
                 scalars[f"{names[idx]}.{key}"] = float(val)
-    _atomic_write_bytes(path, lambda tmp: save_file(tensors, tmp))
+    atomic_write_bytes(path, lambda tmp: save_file(tensors, tmp))
     return {"param_groups": sd["param_groups"], "scalars": scalars}
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -41,6 +41,8 @@ class BuildingInput:
     height_source: str = ""
     problem: str | None = None  # why it cannot be generated (None = usable)
     warnings: tuple[str, ...] = ()  # what was repaired or guessed on the way
+    attributes: dict[str, Any] = field(default_factory=dict)  # the object's, as read
+    lod1_height: float | None = None  # its LoD1 solid's top above the ground, where it has one
 
     def usable(self) -> tuple[Polygon | MultiPolygon, float, float]:
         """(footprint, ground height, height) of a building without a ``problem``; a method
@@ -219,7 +221,10 @@ def building_input(feature: Feature, oid: str) -> BuildingInput:
     if src.endswith("(repaired)"):
         problems.append("repaired with make_valid, largest part kept")
     warnings = ("; ".join(problems),) if fp is not None and problems else ()
-    return BuildingInput(oid, fp, ground, height, src, hsrc if height else "", problem, warnings)
+    top1 = _top(by_lod["1"], verts)
+    lod1 = top1 - ground if top1 is not None and ground is not None and top1 > ground else None
+    return BuildingInput(oid, fp, ground, height, src, hsrc if height else "", problem, warnings,
+                         dict(obj.get("attributes") or {}), lod1)
 
 
 def generation_targets(feature: Feature) -> list[str]:

@@ -1,0 +1,207 @@
+"""``--method model``: the roof model decides each building's roof; walls follow the footprint.
+
+Per chunk of buildings: each footprint is cleaned (:func:`clean_footprint`, as the LoD1 and
+procedural baselines clean it), its crop is cut from the tiles (none: the model's no-image
+input), and one batched forward pass of :class:`~cityweaver.model.roofnet.RoofNet` gives each
+building a predicted height map and its roof-kind, ridge-axis and level probabilities. Every
+roof structure (:func:`~cityweaver.geometry.roof_fit.fit_roofs`) is fitted to the predicted
+heights and ranked by
+
+    RMSE to the predicted map (m) + ``LIKELIHOOD_WEIGHT`` × -log p(kind, axis, levels)
+
+so the ranking is what the image says, not what a validity score can see. The best
+``candidates`` are built (:func:`~cityweaver.geometry.roof_solid.solid_from_cells`) and scored
+with BMQI and the LoD2.0 validator, in rank order; the first with no validator error and BMQI
+>= ``bmqi_threshold`` is kept, else the best-ranked valid one. When none is valid, the building
+gets the flat roof the model's heights call for (the flat fit: an LoD1-like prism), marked
+``cw_fallback``; never a pitched roof by default. A footprint no solid can stand on is a
+failure with its reason (``cw_method: "failed"``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cityweaver import log
+from cityweaver.data.roof_inputs import SIZE, RoofInput, channels, roof_input, window_of
+from cityweaver.generate.methods import Method, ModelUnavailable
+from cityweaver.generate.options import GenerateOptions
+from cityweaver.generate.runner import open_images
+from cityweaver.generate.scoring import Outcome, safe_score
+from cityweaver.geometry.extrude import prism
+from cityweaver.geometry.footprint import FootprintError, clean_footprint
+from cityweaver.geometry.roof_fit import RoofFit, fit_roofs
+from cityweaver.geometry.roof_primitives import KINDS, roof_cells
+from cityweaver.geometry.roof_solid import PartitionError, solid_from_cells
+from cityweaver.geometry.shell import Shell
+from cityweaver.geometry.targets import BuildingInput
+from cityweaver.imagery.crop import MIN_COVERAGE, crop
+from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.model.roofnet import load_roofnet, model_identity
+
+LIKELIHOOD_WEIGHT = 0.1  # metres of height-map RMSE per nat of the model's roof probabilities
+MIN_EAVE = 0.5           # metres: generated eaves stay at least this high above the ground
+
+
+class RoofMethod(Method):
+    """The roof model, its fitted roofs scored by BMQI and the validator."""
+
+    name = "model"
+
+    def __init__(self, options: GenerateOptions) -> None:
+        super().__init__(options)
+        if options.threads:
+            torch.set_num_threads(int(options.threads))
+        path = options.model_path
+        try:
+            self.net, self.config = load_roofnet(path)
+        except Exception as e:
+            raise ModelUnavailable(f"not a cityweaver roof model: {e}") from e
+        self.identity = model_identity(path)
+        self.images: TileIndex | None = None
+        if options.images:
+            try:
+                self.images = open_images(Path(options.images))
+            except Exception as e:  # noqa: BLE001 - one unreadable folder must not stop the city
+                log.warn(f"{e}; generating without images")
+        self.without_image = 0
+        self.seconds = 0.0
+        self.kinds: dict[str, int] = {}
+
+    # --- what the stream asks ----------------------------------------------------------
+    def counters(self) -> dict[str, float]:
+        out: dict[str, float] = {"without_image": self.without_image,
+                                 "model_seconds": self.seconds}
+        out.update({f"roof:{k}": v for k, v in self.kinds.items()})
+        return out
+
+    def metadata(self) -> dict[str, Any]:
+        return {"cw_model": self.identity}
+
+    def summary_lines(self, counters: dict[str, float]) -> list[str]:
+        kinds = {k[5:]: int(v) for k, v in counters.items() if k.startswith("roof:")}
+        lines = [f"  roof model {self.identity['name']} ({self.identity['sha256']}): "
+                 f"{counters.get('model_seconds', 0.0):.1f} s in the network and the fits",
+                 "  roofs written: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))]
+        if self.images is None:
+            lines.append("  no --images: the model's no-image input was used for every building")
+        elif counters.get("without_image"):
+            lines.append(f"  {int(counters['without_image'])} building(s) had no image")
+        return lines
+
+    # --- the method ----------------------------------------------------------------------
+    def run(self, inputs: list[BuildingInput], epsg: int | None, chunk: int) -> list[Outcome]:
+        t0 = time.perf_counter()
+        outs: list[Outcome | None] = [None] * len(inputs)
+        ready: list[tuple[int, Any, RoofInput, np.ndarray | None]] = []
+        crs = parse_crs(epsg) if epsg is not None else None
+        for i, b in enumerate(inputs):
+            try:
+                fp = clean_footprint(b.usable()[0])
+            except (FootprintError, ValueError) as e:
+                outs[i] = Outcome(None, "failed", message=str(e))
+                continue
+            image = self._crop(b, fp, crs)
+            inp = roof_input(fp, float(b.height or 0), b.attributes, epsg, b.height_source,
+                             image is not None, lod1_height=b.lod1_height)
+            ready.append((i, fp, inp, image))
+        preds = self._predict([(inp, img) for _, _, inp, img in ready])
+        for (i, fp, inp, _), pred in zip(ready, preds, strict=True):
+            outs[i] = self._building(inputs[i], fp, inp, pred)
+        self.seconds += time.perf_counter() - t0
+        return [o if o is not None else Outcome(None, "failed", message="not generated")
+                for o in outs]
+
+    def _crop(self, b: BuildingInput, fp: Any, crs: Any) -> np.ndarray | None:
+        if self.images is None:
+            self.without_image += 1
+            return None
+        try:
+            img, coverage = crop(self.images, window_of(fp), crs, SIZE)
+        except Exception as e:  # noqa: BLE001 - a bad tile must not stop the city
+            log.warn(f"{b.object_id}: image: {e}; generated without image")
+            img, coverage = None, 0.0
+        if coverage < MIN_COVERAGE:
+            self.without_image += 1
+            return None
+        return img
+
+    def _predict(self, items: list[tuple[RoofInput, np.ndarray | None]]) -> list[dict[str, Any]]:
+        if not items:
+            return []
+        x = torch.from_numpy(np.stack([channels(img, inp) for inp, img in items]))
+        s = torch.from_numpy(np.stack([inp.scalars for inp, _ in items]))
+        with torch.no_grad():
+            out = self.net(x, s)
+        height = out["height"].numpy()
+        probs = {k: torch.softmax(out[k], dim=1).numpy() for k in ("kind", "axis", "levels")}
+        return [{"height": height[k], **{n: p[k] for n, p in probs.items()}}
+                for k in range(len(items))]
+
+    def _building(self, b: BuildingInput, fp: Any, inp: RoofInput, pred: dict[str, Any]
+                  ) -> Outcome:
+        _, ground, height = b.usable()
+        z = pred["height"] * height + ground
+        fits = fit_roofs(fp, inp.grid(), inp.mask, z)
+        ranked = sorted(fits, key=lambda f: rank(f, pred))
+        best: Outcome | None = None
+        for k, fit in enumerate(ranked[:self.options.candidates], start=1):
+            shell = build_roof(fp, ground, fit)
+            if shell is None:
+                continue
+            result, errors = safe_score(shell, fp, b.object_id)
+            if errors:
+                continue
+            out = Outcome(shell, "model", k, result, errors, roof_type=fit.kind,
+                          extra={"cw_roof_levels": 2 if fit.two_level else 1})
+            if result is None or result.bmqi >= self.options.bmqi_threshold:
+                return self._kept(out)
+            best = best or out
+        if best is not None:
+            return self._kept(best)
+        return self._flat_fallback(b, fp, ground, fits, len(ranked[:self.options.candidates]))
+
+    def _kept(self, out: Outcome) -> Outcome:
+        kind = out.roof_type or "flat"
+        self.kinds[kind] = self.kinds.get(kind, 0) + 1
+        return out
+
+    def _flat_fallback(self, b: BuildingInput, fp: Any, ground: float, fits: list[RoofFit],
+                       tried: int) -> Outcome:
+        flat = next((f for f in fits if f.name == "flat"), None)
+        _, _, height = b.usable()
+        top = flat.main.r if flat is not None else ground + height
+        shell = prism(fp, ground, max(top, ground + MIN_EAVE))
+        result, errors = safe_score(shell, fp, b.object_id)
+        return self._kept(Outcome(shell, "model", tried, result, errors, fallback=True,
+                                  roof_type="flat", extra={"cw_roof_levels": 1}))
+
+
+def rank(fit: RoofFit, pred: dict[str, Any]) -> float:
+    """A fit's rank: RMSE to the predicted heights plus the weighted -log probability of its
+    kind, ridge axis (ridged kinds only) and levels under the model."""
+    nll = -math.log(float(pred["kind"][KINDS.index(fit.kind)]) + 1e-6)
+    nll -= math.log(float(pred["levels"][int(fit.two_level)]) + 1e-6)
+    if fit.kind in ("gable", "hip", "halfhip"):
+        nll -= math.log(float(pred["axis"][int(fit.across)]) + 1e-6)
+    return fit.rmse + LIKELIHOOD_WEIGHT * nll
+
+
+def build_roof(footprint: Any, ground: float, fit: RoofFit) -> Shell | None:
+    """The closed solid of a fitted roof on the footprint, or None where it cannot be built."""
+    prims = [replace(p, e=max(p.e, ground + MIN_EAVE), r=max(p.r, ground + MIN_EAVE + 0.1))
+             for p in fit.prims]
+    try:
+        return solid_from_cells(footprint, ground, roof_cells(footprint, prims), noded=True)
+    except PartitionError:
+        return None
+
+
+__all__ = ["RoofMethod", "build_roof", "rank"]
