@@ -77,7 +77,7 @@ from cityweaver.evaluate.experiment import (  # noqa: E402  (what the tests call
     val_files_from_manifest,
 )
 from cityweaver.evaluate.report import cell, write_json, write_text  # noqa: E402
-from cityweaver.generate import DEFAULT_MODEL  # noqa: E402
+from cityweaver.generate import DEFAULT_ROOF_MODEL  # noqa: E402
 from cityweaver.geo.areas import area_of  # noqa: E402
 from cityweaver.imagery.render import render_ortho  # noqa: E402
 from cityweaver.io.files import expand_inputs  # noqa: E402
@@ -261,7 +261,7 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
     if args.dataset:
         manifest, what = args.dataset / "manifest.json", _rel(args.dataset)
     else:
-        manifest, what = training_manifest(Path(args.model or DEFAULT_MODEL))
+        manifest, what = training_manifest(Path(args.model or DEFAULT_ROOF_MODEL))
         why = "" if manifest else f" ({what})"
     if manifest is not None and manifest.is_file():
         files = val_files_from_manifest(manifest, ROOT)
