@@ -1,15 +1,18 @@
 """The paper's experiment (Table 1) on held-out areas of our corpus, with baselines and ablations.
 
-For each held-out area: the ground truth's LoD2 is stripped to what a user has (a LoD0
-footprint per Building / BuildingPart and ``measuredHeight``), stand-in ortho tiles are
-rendered from the ground truth (``cityweaver render-ortho``), every method generates LoD2.0
-from the stripped input, and ``cityweaver evaluate`` measures RMSE and BMQI against the ground
-truth. Methods:
+For each held-out area: the ground truth's LoD2 is stripped to what a user has (its LoD0 / LoD1
+geometry and attributes, ``measuredHeight`` as the data give it: ``--height attribute``; or the
+first experiments' protocol, a LoD0 footprint and the LoD2 height span: ``--height span``),
+stand-in ortho tiles are rendered from the ground truth (``cityweaver render-ortho``) twice, in
+the ``train`` style family (seeded per tile) and in the ``unseen`` style no model was trained
+on, every method generates LoD2.0 from the stripped input, and ``cityweaver evaluate`` measures
+RMSE, BMQI and roof types against the ground truth. Methods:
 
-    model (full)                 shipped model, images, BMQI loop (generate defaults)
-    model, unified vocabulary    a checkpoint trained with the MeshXL-style unified vocabulary
-    model, no image              shipped model without --images
-    model, one round             shipped model, --max-rounds 1 --candidates 1 (no BMQI loop)
+    model                        the roof model (generate's default), train-style tiles
+    model, no image              the roof model without --images
+    model, unseen style          the roof model on the unseen-style tiles
+    mesh                         the paper's triangle-token model (--method mesh), BMQI loop
+    mesh, unified vocabulary     a mesh checkpoint trained with the MeshXL-style vocabulary
     procedural                   --method procedural (straight-skeleton roofs)
     lod1                         --method lod1 (footprint extruded to the height)
 
@@ -27,15 +30,17 @@ first buildings of every area, the same ones for every method — and its row sa
 buildings within budget, is measured on those k and counts the rest as missing.
 
 Held-out areas: the validation areas of the dataset manifest given with ``--dataset``, else of
-the dataset the model was trained on (its ``config.json`` records the path and manifest
-sha256) when that dataset is here and unchanged; otherwise the split ``cityweaver dataset``
-makes by default (``cityweaver.data.dataset.assign_splits``, train share 0.9, by area = PLATEAU mesh
-code or source file) over the corpus's LoD2 folders. From those, every PLATEAU area and the
-first area of each other source are used (conformance fixtures excluded), ``--max-buildings``
-buildings with LoD2 per area (file order).
+the dataset the roof model was trained on (the copy of its manifest shipped beside the weights,
+or the dataset its ``config.json`` names, with the sha256 it records); otherwise the split
+``cityweaver dataset`` makes by default (``cityweaver.data.splits.assign_splits``, train share
+0.8, by area = PLATEAU mesh code or source file) over the corpus's LoD2 folders. From those,
+every area (``--all-areas``, the acceptance run) or every PLATEAU area and the first area of
+each other source (conformance fixtures excluded), ``--max-buildings`` buildings with LoD2 per
+area (file order).
 
     python bench/experiment.py -o bench/out/experiment            # everything available
-    python bench/experiment.py --unified-model RUN_DIR --jobs 2 -o /tmp/exp   # 2 free cores
+    python bench/experiment.py --all-areas --max-buildings 100000 --chunk 200 \\
+        --methods model,noimage,unseen,procedural,lod1 -o /tmp/exp   # the acceptance run
     python bench/experiment.py --methods procedural,lod1 --max-buildings 10 -o /tmp/exp
 
 Writes OUT/experiment.md (the table, with date, command, model hash and the paper's numbers
@@ -69,10 +74,10 @@ from cityweaver.evaluate.experiment import (  # noqa: E402  (what the tests call
     pick_areas,
     prepare_area,
     results_table,
+    roof_table,
     round_robin,
     run_method,
     slug,
-    strip_feature,
     training_manifest,
     val_files_from_manifest,
 )
@@ -84,21 +89,21 @@ from cityweaver.io.files import expand_inputs  # noqa: E402
 from cityweaver.io.jsonable import jsonable  # noqa: E402
 
 __all__ = ["baseline_on_same", "cell", "overall_table", "prepare_area", "results_table",
-           "round_robin", "run_method", "strip_feature"]
+           "roof_table", "round_robin", "run_method"]
 
 CORPUS = ROOT.parent / "shared" / "corpus"
 LOD2_FOLDERS = ("plateau", "cityjson", "citygml-de", "citygml-nl")
 EXCLUDED_SOURCES = ("conformance",)
-TRAIN_SHARE = 0.9
+TRAIN_SHARE = 0.8
 
-METHODS = ("model (full)", "model, unified vocabulary", "model, no image", "model, one round",
-           "procedural", "lod1")
-# cheap methods first, so the time they leave passes on to the model rows
-RUN_ORDER = ("lod1", "procedural", "model, one round", "model (full)", "model, no image",
-             "model, unified vocabulary")
-SHORT = {"full": "model (full)", "unified": "model, unified vocabulary",
-         "noimage": "model, no image", "oneround": "model, one round",
-         "procedural": "procedural", "lod1": "lod1"}
+METHODS = ("model", "model, no image", "model, unseen style", "mesh",
+           "mesh, unified vocabulary", "procedural", "lod1")
+# cheap methods first, so the time they leave passes on to the slow (mesh) rows
+RUN_ORDER = ("lod1", "procedural", "model", "model, no image", "model, unseen style", "mesh",
+             "mesh, unified vocabulary")
+SHORT = {"model": "model", "noimage": "model, no image", "unseen": "model, unseen style",
+         "mesh": "mesh", "unified": "mesh, unified vocabulary", "procedural": "procedural",
+         "lod1": "lod1"}
 
 
 
@@ -116,40 +121,43 @@ def val_files_default(corpus: Path) -> list[str]:
     return [f for f in files if splits[area_of(f)] == "val"]
 
 
-def render_tiles(areas: list[Area], out: Path) -> tuple[Path | None, str]:
-    """Stand-in ortho tiles of every area's ground truth; (folder, note)."""
-    tiles = out / "tiles"
+def render_tiles(areas: list[Area], out: Path, style: str, seed: int
+                 ) -> tuple[Path | None, str]:
+    """Stand-in ortho tiles of every area's ground truth in a style family; (folder, note)."""
+    tiles = out / f"tiles-{style}"
     t0 = time.perf_counter()
     try:
-        summary = render_ortho([a.truth for a in areas], tiles)
+        summary = render_ortho([a.truth for a in areas], tiles, style=style, seed=seed)
     except InputError as e:
-        return None, f"render-ortho failed: {e}"
-    return tiles, f"{summary.buildings} buildings rendered in {time.perf_counter() - t0:.0f} s"
+        return None, f"render-ortho ({style}) failed: {e}"
+    return tiles, (f"{style} style: {summary.buildings} buildings rendered in "
+                   f"{time.perf_counter() - t0:.0f} s (seed {seed})")
 
 
 # --------------------------------------------------------------------------- methods
 
 
-def method_settings(name: str, args: argparse.Namespace, tiles: Path | None
+def method_settings(name: str, args: argparse.Namespace, tiles: dict[str, Path | None]
                     ) -> dict[str, Any] | str:
     """`cityweaver generate` settings of a method, or why it cannot run."""
-    if name == "procedural":
-        return {"method": "procedural"}
-    if name == "lod1":
-        return {"method": "lod1"}
-    model = args.model
-    if name == "model, unified vocabulary":
-        if args.unified_model is None:
-            return "no unified-vocabulary checkpoint (train one with the unified tokenizer " \
-                   "and pass --unified-model)"
-        model = args.unified_model
-    settings: dict[str, Any] = {"method": "model", "model": model, "images": tiles}
-    if name in ("model (full)", "model, unified vocabulary", "model, one round") and not tiles:
-        return "no ortho tiles to condition on"
+    if name in ("procedural", "lod1"):
+        return {"method": name}
+    if name.startswith("mesh"):
+        model = args.mesh_model
+        if name == "mesh, unified vocabulary":
+            if args.unified_model is None:
+                return "no unified-vocabulary checkpoint (train one with the unified " \
+                       "tokenizer and pass --unified-model)"
+            model = args.unified_model
+        if not tiles["train"]:
+            return "no ortho tiles to condition on"
+        return {"method": "mesh", "model": model, "images": tiles["train"]}
+    settings: dict[str, Any] = {"method": "model", "model": args.model,
+                                "images": tiles["unseen" if "unseen" in name else "train"]}
     if name == "model, no image":
         settings["images"] = None
-    if name == "model, one round":
-        settings["max_rounds"], settings["candidates"] = 1, 1
+    elif not settings["images"]:
+        return "no ortho tiles to condition on"
     return settings
 
 
@@ -190,6 +198,15 @@ def write_report(runs: dict[str, Run], areas: list[Area], out: Path, notes: list
         "## All areas",
         "",
         overall_table(runs),
+        "",
+        "## Per source, flat and pitched ground truth",
+        "",
+        ("Mean per-building RMSE; in brackets the ratio to LoD1 extrusion on the same buildings "
+         "(flat: LoD1's own RMSE). Pitched: over 30 % of the ground truth's roof area tilts "
+         "more than 5°. Type accuracy over the buildings whose ground truth has a roof type "
+         "(NRW's AdV roofType: flat, shed, gable, hip, other)."),
+        "",
+        roof_table(runs, areas),
         "",
         "## Per area",
         "",
@@ -233,10 +250,17 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--max-areas", type=int, default=None)
     p.add_argument("--max-buildings", type=int, default=40)
     p.add_argument("--samples", type=int, default=1024, help="points per surface")
-    p.add_argument("--model", type=Path, default=None, help="default: the shipped model")
+    p.add_argument("--model", type=Path, default=None, help="default: the shipped roof model")
+    p.add_argument("--mesh-model", type=Path, default=None,
+                   help="default: the shipped triangle-token model")
     p.add_argument("--unified-model", type=Path, default=None)
     p.add_argument("--methods", default="all",
-                   help="comma list of full,unified,noimage,oneround,procedural,lod1")
+                   help="comma list of model,noimage,unseen,mesh,unified,procedural,lod1")
+    p.add_argument("--height", choices=("attribute", "span"), default="attribute",
+                   help="what height the stripped input carries (see the module docstring)")
+    p.add_argument("--all-areas", action="store_true",
+                   help="every held-out area, not one per non-PLATEAU source")
+    p.add_argument("--seed", type=int, default=0, help="of the rendered tiles' styles")
     p.add_argument("--budget", type=float, default=3000.0,
                    help="seconds of generation for all methods together (wall clock), shared "
                         "as they run: cheapest first, each gets what is left over the methods "
@@ -266,13 +290,19 @@ def held_out(args: argparse.Namespace) -> tuple[list[str], str]:
     if manifest is not None and manifest.is_file():
         files = val_files_from_manifest(manifest, ROOT)
         if files:
-            return (pick_areas(files, args.max_areas, EXCLUDED_SOURCES),
-                    f"validation areas of {what}")
+            return (_choose(files, args), f"validation areas of {what}")
         why = f" ({_rel(manifest)} lists no validation file here)"
     files = val_files_default(args.corpus)
-    return (pick_areas(files, args.max_areas, EXCLUDED_SOURCES),
+    return (_choose(files, args),
             (f"validation areas of the default dataset split (train share {TRAIN_SHARE}) "
              f"over {_rel(args.corpus)}{why}"))
+
+
+def _choose(files: list[str], args: argparse.Namespace) -> list[str]:
+    if args.all_areas:
+        keep = [f for f in files if not any(x in f for x in EXCLUDED_SOURCES)]
+        return keep[:args.max_areas] if args.max_areas else keep
+    return pick_areas(files, args.max_areas, EXCLUDED_SOURCES)
 
 
 def budget_note(args: argparse.Namespace) -> str:
@@ -287,7 +317,7 @@ def budget_note(args: argparse.Namespace) -> str:
 
 
 def run_methods(wanted: list[str], areas: list[Area], args: argparse.Namespace,
-                tiles: Path | None, out: Path) -> dict[str, Run]:
+                tiles: dict[str, Path | None], out: Path) -> dict[str, Run]:
     """Run the methods cheapest first (RUN_ORDER), sharing ``--budget``; table order kept."""
     order = sorted(wanted, key=RUN_ORDER.index)
     runs: dict[str, Run] = {}
@@ -315,12 +345,15 @@ def main(argv: list[str] | None = None) -> int:
     files, how = held_out(args)
     log(f"{len(files)} held-out areas ({how})")
     notes = [f"held-out: {how}; up to {args.max_buildings} LoD2 buildings per area",
-             ("input: LoD2 stripped to a LoD0 footprint per Building/BuildingPart plus "
-             "measuredHeight (the LoD2 height span)")]
+             ("input: LoD2 stripped, LoD0/LoD1 and attributes kept, measuredHeight as the data "
+              "give it (the LoD2 height span only where it is missing)"
+              if args.height == "attribute" else
+              "input: LoD2 stripped to a LoD0 footprint per Building/BuildingPart plus "
+              "measuredHeight = the LoD2 height span")]
     areas = []
     for f in files:
         try:
-            a = prepare_area(f, out, args.max_buildings, args.chunk)
+            a = prepare_area(f, out, args.max_buildings, args.chunk, args.height)
         except InputError as e:
             log(f"{f}: unreadable, skipped ({e})")
             notes.append(f"skipped {f}: {e}")
@@ -331,12 +364,18 @@ def main(argv: list[str] | None = None) -> int:
     if not areas:
         log("no usable area")
         return 2
-    tiles, note = (None, "ortho tiles not rendered (--no-render)") if args.no_render \
-        else render_tiles(areas, out)
-    notes.append(f"images: {note}")
-    log(note)
     wanted = METHODS if args.methods == "all" else [SHORT[m.strip()]
                                                      for m in args.methods.split(",")]
+    tiles: dict[str, Path | None] = {"train": None, "unseen": None}
+    for style in ("train", "unseen"):
+        needed = any(("unseen" in m) == (style == "unseen") and m not in ("procedural", "lod1",
+                                                                          "model, no image")
+                     for m in wanted)
+        if args.no_render or not needed:
+            continue
+        tiles[style], note = render_tiles(areas, out, style, args.seed)
+        notes.append(f"images: {note}")
+        log(note)
     notes.append(budget_note(args))
     runs = run_methods(wanted, areas, args, tiles, out)
     figures: list[str] = []

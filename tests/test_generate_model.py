@@ -117,7 +117,7 @@ def test_untrained_model_runs_the_loop_and_falls_back_recorded(tmp_path, random_
     if attrs["cw_method"] == "procedural":
         assert attrs["cw_fallback"] is True and attrs["cw_rounds"] == 1
     else:
-        assert attrs["cw_method"] == "model" and attrs["cw_errors"] == []
+        assert attrs["cw_method"] == "mesh" and attrs["cw_errors"] == []
     sha = hashlib.sha256((model / "model.safetensors").read_bytes()).hexdigest()[:16]
     assert doc["metadata"]["cw_model"]["sha256"] == sha
     assert "tokens/s" in res.output and "no-image input" in res.output
@@ -146,16 +146,16 @@ def test_simplify_drops_corners_the_tokens_cannot_see(w, h, t, off):
     """A rectangle with an extra corner ``off`` quantisation steps from one side: at
     ``simplify`` 1 the model is given the rectangle (4 corners, within one step of the
     input), at 0 the five corners; a corner 3 steps out is kept either way."""
-    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions
-    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate import DEFAULT_MESH_MODEL, GenerateOptions
+    from cityweaver.generate.loop import MeshMethod
     from cityweaver.generate.runner import ModelRunner
 
-    runner = ModelRunner(DEFAULT_MODEL)
+    runner = ModelRunner(DEFAULT_MESH_MODEL)
     step = min(w, h) * 2.0 / (1.9 * (runner.tokenizer.bins - 1))
 
     def given_to_model(bump: float, simplify: float):
         fp = Polygon([(0, 0), (t * w, bump * step), (w, 0), (w, h), (0, h)])
-        gen = ModelMethod(GenerateOptions(method="model", simplify=simplify), runner)
+        gen = MeshMethod(GenerateOptions(method="mesh", simplify=simplify), runner)
         b = BuildingInput("b", fp, 3.0, 8.0)
         return fp, gen._model_input(b).footprint
 
@@ -209,8 +209,8 @@ def test_images_missing_or_broken_are_warnings_not_failures(tmp_path, random_mod
 def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     """`_take_best` on real tokenizer output: an open candidate (a roof alone) is skipped without
     scoring, a tokenised gable house passes and ends the building's rounds as the model's."""
-    from cityweaver.generate import DEFAULT_MODEL, GenerateOptions
-    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate import DEFAULT_MESH_MODEL, GenerateOptions
+    from cityweaver.generate.loop import MeshMethod
     from cityweaver.generate.runner import ModelRunner
 
     fp = box(38120.0, -11880.0, 38131.3, -11872.9)
@@ -222,13 +222,13 @@ def test_loop_keeps_the_first_passing_candidate_and_skips_open_ones():
     house = dec.triangles[dec.part == tokenizer.PART_GENERATED]
     roof_only = tris[types == SURFACE_ROOF]
     b = BuildingInput("b", fp, 3.2, 8.0)
-    gen = ModelMethod(GenerateOptions(method="model"), ModelRunner(DEFAULT_MODEL))  # 128 bins
+    gen = MeshMethod(GenerateOptions(method="mesh"), ModelRunner(DEFAULT_MESH_MODEL))  # 128 bins
     best = [None]
     assert gen._take_best(b, [roof_only], 1, best, 0) == (False, False)
     assert best[0] is None  # open: never scored, never kept
     assert gen._take_best(b, [roof_only, house], 2, best, 0) == (True, True)
     o = best[0]
-    assert o.method == "model" and o.rounds == 2 and o.errors == [] and o.bmqi.bmqi >= 0.95
+    assert o.method == "mesh" and o.rounds == 2 and o.errors == [] and o.bmqi.bmqi >= 0.95
     assert gen._finish(b, o, 2) is o
 
 
@@ -260,11 +260,11 @@ def test_round_seeds_follow_the_chunk_and_rounds_run_only_counts(random_model):
     """The seed of a round is seed + chunk * max_rounds + round - 1, whatever ran before in
     the process; ``rounds_run`` is a plain counter that seeding never overwrites."""
     from cityweaver.generate import GenerateOptions
-    from cityweaver.generate.loop import ModelMethod
+    from cityweaver.generate.loop import MeshMethod
     from cityweaver.generate.runner import ModelRunner
 
     runner = ModelRunner(random_model)
-    method = ModelMethod(GenerateOptions(max_rounds=2, patience=0, candidates=1, max_faces=4,
+    method = MeshMethod(GenerateOptions(max_rounds=2, patience=0, candidates=1, max_faces=4,
                                          seed=7), runner)
     seeds: list[int | None] = []
     sample_round = runner.round

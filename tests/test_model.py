@@ -190,7 +190,7 @@ def test_shipped_default_model_loads_and_samples(sample_dataset):
     from cityweaver.data.shards import load_split
     from cityweaver.model.sample import sample
 
-    d = Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default"
+    d = Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "mesh"
     assert (d / "model.safetensors").stat().st_size <= 30 * 2**20
     m = load_model(d)
     assert m.cfg.name == "tiny" and m.num_parameters() <= 5e6
@@ -249,11 +249,11 @@ def test_scripted_step_is_the_plain_step(precision):
     """The one-token step runs compiled by TorchScript on the pinned torch, and the compiled
     blocks compute exactly what the plain Python function does, cache writes included (the
     shipped model's weights, padded rows masked, after TorchScript's profiling runs)."""
-    from cityweaver.generate import DEFAULT_MODEL
+    from cityweaver.generate import DEFAULT_MESH_MODEL
     from cityweaver.model.step import StepBlocks
 
     torch.manual_seed(3)
-    m = load_model(DEFAULT_MODEL)
+    m = load_model(DEFAULT_MESH_MODEL)
     toks = torch.randint(4, m.cfg.vocab_size, (3, 10))
     img = torch.randint(0, 255, (3, 64, 64, 3), dtype=torch.uint8)
     mask = torch.ones(3, 1, 1, 10, dtype=torch.bool)

@@ -166,7 +166,7 @@ def shipped_val(sample_dataset):
     """The shipped model and real sequences (prompt, mesh, EOS) with their crops."""
     from pathlib import Path
 
-    m = load_model(Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "default")
+    m = load_model(Path(__file__).resolve().parent.parent / "cityweaver" / "models" / "mesh")
     ds = load_split(sample_dataset, "val")
     items = [ds[i] for i in range(min(len(ds), 6))]
     return (m, [s.tokens.numpy() for s in items], [int(s.prompt_len) for s in items],

@@ -187,7 +187,7 @@ def test_unified_config_trains_and_generates(dataset, tmp_path):
     assert load_file(str(run / "model.safetensors"))["decoder.tok.weight"].shape[0] == 132
     out = tmp_path / "gen.city.json"
     res = CliRunner().invoke(main, ["generate", str(SAMPLES / "osaka_51357382.city.json"),
-                                    "--model", str(run), "--method", "model", "--max-rounds",
+                                    "--model", str(run), "--method", "mesh", "--max-rounds",
                                     "1", "--candidates", "2", "--max-faces", "12", "-q", "-o",
                                     str(out)], catch_exceptions=False)
     assert res.exit_code in (0, 1), res.output

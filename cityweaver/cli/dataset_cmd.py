@@ -1,4 +1,8 @@
-"""``cityweaver dataset``: tokenised LoD2 buildings with image crops, in shards + manifest."""
+"""``cityweaver dataset``: training data from LoD2 buildings, in shards + manifest.
+
+``--kind roof`` (default): the roof model's samples (:mod:`cityweaver.data.roofset`);
+``--kind mesh``: the triangle-token model's (:mod:`cityweaver.data.build`).
+"""
 
 from __future__ import annotations
 
@@ -6,14 +10,19 @@ import click
 
 from cityweaver.cli.common import EXIT_INVALID, handle_errors, quiet_option
 from cityweaver.data.build import BuildOptions, build_dataset
+from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
 
 
 @click.command("dataset")
 @click.argument("inputs", nargs=-1, required=True, type=click.Path())
 @click.option("-o", "--output", "out_dir", required=True, metavar="DATASET_DIR",
               help="Folder to write manifest.json, train/ and val/ shards into (replaced).")
+@click.option("--kind", default="roof", show_default=True, type=click.Choice(["roof", "mesh"]),
+              help="roof: samples of the roof model (--method model); mesh: of the "
+                   "triangle-token model (--method mesh).")
 @click.option("--images", default=None, metavar="TILES_DIR",
-              help="Folder of image tiles (world files, GeoTIFF or mesh-code names).")
+              help="Folder of image tiles (world files, GeoTIFF or mesh-code names). roof: "
+                   "one crop each from them instead of rendered stand-in crops.")
 @click.option("--images-crs", default=None, metavar="EPSG:N",
               help="CRS of world-file tiles that have no .prj.")
 @click.option("--max-faces", default=None, type=click.IntRange(min=1),
@@ -21,8 +30,19 @@ from cityweaver.data.build import BuildOptions, build_dataset
                    "drops degenerate ones). Default and upper bound: what --max-len holds.")
 @click.option("--max-len", default=2048, show_default=True, type=click.IntRange(min=16),
               help="Context of the model to train, in tokens (tiny/small 2048, base 4096).")
-@click.option("--split", default=0.9, show_default=True, type=float,
-              help="Share of each source's areas (by bytes) that goes to training.")
+@click.option("--split", default=None, type=float,
+              help="Share of each source's LoD2 buildings (estimated, whole areas) that goes "
+                   "to training (default: roof 0.8, mesh 0.9).")
+@click.option("--styles", default=2, show_default=True, type=click.IntRange(min=1),
+              help="roof: rendered crops per building (training: styles of the 'train' "
+                   "family; validation: one of them and one 'unseen').")
+@click.option("--height", default="attribute", show_default=True,
+              type=click.Choice(["attribute", "span"]),
+              help="roof: the height the generator is given: the input's measuredHeight "
+                   "(LoD1 kept) or the LoD2 height span.")
+@click.option("--seed", default=0, show_default=True, type=int, help="roof: style draws.")
+@click.option("--jobs", "-j", default=1, show_default=True, type=click.IntRange(min=1),
+              help="roof: worker processes (a file each).")
 @click.option("--bins", default=128, show_default=True, type=int,
               help="Quantisation levels per axis.")
 @click.option("--vocab", "mode", default="axis", show_default=True,
@@ -39,8 +59,9 @@ from cityweaver.data.build import BuildOptions, build_dataset
                    "any error, or none (only the minimal volume check; fastest).")
 @quiet_option("No progress, warnings or summary on stderr.")
 @handle_errors
-def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_crs: str | None,
-            max_faces: int | None, max_len: int, split: float, bins: int, mode: str,
+def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None,
+            images_crs: str | None, max_faces: int | None, max_len: int, split: float | None,
+            styles: int, height: str, seed: int, jobs: int, bins: int, mode: str,
             image_size: int, margin: float,
             mask_outside: bool, validate_mode: str, quiet: bool) -> None:
     """Build a training dataset from every LoD2 building of INPUT (CityGML, CityJSON, folders).
@@ -49,12 +70,18 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
 
     \b
     Examples:
+      cityweaver dataset data/samples -o ds                          # roof model, rendered crops
+      cityweaver dataset plateau_download/ cityjson_folder/ -o ds --jobs 2
       cityweaver render-ortho data/samples -o tiles
-      cityweaver dataset data/samples --images tiles -o ds
-      cityweaver dataset plateau_download/ cityjson_folder/ -o ds --max-faces 150
+      cityweaver dataset data/samples --kind mesh --images tiles -o ds_mesh --max-faces 150
     """
+    if kind == "roof":
+        _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=split or 0.8, seed=seed,
+                                                images=images, height=height, jobs=jobs,
+                                                progress=not quiet), quiet)
+        return
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
-                        max_len=max_len, split=split, bins=bins, mode=mode,
+                        max_len=max_len, split=split or 0.9, bins=bins, mode=mode,
                         image_size=image_size, margin=margin, mask_outside=mask_outside,
                         validate=validate_mode,
                         progress=not quiet)
@@ -67,5 +94,19 @@ def dataset(inputs: tuple[str, ...], out_dir: str, images: str | None, images_cr
                    f"{c['with_image']} with image, {c['without_image']} without; "
                    f"skipped: {skipped or 'none'}; {len(m['failed_files'])} unreadable files; "
                    f"{m['seconds']} s -> {out_dir}", err=True)
+    if m["failed_files"]:
+        raise SystemExit(EXIT_INVALID)
+
+
+def _roof(inputs: tuple[str, ...], out_dir: str, opts: RoofBuildOptions, quiet: bool) -> None:
+    m = build_roof_dataset(list(inputs), out_dir, opts)
+    c = m["counts"]
+    if not quiet:
+        per = ", ".join(f"{s} {v['train']}+{v['val']}" for s, v in sorted(c["per_source"].items()))
+        kinds = ", ".join(f"{k} {v}" for k, v in c["kinds"].items())
+        skipped = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in m["skipped"].items() if v)
+        click.echo(f"dataset: {c['train']} train + {c['val']} val samples ({per}); roofs: "
+                   f"{kinds}; skipped: {skipped or 'none'}; {len(m['failed_files'])} "
+                   f"unreadable files; {m['seconds']} s -> {out_dir}", err=True)
     if m["failed_files"]:
         raise SystemExit(EXIT_INVALID)

@@ -24,6 +24,7 @@ from cityweaver.generate import (
 )
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.inputs import open_buildings
+from cityweaver.model.kinds import method_of_model
 
 
 @click.command("generate")
@@ -106,7 +107,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
-    chosen = method or "model"
+    chosen = method or (method_of_model(model_path) if model_path else "model")
     try:
         gen = generate_stream(open_buildings(list(inputs)), images=images, method=chosen,
                               model=model_path, options=options)

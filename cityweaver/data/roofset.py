@@ -153,7 +153,7 @@ class _Build:
             self.shards[split].add(row)
             self.counts[split][src] += 1
             self.kinds[KINDS[row["kind"]]] += 1
-        self.files.append({"path": path, "area": area, "source": src, "split": split,
+        self.files.append({"file": path, "area": area, "source": src, "split": split,
                            "samples": len(rows)})
 
     def _samples(self, feature: Feature, epsg: int | None, index: SceneIndex | None,

@@ -88,6 +88,18 @@ class Sample:
     id: str
 
 
+def read_manifest_kind(dataset_dir: str | Path) -> str:
+    """``roof`` or ``mesh``: which model a dataset folder is for (by its manifest)."""
+    path = Path(dataset_dir) / "manifest.json"
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError("no manifest.json: not a cityweaver dataset", str(dataset_dir)) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"unreadable manifest ({e})", str(path)) from None
+    return "roof" if isinstance(manifest, dict) and manifest.get("kind") == "roof" else "mesh"
+
+
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     path = Path(dataset_dir) / "manifest.json"
     try:

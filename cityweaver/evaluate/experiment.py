@@ -1,7 +1,7 @@
 """The paper's experiment (Table 1) on held-out areas: the library half of bench/experiment.py.
 
-For each held-out area, the ground truth's LoD2 is stripped to what a user has (a LoD0
-footprint per Building / BuildingPart and ``measuredHeight``, :func:`strip_feature`), the
+For each held-out area, the ground truth's LoD2 is stripped to what a user has (its LoD0 / LoD1
+and attributes, :func:`cityweaver.geometry.strip.strip_lod2`), the
 stripped input is cut into pieces of ``chunk`` buildings (:func:`prepare_area`), each method
 generates the pieces (one ``cityweaver generate`` process each, stopped at its deadline,
 :func:`run_method`), and what was generated in time is evaluated against the ground truth; a
@@ -25,22 +25,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-from shapely.geometry.polygon import orient
-
 from cityweaver import log
 from cityweaver.evaluate.matching import Evaluation, Reference, evaluate_features, load_references
 from cityweaver.evaluate.metrics import summarise
 from cityweaver.evaluate.report import cell
 from cityweaver.geo.areas import area_name, source_label
-from cityweaver.geometry import footprint, mesh_from_geometry, pick_geometry
-from cityweaver.geometry.extrude import polygons_of, ring_coords
+from cityweaver.geometry.strip import strip_lod2
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.cityjson.reader import CityJSONStream
 from cityweaver.io.features import Feature, ListStream
 from cityweaver.io.inputs import open_buildings
 
-BUILDING_TYPES = ("Building", "BuildingPart")
 BASELINE = "procedural"  # what a row measured on a subset is compared with, on that subset
 PAPER = """| method (paper, Kyoto, 3 areas of 400 m²) | RMSE (m) a / b / c | BMQI a / b / c |
 |---|---|---|
@@ -104,67 +99,6 @@ def pick_areas(files: list[str], max_areas: int | None,
     return chosen[:max_areas] if max_areas else chosen
 
 
-# --------------------------------------------------------------------------- stripping
-
-
-def _footprint_surface(fp: Any, z: float, base: int) -> tuple[list, list[np.ndarray]]:
-    """MultiSurface boundaries of a footprint at height z (one surface per polygon)."""
-    surfaces, verts, n = [], [], base
-    for poly in polygons_of(fp):
-        poly = orient(poly, 1.0)
-        rings = []
-        for ring in [poly.exterior, *poly.interiors]:
-            xy = ring_coords(ring.coords)
-            verts.append(np.c_[xy, np.full(len(xy), z)])
-            rings.append(list(range(n, n + len(xy))))
-            n += len(xy)
-        surfaces.append(rings)
-    return surfaces, verts
-
-
-def strip_feature(feature: Feature) -> Feature | None:
-    """The building as a user without LoD2 has it: LoD0 footprints plus measuredHeight.
-
-    Per Building / BuildingPart with LoD2 geometry: its footprint (from its own LoD2 mesh) at
-    its lowest z, and ``measuredHeight`` = its LoD2 height span; every other geometry and every
-    other child (installations) is dropped. None when no object has LoD2 or the top-level
-    object is not a Building.
-    """
-    if feature.root.get("type") != "Building":  # e.g. 3DBAG's test-edited "BuildingZ"
-        return None
-    objects: dict[str, dict] = {}
-    verts: list[np.ndarray] = []
-    for oid, obj in feature.city_objects.items():
-        if obj.get("type") not in BUILDING_TYPES:
-            continue
-        new = {k: v for k, v in obj.items() if k not in ("geometry", "children", "parents")}
-        new["attributes"] = dict(obj.get("attributes") or {})
-        gi = pick_geometry(obj, 2)
-        if gi is not None:
-            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
-            if len(mesh.faces):
-                z = mesh.vertices[:, 2]
-                surfaces, v = _footprint_surface(footprint(mesh), float(z.min()),
-                                                 sum(len(x) for x in verts))
-                if surfaces:
-                    verts += v
-                    new["geometry"] = [{"type": "MultiSurface", "lod": "0",
-                                        "boundaries": surfaces}]
-                    new["attributes"]["measuredHeight"] = round(float(np.ptp(z)), 3)
-        objects[oid] = new
-    if not any(o.get("geometry") for o in objects.values()):
-        return None
-    for oid, obj in feature.city_objects.items():  # keep the Building/BuildingPart hierarchy
-        if oid in objects:
-            kids = [c for c in obj.get("children") or [] if c in objects]
-            if kids:
-                objects[oid]["children"] = kids
-            parents = [p for p in obj.get("parents") or [] if p in objects]
-            if parents:
-                objects[oid]["parents"] = parents
-    return Feature(feature.id, objects, np.concatenate(verts))
-
-
 # --------------------------------------------------------------------------- one area
 
 
@@ -214,14 +148,16 @@ def write_pieces(name: str, stripped: list[Feature], epsg: int | None, out: Path
     return pieces
 
 
-def prepare_area(path: str, out: Path, max_buildings: int, chunk: int = 8) -> Area | None:
-    """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy, on disk
-    (whole, and in pieces of ``chunk`` buildings for generation)."""
+def prepare_area(path: str, out: Path, max_buildings: int, chunk: int = 8,
+                 height: str = "attribute") -> Area | None:
+    """Ground truth (first ``max_buildings`` LoD2 buildings) and its stripped copy
+    (:func:`cityweaver.geometry.strip.strip_lod2` with ``height``), on disk (whole, and in
+    pieces of ``chunk`` buildings for generation)."""
     name = area_name(path)
     stream = open_buildings([path])
     truth, stripped = [], []
     for f in stream:
-        s = strip_feature(f)
+        s = strip_lod2(f, height)
         if s is None:
             continue
         truth.append(f)
@@ -462,6 +398,64 @@ def overall_table(runs: dict[str, Run]) -> str:
                      f"{cell(gt.get('bmqi_ground_truth'))} | "
                      f"{cell(gt.get('valid_ground_truth'), '{:.0%}')} | – | – | – | – | – |")
     return "\n".join(lines)
+
+
+def roof_table(runs: dict[str, Run], areas: list[Area], reference: str = "lod1") -> str:
+    """Per source and method: mean per-building RMSE overall / on flat / on pitched ground
+    truth, each beside its ratio to ``reference`` on the same buildings, flat/pitched
+    agreement, roof-type accuracy (where the ground truth has types), BMQI median, validity."""
+    src_of = {a.name: source_label(a.source) for a in areas}
+    ref = runs.get(reference)
+    ref_rows = {} if ref is None or isinstance(ref.evaluation, str) else \
+        {r["id"]: r for r in ref.evaluation.pairs()}
+    head = ["source", "method", "buildings", "RMSE all (× LoD1)", "RMSE flat GT (LoD1)",
+            "RMSE pitched GT (× LoD1)", "flat/pitched agreement", "type accuracy",
+            "BMQI median", "valid"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    sources = sorted(set(src_of.values())) + ["all"]
+    for src in sources:
+        for name, run in runs.items():
+            if isinstance(run.evaluation, str):
+                continue
+            rows = [r for r in run.evaluation.pairs()
+                    if src == "all" or src_of.get(r["area"]) == src]
+            if not rows:
+                continue
+            lines.append("| " + " | ".join([src, name, str(len(rows)),
+                                             *_rmse_cells(rows, ref_rows),
+                                             *_roof_cells(rows)]) + " |")
+    return "\n".join(lines)
+
+
+def _rmse_cells(rows: list[dict[str, Any]], ref: dict[str, dict[str, Any]]) -> list[str]:
+    out = []
+    for sel, ratio in ((None, True), (False, False), (True, True)):
+        part = [r for r in rows if sel is None or r.get("pitched_ground_truth") == sel]
+        if not part:
+            out.append("–")
+            continue
+        mean = sum(r["rmse"] for r in part) / len(part)
+        base = [ref[r["id"]]["rmse"] for r in part if r["id"] in ref]
+        if not base or len(base) < len(part):
+            out.append(f"{mean:.3f}")
+        elif ratio:
+            out.append(f"{mean:.3f} (×{mean / max(sum(base) / len(base), 1e-9):.2f})")
+        else:
+            out.append(f"{mean:.3f} ({sum(base) / len(base):.3f})")
+    return out
+
+
+def _roof_cells(rows: list[dict[str, Any]]) -> list[str]:
+    agree = [r["pitched_ground_truth"] == r["pitched_generated"] for r in rows
+             if "pitched_ground_truth" in r]
+    typed = [r for r in rows if r.get("class_ground_truth")]
+    acc = (f"{sum(r['class_ground_truth'] == r['class_generated'] for r in typed) / len(typed):.0%}"
+           f" ({len(typed)})" if typed else "–")
+    bmqis = sorted(r["bmqi_generated"] for r in rows if r.get("bmqi_generated") is not None)
+    valid = [r["valid_generated"] for r in rows if r.get("valid_generated") is not None]
+    return [f"{sum(agree) / len(agree):.0%}" if agree else "–", acc,
+            f"{bmqis[len(bmqis) // 2]:.3f}" if bmqis else "–",
+            f"{sum(valid) / len(valid):.0%}" if valid else "–"]
 
 
 def _rel(path: str | Path) -> str:

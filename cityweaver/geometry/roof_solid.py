@@ -48,6 +48,8 @@ NODE_MERGE = 0.05  # metres: nodes closer than this merge where no face folds
 Z_SNAP = 5e-3      # metres: heights of two faces at one node closer than this are one height
 MIN_FACE = 1e-4    # m²: faces smaller than this take the plane of their longest neighbour
 MIN_RISE = 0.05    # metres: a roof is kept at least this far above the ground
+AREA_TOL = 2e-3    # metres: the faces' area may differ from the footprint's by this times its
+                   # perimeter (nodes on the millimetre grid); a collapsed face loses more
 
 Plane = tuple[float, float, float]  # z = a·x + b·y + c
 Rings = list[list[int]]             # node ids: the exterior counter-clockwise, holes clockwise
@@ -173,13 +175,15 @@ def _clean(ring: list[int]) -> list[int]:
 
 
 def _simple_node_faces(faces: list[Polygon], footprint: Polygon) -> tuple[np.ndarray, list[Rings]]:
-    """Node the faces at NODE_MERGE, or at XY_SNAP where that folds a face."""
+    """Node the faces at NODE_MERGE, or at XY_SNAP where that folds a face or loses part of
+    the footprint (a face thinner than NODE_MERGE collapsing along the outline)."""
     for merge in (NODE_MERGE, XY_SNAP):
         xy, face_rings = _node_faces(faces, footprint, merge)
-        if all(not rings or Polygon(xy[rings[0]], [xy[h] for h in rings[1:]]).is_valid
-               for rings in face_rings):
+        shapes = [Polygon(xy[r[0]], [xy[h] for h in r[1:]]) for r in face_rings if r]
+        lost = abs(sum(p.area for p in shapes) - footprint.area)
+        if all(p.is_valid for p in shapes) and lost <= AREA_TOL * footprint.length:
             return xy, face_rings
-    raise PartitionError("a roof face is not a simple polygon")
+    raise PartitionError("the roof faces do not tile the footprint as simple polygons")
 
 
 def _node_faces(faces: list[Polygon], footprint: Polygon, merge: float

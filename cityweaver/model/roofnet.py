@@ -29,11 +29,11 @@ from torch.nn import functional as F
 
 from cityweaver.errors import InputError
 from cityweaver.model.checkpoint import atomic_write_bytes, write_json
+from cityweaver.model.kinds import ROOF_MODEL_KIND
 
 KINDS = ("flat", "shed", "gable", "hip", "pyramid", "halfhip")
 SCALARS = ("log_height", "log_side", "log_area", "storeys", "storeys_missing", "japan",
            "measured_height", "has_image", "lod1_over_height", "lod1_missing")
-MODEL_KIND = "cityweaver-roofnet"
 IMAGE_MEAN, IMAGE_STD = 0.45, 0.25
 
 
@@ -93,7 +93,7 @@ def save_roofnet(model: RoofNet, folder: str | Path, extra: dict[str, Any]) -> N
     out.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().contiguous().cpu() for k, v in model.state_dict().items()}
     atomic_write_bytes(out / "model.safetensors", lambda tmp: save_file(state, tmp))
-    write_json(out / "config.json", {"kind": MODEL_KIND, "config": asdict(model.cfg),
+    write_json(out / "config.json", {"kind": ROOF_MODEL_KIND, "config": asdict(model.cfg),
                                      "kinds": list(KINDS), "scalars": list(SCALARS), **extra})
 
 
@@ -112,7 +112,7 @@ def read_config(folder: str | Path) -> dict[str, Any]:
 
 def is_roofnet(folder: str | Path) -> bool:
     try:
-        return read_config(folder).get("kind") == MODEL_KIND
+        return read_config(folder).get("kind") == ROOF_MODEL_KIND
     except InputError:
         return False
 
@@ -120,7 +120,7 @@ def is_roofnet(folder: str | Path) -> bool:
 def load_roofnet(folder: str | Path) -> tuple[RoofNet, dict[str, Any]]:
     """The model (eval mode, CPU) and its config; one-line errors for anything broken."""
     cfg = read_config(folder)
-    if cfg.get("kind") != MODEL_KIND:
+    if cfg.get("kind") != ROOF_MODEL_KIND:
         raise InputError(f"not a roof model (kind {cfg.get('kind')!r})", str(folder))
     try:
         net = RoofNet(RoofNetConfig(**cfg["config"]))

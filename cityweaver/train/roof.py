@@ -198,6 +198,8 @@ class RoofTrainer:
                 self._checkpoint()
         final = self._metrics()
         save_roofnet(self.model, self.run, self._extra(final))
+        # the manifest travels with the model: which areas were held out, how it was built
+        shutil.copyfile(self.dataset / "manifest.json", self.run / "dataset_manifest.json")
         write_json(self.run / "latest.json", {"step": self.step, "final": True})
         return final
 
@@ -224,8 +226,8 @@ class RoofTrainer:
                  f"ETA {eta / 60:.0f} min")
 
     def _extra(self, final: dict[str, Any]) -> dict[str, Any]:
-        return {"training": asdict(self.s), "dataset": str(self.dataset),
-                "dataset_manifest_sha256": self.manifest_sha, "final": final}
+        return {"training": asdict(self.s), "final": final,
+                "dataset": {"path": str(self.dataset), "manifest_sha256": self.manifest_sha}}
 
     def _checkpoint(self) -> None:
         folder = self.run / "ckpt" / f"step-{self.step}"
