@@ -205,3 +205,29 @@ def test_import_generate_evaluate_pipeline(samples: Path, tmp_path: Path) -> Non
     rmse = np.array([x["rmse"] for x in r["rows"].values()])
     assert np.mean(rmse > 1e-3) > 0.5 and overall["rmse"]["mean"] > 0.05
     assert r["data"]["method"] == "lod1"  # from the generated buildings' cw_method
+
+
+def test_roof_types_are_reported_against_nrw_roof_type_codes(corpus, tmp_path):
+    """evaluate's roof columns: the ground truth against itself agrees on flat/pitched and on
+    every typed roof; the procedural baseline, which writes hips and gables on small flat
+    buildings, does not; RMSE is split by the ground truth's roof."""
+    from cityweaver.evaluate.matching import evaluate_features, load_references
+    from cityweaver.evaluate.report import markdown_report
+    from cityweaver.io.inputs import open_buildings
+
+    truth = corpus / "citygml-de" / "nrw" / "LoD2_32_280_5657_1_NW.gml"
+    refs, _ = load_references([truth])
+    out = tmp_path / "proc.city.json"
+    res = CliRunner().invoke(main, ["generate", str(truth), "--method", "procedural",
+                                    "--replace-lods", "-o", str(out), "-q"])
+    assert res.exit_code == 0
+    ev = evaluate_features([("a", f) for f in open_buildings([out])], refs, "procedural")
+    roofs = ev.summary()["overall"]["roofs"]
+    assert roofs["typed_pairs"] > 50
+    assert 0.2 < roofs["flat_pitched_agreement"] < 0.95
+    assert set(roofs["rmse_by_ground_truth"]) == {"flat", "pitched"}
+    assert sum(roofs["written"].values()) == ev.summary()["overall"]["pairs"]
+    assert "## Roofs" in markdown_report(ev)
+    # the ground truth itself: its flat/pitched is its own, so agreement is complete
+    self_ev = evaluate_features([("a", f) for f in open_buildings([truth])], refs, "truth")
+    assert self_ev.summary()["overall"]["roofs"]["flat_pitched_agreement"] == 1.0

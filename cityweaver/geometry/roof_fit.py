@@ -63,8 +63,10 @@ class RoofFit:
         return len(parts) > 1 and parts[1] == "short"
 
     def score(self) -> float:
-        """RMSE with the two-level penalty: what the oracle ranks by."""
-        return self.rmse + (TWO_LEVEL_PENALTY if self.two_level else 0.0)
+        """RMSE with the two-level penalty: what the oracle ranks by. Rounded to a micrometre,
+        so that two shapes describing one roof (an equal-pitch hip along the long side is also
+        a steeper one across it) tie, and the first listed wins."""
+        return round(self.rmse + (TWO_LEVEL_PENALTY if self.two_level else 0.0), 6)
 
 
 def largest_polygon(footprint: Polygon | MultiPolygon) -> Polygon:

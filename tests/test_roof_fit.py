@@ -1,0 +1,115 @@
+"""Fitting roof structures to height maps: known roofs are recovered; real ground truth's
+ceiling (the oracle) on a real file."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import Polygon
+
+from cityweaver.data.roof_inputs import window_of
+from cityweaver.geometry import SURFACE_GROUND
+from cityweaver.geometry.raster import surface_heights
+from cityweaver.geometry.roof_fit import fit_rise, fit_roofs, otsu, outline_rect
+from cityweaver.geometry.roof_primitives import Primitive, Rect, roof_function
+from cityweaver.geometry.roof_types import is_pitched
+
+
+def _grid(fp: Polygon, size: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    import shapely
+
+    win = window_of(fp)
+    x, y = win.grid(size)
+    return np.stack([x, y], -1), shapely.contains_xy(fp, x, y)
+
+
+@given(st.floats(-5, 5), st.floats(0.5, 10), st.floats(0, 1))
+def test_fit_rise_recovers_eave_and_ridge(e, rise, noise):
+    phi = np.linspace(0, 1, 200)
+    z = e + rise * phi + noise * 1e-3 * np.sin(np.arange(200))
+    fe, fr, err = fit_rise(phi, z)
+    assert fe == pytest.approx(e, abs=2e-3) and fr == pytest.approx(e + rise, abs=2e-3)
+    assert err < 2e-3
+
+
+@pytest.mark.parametrize(("kind", "across"), [("flat", False), ("gable", False),
+                                              ("gable", True), ("hip", False), ("shed", False),
+                                              ("pyramid", False)])
+@settings(max_examples=20, deadline=None)
+@given(ang=st.floats(0, math.pi), e=st.floats(2, 10), rise=st.floats(1.5, 6))
+def test_a_known_roof_is_fitted_back(kind, across, ang, e, rise):
+    w, d = 14.0, 8.0
+    c, s = math.cos(ang), math.sin(ang)
+    fp = Polygon([(x * c - y * s, x * s + y * c) for x, y in [(0, 0), (w, 0), (w, d), (0, d)]])
+    rect = outline_rect(fp)
+    true = Primitive(kind, rect.turned() if across else rect, e, e + (0 if kind == "flat"
+                                                                  else rise))
+    xy, mask = _grid(fp)
+    z, _ = roof_function([true], xy.reshape(-1, 2))
+    fits = fit_roofs(fp, xy, mask, z.reshape(mask.shape))
+    best = fits[0]
+    assert best.kind == kind
+    if kind in ("gable", "hip"):
+        assert best.across == across
+    assert best.rmse < 0.05
+    top, _ = roof_function(list(best.prims), xy[mask])
+    assert top.max() == pytest.approx(z.reshape(mask.shape)[mask].max(), abs=0.1)
+
+
+def test_two_levels_are_found_for_a_house_with_a_low_annex():
+    fp = Polygon([(0, 0), (16, 0), (16, 10), (0, 10)])
+    base = Primitive("flat", outline_rect(fp), 3.0, 3.0)
+    main = Primitive("gable", Rect(5, 5, 1, 0, 5, 5), 5.0, 8.0)
+    xy, mask = _grid(fp, 64)
+    z, _ = roof_function([base, main], xy.reshape(-1, 2))
+    best = fit_roofs(fp, xy, mask, z.reshape(mask.shape))[0]
+    assert best.two_level and best.kind == "gable" and best.rmse < 0.2
+
+
+def test_otsu_splits_two_levels_and_not_one():
+    z = np.r_[np.full(100, 3.0), np.full(60, 8.0)] + np.linspace(0, 0.2, 160)
+    thr = otsu(z)
+    assert thr is not None and np.array_equal(z > thr, np.arange(160) >= 100)
+    assert otsu(np.full(100, 3.0)) is None
+
+
+def test_oracle_on_real_nrw_ground_truth(corpus):
+    """The representation's ceiling on a real NRW tile: fitted to each ground truth's own
+    height map, the best structure's height RMSE is small, and its kind agrees with the AdV
+    roofType the tile carries for nearly every flat and gable roof."""
+    from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
+    from cityweaver.geometry.roof_types import adv_class
+    from cityweaver.io.inputs import open_buildings
+
+    path = corpus / "citygml-de" / "nrw" / "LoD2_32_280_5657_1_NW.gml"
+    rmse, agree = [], []
+    for feature in open_buildings([path]):
+        for obj in feature.city_objects.values():
+            gi = pick_geometry(obj, 2)
+            if gi is None:
+                continue
+            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
+            from cityweaver.geometry.footprint import footprint
+
+            fp = footprint(mesh)
+            if fp.is_empty or fp.area < 10:
+                continue
+            win = window_of(fp)
+            tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
+            z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
+                                win.side / 64, 64)
+            xy, mask = _grid(fp, 64)
+            fits = fit_roofs(fp, xy, mask, z)
+            if not fits:
+                continue
+            rmse.append(fits[0].rmse)
+            cls = adv_class((obj.get("attributes") or {}).get("roofType"))
+            if cls in ("flat", "gable"):
+                agree.append(fits[0].kind == cls or (cls == "flat") != is_pitched(mesh))
+    assert len(rmse) > 50
+    assert np.median(rmse) < 0.1
+    assert np.mean(agree) > 0.9
