@@ -121,16 +121,16 @@ def val_files_default(corpus: Path) -> list[str]:
     return [f for f in files if splits[area_of(f)] == "val"]
 
 
-def render_tiles(areas: list[Area], out: Path, style: str, seed: int
+def render_tiles(areas: list[Area], out: Path, style: str, seed: int, gsd: float = 0.25
                  ) -> tuple[Path | None, str]:
     """Stand-in ortho tiles of every area's ground truth in a style family; (folder, note)."""
     tiles = out / f"tiles-{style}"
     t0 = time.perf_counter()
     try:
-        summary = render_ortho([a.truth for a in areas], tiles, style=style, seed=seed)
+        summary = render_ortho([a.truth for a in areas], tiles, gsd=gsd, style=style, seed=seed)
     except InputError as e:
         return None, f"render-ortho ({style}) failed: {e}"
-    return tiles, (f"{style} style: {summary.buildings} buildings rendered in "
+    return tiles, (f"{style} style: {summary.buildings} buildings rendered at {gsd} m in "
                    f"{time.perf_counter() - t0:.0f} s (seed {seed})")
 
 
@@ -261,6 +261,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--all-areas", action="store_true",
                    help="every held-out area, not one per non-PLATEAU source")
     p.add_argument("--seed", type=int, default=0, help="of the rendered tiles' styles")
+    p.add_argument("--gsd", type=float, default=0.25, help="metres per pixel of the tiles")
     p.add_argument("--budget", type=float, default=3000.0,
                    help="seconds of generation for all methods together (wall clock), shared "
                         "as they run: cheapest first, each gets what is left over the methods "
@@ -373,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
                      for m in wanted)
         if args.no_render or not needed:
             continue
-        tiles[style], note = render_tiles(areas, out, style, args.seed)
+        tiles[style], note = render_tiles(areas, out, style, args.seed, args.gsd)
         notes.append(f"images: {note}")
         log(note)
     notes.append(budget_note(args))

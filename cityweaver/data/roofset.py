@@ -7,7 +7,8 @@ Every input is read as a user without its LoD2 would hold it
 sample is encoded with (:mod:`cityweaver.data.roof_inputs`), exactly as generation will. The
 ground truth gives:
 
-- ``target``: its roof height above the ground over the input height, per crop pixel;
+- ``target``: its roof height above the ground over the input height, per crop pixel, and
+  ``top``: its highest point above the ground over the input height (exact, from the solid);
 - labels: the best roof structure fitted to its own height map
   (:func:`cityweaver.geometry.roof_fit.fit_roofs`): the main kind, the ridge axis, one or two
   levels, and that fit's RMSE (the representation's ceiling on this building).
@@ -105,7 +106,7 @@ def _stack(rows: list[dict[str, Any]]) -> dict[str, np.ndarray]:
     for k in ("kind", "axis", "levels"):
         out[k] = np.array([r[k] for r in rows], np.int8)
     out["pitched"] = np.array([r["pitched"] for r in rows], bool)
-    for k in ("height", "ground", "fit_rmse"):
+    for k in ("height", "ground", "fit_rmse", "top"):
         out[k] = np.array([r[k] for r in rows], np.float32)
     for k in ("id", "object", "area", "source", "roof_type", "fit_name"):
         out[k] = np.array([r[k] for r in rows], TEXT)
@@ -209,6 +210,7 @@ class _Build:
             "kind": KINDS.index(best.kind), "axis": int(best.across),
             "levels": int(best.two_level), "pitched": is_pitched(gt), "height": height,
             "ground": ground, "fit_rmse": best.rmse, "fit_name": best.name,
+            "top": (float(tris[..., 2].max()) - ground) / height,
             "id": feature.id, "object": oid,
             "roof_type": str((obj.get("attributes") or {}).get("roofType") or ""),
         }

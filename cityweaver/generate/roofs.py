@@ -142,14 +142,17 @@ class RoofMethod(Method):
             out = self.net(x, s)
         height = out["height"].numpy()
         probs = {k: torch.softmax(out[k], dim=1).numpy() for k in ("kind", "axis", "levels")}
-        return [{"height": height[k], **{n: p[k] for n, p in probs.items()}}
+        top = out["top"].numpy() if "top" in out else None
+        return [{"height": height[k], **{n: p[k] for n, p in probs.items()},
+                 **({"top": float(top[k])} if top is not None else {})}
                 for k in range(len(items))]
 
     def _building(self, b: BuildingInput, fp: Any, inp: RoofInput, pred: dict[str, Any]
                   ) -> Outcome:
         _, ground, height = b.usable()
         z = pred["height"] * height + ground
-        fits = fit_roofs(fp, inp.grid(), inp.mask, z)
+        top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
+        fits = fit_roofs(fp, inp.grid(), inp.mask, z, top=top)
         ranked = sorted(fits, key=lambda f: rank(f, pred))
         best: Outcome | None = None
         for k, fit in enumerate(ranked[:self.options.candidates], start=1):

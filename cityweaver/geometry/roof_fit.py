@@ -106,11 +106,22 @@ def shapes(rect: Rect) -> list[tuple[str, Primitive]]:
     return out
 
 
-def fit_rise(phi: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
-    """Least squares of z = e·(1 - phi) + r·phi: (e, r, rmse); rmse inf when r < e."""
+def fit_rise(phi: np.ndarray, z: np.ndarray, top: float | None = None
+             ) -> tuple[float, float, float]:
+    """Least squares of z = e·(1 - phi) + r·phi: (e, r, rmse); rmse inf when r < e.
+
+    ``top``: the roof's highest point is known (the roof model predicts it): r is fixed there
+    and only e is fitted (a flat roof lies at the top).
+    """
     if np.ptp(phi) < 1e-9:
-        r = float(np.mean(z))
+        r = float(np.mean(z)) if top is None else float(top)
         return r, r, float(np.sqrt(np.mean((z - r) ** 2)))
+    if top is not None:
+        w = 1.0 - phi
+        e = float(np.sum(w * (z - top * phi)) / max(float(np.sum(w * w)), 1e-12))
+        if top < e:
+            return e, float(top), float("inf")
+        return e, float(top), float(np.sqrt(np.mean((z - e * w - top * phi) ** 2)))
     A = np.stack([1 - phi, phi], axis=1)
     sol = np.linalg.lstsq(A, z, rcond=None)[0]
     e, r = float(sol[0]), float(sol[1])
@@ -119,12 +130,12 @@ def fit_rise(phi: np.ndarray, z: np.ndarray) -> tuple[float, float, float]:
     return e, r, float(np.sqrt(np.mean((z - A @ sol) ** 2)))
 
 
-def _fits_on(rect: Rect, pts: np.ndarray, z: np.ndarray, min_rise: float
-             ) -> list[tuple[float, str, Primitive]]:
+def _fits_on(rect: Rect, pts: np.ndarray, z: np.ndarray, min_rise: float,
+             top: float | None = None) -> list[tuple[float, str, Primitive]]:
     out = []
     for name, prim in shapes(rect):
         phi = np.nan_to_num(prim.height(pts), neginf=0.0)
-        e, r, err = fit_rise(phi, z)
+        e, r, err = fit_rise(phi, z, top)
         if prim.kind != "flat" and (r - e < min_rise or not np.isfinite(err)):
             continue
         out.append((err, name, replace(prim, e=e, r=r)))
@@ -132,22 +143,27 @@ def _fits_on(rect: Rect, pts: np.ndarray, z: np.ndarray, min_rise: float
 
 
 def fit_roofs(footprint: Polygon | MultiPolygon, xy: np.ndarray, mask: np.ndarray,
-              z: np.ndarray, min_rise: float = MIN_RISE) -> list[RoofFit]:
+              z: np.ndarray, min_rise: float = MIN_RISE, top: float | None = None
+              ) -> list[RoofFit]:
     """Every structure fitted to heights ``z`` (n, n) at points ``xy`` (n, n, 2), over the
-    pixels of ``mask`` where z is finite; best (by :meth:`RoofFit.score`) first."""
+    pixels of ``mask`` where z is finite; best (by :meth:`RoofFit.score`) first.
+
+    ``top``: the roof's known highest point: the (main) roof's ridge is fixed there.
+    """
     poly = largest_polygon(footprint)
     rect0 = outline_rect(poly)
     sel = mask & np.isfinite(z)
     if sel.sum() < 4:
         return []
     pts, zz = xy[sel], z[sel]
-    out = [RoofFit(err, name, (p,)) for err, name, p in _fits_on(rect0, pts, zz, min_rise)]
-    out += _two_level(rect0, xy, sel, z, min_rise)
+    out = [RoofFit(err, name, (p,))
+           for err, name, p in _fits_on(rect0, pts, zz, min_rise, top)]
+    out += _two_level(rect0, xy, sel, z, min_rise, top)
     return sorted(out, key=RoofFit.score)
 
 
 def _two_level(rect0: Rect, xy: np.ndarray, sel: np.ndarray, z: np.ndarray,
-               min_rise: float) -> list[RoofFit]:
+               min_rise: float, top: float | None = None) -> list[RoofFit]:
     """Main body over the high part, base under the rest (see the module docstring)."""
     pts, zz = xy[sel], z[sel]
     thr = otsu(zz)
@@ -162,7 +178,7 @@ def _two_level(rect0: Rect, xy: np.ndarray, sel: np.ndarray, z: np.ndarray,
     base = _best_base(rect0, xy[low], z[low], min_rise)
     r1 = aligned_rect(xy[high], np.array([rect0.ux, rect0.uy]))
     out = []
-    for _err, name, main in _fits_on(r1, xy[high], z[high], min_rise):
+    for _err, name, main in _fits_on(r1, xy[high], z[high], min_rise, top):
         prims = (base, main)
         zt, _ = roof_function(list(prims), pts)
         out.append(RoofFit(float(np.sqrt(np.mean((zt - zz) ** 2))), "2lvl-" + name, prims))

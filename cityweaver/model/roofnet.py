@@ -6,7 +6,9 @@ image) injected at the bottleneck (FiLM). Its heads:
 
 - ``height``: the roof's height above the ground relative to the input height, per pixel;
 - ``kind``: logits over the roof kinds (:data:`KINDS`), ``axis``: along / across the long side,
-  ``levels``: one primitive or a main body over a base.
+  ``levels``: one primitive or a main body over a base;
+- ``top``: the roof's highest point over the input height, minus 1 (PLATEAU's measuredHeight is
+  often not the top; NRW's is).
 
 The roof itself is then fitted to these outputs (:mod:`cityweaver.geometry.roof_fit`), so the
 network decides the roof while its geometry stays exact. Checkpoints are ``model.safetensors``
@@ -45,6 +47,7 @@ class RoofNetConfig:
     in_channels: int = 5    # RGB, footprint mask, distance to the outline
     n_scalars: int = len(SCALARS)
     n_kinds: int = len(KINDS)
+    top: bool = True        # the top head (models trained before it existed have none)
 
 
 def _block(cin: int, cout: int, n: int = 2) -> nn.Sequential:
@@ -68,7 +71,7 @@ class RoofNet(nn.Module):
                                 for k in reversed(range(cfg.depth)))
         self.height = nn.Conv2d(ch[0], 1, 1)
         self.head = nn.Sequential(nn.Linear(ch[-1] + cfg.n_scalars, 128), nn.SiLU(),
-                                  nn.Linear(128, cfg.n_kinds + 4))
+                                  nn.Linear(128, cfg.n_kinds + 4 + int(cfg.top)))
 
     def forward(self, x: torch.Tensor, scalars: torch.Tensor) -> dict[str, torch.Tensor]:
         skips = [self.stem(x)]
@@ -83,8 +86,11 @@ class RoofNet(nn.Module):
             h = blk(torch.cat([F.interpolate(h, scale_factor=2.0, mode="nearest"), skip], 1))
         logits = self.head(torch.cat([pooled, scalars], dim=1))
         k = self.cfg.n_kinds
-        return {"height": self.height(h)[:, 0], "kind": logits[:, :k],
-                "axis": logits[:, k:k + 2], "levels": logits[:, k + 2:k + 4]}
+        out = {"height": self.height(h)[:, 0], "kind": logits[:, :k],
+               "axis": logits[:, k:k + 2], "levels": logits[:, k + 2:k + 4]}
+        if self.cfg.top:
+            out["top"] = logits[:, k + 4]
+        return out
 
 
 def save_roofnet(model: RoofNet, folder: str | Path, extra: dict[str, Any]) -> None:
@@ -123,7 +129,7 @@ def load_roofnet(folder: str | Path) -> tuple[RoofNet, dict[str, Any]]:
     if cfg.get("kind") != ROOF_MODEL_KIND:
         raise InputError(f"not a roof model (kind {cfg.get('kind')!r})", str(folder))
     try:
-        net = RoofNet(RoofNetConfig(**cfg["config"]))
+        net = RoofNet(RoofNetConfig(**{"top": False, **cfg["config"]}))
     except (TypeError, KeyError, ValueError, RuntimeError) as e:
         raise InputError(f"bad model config ({e})", str(folder)) from None
     path = Path(folder) / "model.safetensors"

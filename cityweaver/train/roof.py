@@ -1,9 +1,9 @@
 """Training the roof model (:class:`~cityweaver.model.roofnet.RoofNet`) on a roof dataset.
 
 Loss per batch: ``HEIGHT_WEIGHT`` × smooth-L1 of the relative roof height over the footprint's
-pixels (where the ground truth has a roof), plus cross-entropies of the roof kind, the ridge
-axis (ridged kinds only) and the levels. AdamW, linear warm-up then cosine from ``lr`` to
-``min_lr``, gradient clipping at 1.
+pixels (where the ground truth has a roof), ``TOP_WEIGHT`` × smooth-L1 of the relative top,
+plus cross-entropies of the roof kind, the ridge axis (ridged kinds only) and the levels.
+AdamW, linear warm-up then cosine from ``lr`` to ``min_lr``, gradient clipping at 1.
 
 Every sample is seen once an epoch in an order that is a function of the seed and the epoch;
 each batch draws its crop style (of the sample's ``styles``), its image dropout (the no-image
@@ -38,6 +38,7 @@ from cityweaver.model.checkpoint import load_optimizer, save_optimizer, write_js
 from cityweaver.model.roofnet import SCALARS, RoofNet, RoofNetConfig, load_roofnet, save_roofnet
 
 HEIGHT_WEIGHT = 10.0
+TOP_WEIGHT = 10.0
 KIND_WEIGHT, AXIS_WEIGHT, LEVELS_WEIGHT = 0.2, 0.1, 0.1
 HUBER_BETA = 0.02  # relative heights: 2 % of the building's height
 RIDGED = (2, 3, 5)  # gable, hip, halfhip: kinds whose ridge axis is a label
@@ -74,6 +75,7 @@ class Batch:
     kind: torch.Tensor
     axis: torch.Tensor
     levels: torch.Tensor
+    top: torch.Tensor
 
 
 def make_batch(d: dict[str, np.ndarray], idx: np.ndarray, rng: np.random.Generator | None,
@@ -105,7 +107,8 @@ def make_batch(d: dict[str, np.ndarray], idx: np.ndarray, rng: np.random.Generat
     return Batch(t(np.ascontiguousarray(x.transpose(0, 3, 1, 2))), t(sc),
                  t(np.ascontiguousarray(np.nan_to_num(target))), t(np.ascontiguousarray(valid)),
                  t(d["kind"][idx].astype(np.int64)), t(d["axis"][idx].astype(np.int64)),
-                 t(d["levels"][idx].astype(np.int64)))
+                 t(d["levels"][idx].astype(np.int64)),
+                 t(d["top"][idx].astype(np.float32) - 1.0))
 
 
 def losses(out: dict[str, torch.Tensor], b: Batch) -> dict[str, torch.Tensor]:
@@ -115,17 +118,20 @@ def losses(out: dict[str, torch.Tensor], b: Batch) -> dict[str, torch.Tensor]:
     parts = {"height": F.smooth_l1_loss(out["height"][b.valid], b.target[b.valid],
                                         beta=HUBER_BETA),
              "kind": F.cross_entropy(out["kind"], b.kind), "axis": axis,
-             "levels": F.cross_entropy(out["levels"], b.levels)}
+             "levels": F.cross_entropy(out["levels"], b.levels),
+             "top": F.smooth_l1_loss(out["top"], b.top, beta=HUBER_BETA)}
     parts["loss"] = (HEIGHT_WEIGHT * parts["height"] + KIND_WEIGHT * parts["kind"]
-                     + AXIS_WEIGHT * parts["axis"] + LEVELS_WEIGHT * parts["levels"])
+                     + AXIS_WEIGHT * parts["axis"] + LEVELS_WEIGHT * parts["levels"]
+                     + TOP_WEIGHT * parts["top"])
     return parts
 
 
 def evaluate(model: RoofNet, d: dict[str, np.ndarray], s: RoofTrainSettings, style: int = 0,
              batch: int = 256) -> dict[str, float]:
-    """Mean absolute relative-height error over roof pixels and kind accuracy."""
+    """Mean absolute relative-height error over roof pixels, kind accuracy, and the mean
+    absolute error of the relative top."""
     model.eval()
-    err, px, correct = 0.0, 0, 0
+    err, px, correct, top = 0.0, 0, 0, 0.0
     with torch.no_grad():
         for a in range(0, len(d["kind"]), batch):
             b = make_batch(d, np.arange(a, min(a + batch, len(d["kind"]))), None, s, style)
@@ -133,8 +139,10 @@ def evaluate(model: RoofNet, d: dict[str, np.ndarray], s: RoofTrainSettings, sty
             err += float((out["height"] - b.target).abs()[b.valid].sum())
             px += int(b.valid.sum())
             correct += int((out["kind"].argmax(1) == b.kind).sum())
+            top += float((out["top"] - b.top).abs().sum())
     model.train()
-    return {"height_mae": err / max(px, 1), "kind_accuracy": correct / max(len(d["kind"]), 1)}
+    n = max(len(d["kind"]), 1)
+    return {"height_mae": err / max(px, 1), "kind_accuracy": correct / n, "top_mae": top / n}
 
 
 def lr_at(step: int, total: int, s: RoofTrainSettings) -> float:
