@@ -213,7 +213,7 @@ def test_geographic_crs_is_refused(tmp_path, corpus):
 def test_without_a_model_the_default_falls_back_clearly(corpus, tmp_path, monkeypatch):
     from cityweaver.generate import options
 
-    monkeypatch.setattr(options, "DEFAULT_MODEL", tmp_path / "no-model-here")
+    monkeypatch.setattr(options, "DEFAULT_ROOF_MODEL", tmp_path / "no-model-here")
     out = tmp_path / "out.city.json"
     res = _run(["generate", str(corpus / MINATO), "-o", str(out)])
     assert res.exit_code == 1
@@ -259,7 +259,8 @@ def test_progress_lines_go_to_stderr_only(samples, tmp_path, monkeypatch):
         assert "so far" not in quiet.stderr
 
 
-def test_jobs_give_the_same_city_as_one_process(samples):
+@pytest.mark.parametrize("method", ["model", "mesh"])
+def test_jobs_give_the_same_city_as_one_process(samples, method):
     """--jobs 2 (spawned workers, each with its own model) writes exactly what one process
     writes, in the same order: seeds follow the chunk, not the process."""
     import itertools
@@ -269,7 +270,7 @@ def test_jobs_give_the_same_city_as_one_process(samples):
     def run(jobs: int):
         feats = list(itertools.islice(open_buildings([gml]), 10))
         opts = GenerateOptions(chunk=3, jobs=jobs, max_rounds=1, candidates=2, max_faces=12)
-        stream = generate_stream(iter(feats), method="model", options=opts)
+        stream = generate_stream(iter(feats), method=method, options=opts)
         return [json.dumps([f.city_objects, np.asarray(f.vertices).tolist()], sort_keys=True,
                            default=str) for f in stream], stream
 
@@ -278,8 +279,12 @@ def test_jobs_give_the_same_city_as_one_process(samples):
     assert len(one) == 10 and one == two
     assert s1.summary.buildings == s2.summary.buildings == 10
     assert s1.summary.by_method == s2.summary.by_method
-    # same draws: the token count of 10 x 2 sampled sequences would differ with other seeds
-    assert s1.counters["tokens"] == s2.counters["tokens"] > 0
+    if method == "mesh":
+        # same draws: the token count of 10 x 2 sampled sequences would differ with other seeds
+        assert s1.counters["tokens"] == s2.counters["tokens"] > 0
+    else:
+        # every building went through the network, in both runs
+        assert sum(v for k, v in s1.counters.items() if k.startswith("roof:")) == 10
 
 
 @pytest.mark.parametrize("epsg", [4258, 4937, 4326, 6697])

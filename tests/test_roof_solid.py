@@ -14,7 +14,7 @@ from shapely.geometry import Polygon, box
 from cityweaver.geometry import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, mesh_from_geometry
 from cityweaver.geometry.footprint import clean_footprint
 from cityweaver.geometry.roof_primitives import KINDS, Primitive, Rect, roof_cells, roof_function
-from cityweaver.geometry.roof_solid import Cell, PartitionError, solid_from_cells
+from cityweaver.geometry.roof_solid import AREA_TOL, Cell, PartitionError, solid_from_cells
 from cityweaver.geometry.shell import is_closed, solid_geometry
 from cityweaver.io.features import Feature
 from cityweaver.quality import bmqi
@@ -141,8 +141,10 @@ def test_random_primitive_roofs_are_closed_valid_solids(building):
     except PartitionError:
         return  # refused is fine (the generator then tries its next candidate); wrong is not
     assert is_closed(shell)
-    assert _polygon_area(shell, SURFACE_GROUND) == pytest.approx(fp.area, rel=1e-4, abs=0.02)
-    assert _polygon_area(shell, SURFACE_ROOF) == pytest.approx(fp.area, rel=1e-4, abs=0.02)
+    # node merging may move the outline by millimetres: the kernel's bound is AREA_TOL x perimeter
+    tol = AREA_TOL * fp.length + 1e-6 * fp.area
+    assert _polygon_area(shell, SURFACE_GROUND) == pytest.approx(fp.area, abs=tol)
+    assert _polygon_area(shell, SURFACE_ROOF) == pytest.approx(fp.area, abs=tol)
     for rings in shell.polygons:  # planar within val3dity's 1 cm, simple in its plane
         p = shell.vertices[rings[0]]
         q = p - p.mean(axis=0)

@@ -59,7 +59,10 @@ class RoofMethod(Method):
         super().__init__(options)
         if options.threads:
             torch.set_num_threads(int(options.threads))
-        path = options.model_path
+        path = Path(options.model_path)
+        if not path.exists():
+            raise ModelUnavailable(f"no model at {path} (train one with `cityweaver dataset` "
+                                   "and `cityweaver train`, or use --method procedural)")
         try:
             self.net, self.config = load_roofnet(path)
         except Exception as e:
