@@ -17,6 +17,7 @@ shells, tokens (their face groups) and evaluation all use them.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -69,7 +70,7 @@ class _Builder:
     def __init__(self) -> None:
         self.verts: list[int] = []
         self.ring_len: list[int] = []
-        self.ring_poly: list[int] = []  # polygon of each ring, counted within its geometry
+        self.nrings: list[int] = []     # rings of each polygon (ring_poly is made from it)
         self.solid: list[int] = []
         self.shell: list[int] = []
         self.face: list[int] = []
@@ -84,11 +85,11 @@ class _Builder:
         """Surfaces ``0..k-1`` of one shell / MultiSurface; ``values`` their semantic indices
         (a list; anything else = none)."""
         k = len(surfaces)
-        base = self.n_local
         self.n_local += k
-        self.ring_poly += [base + j for j, surf in enumerate(surfaces) for _ in surf]
-        self.ring_len += [len(ring) for surf in surfaces for ring in surf]
-        self.verts += [v for surf in surfaces for ring in surf for v in ring]
+        self.nrings += map(len, surfaces)
+        rings = list(chain.from_iterable(surfaces))  # C-level walks, no Python loop per ring
+        self.ring_len += map(len, rings)
+        self.verts += chain.from_iterable(rings)
         vals = values[:k] if isinstance(values, list) else []
         sem = [v if isinstance(v, int) else -1 for v in vals] + [-1] * (k - len(vals))
         nt = len(types)
@@ -106,8 +107,14 @@ class _Builder:
     def arrays(self) -> dict[str, np.ndarray]:
         def i64(x):
             return np.asarray(x, dtype=np.int64)
+        nr = i64(self.nrings)
+        b = np.asarray(self.bounds)
+        # polygon of each ring, counted within its geometry
+        poly_first = np.repeat(b[:-1, 2], np.diff(b[:, 2])) if len(b) > 1 else nr[:0]
+        local = np.arange(len(nr)) - poly_first[:len(nr)]
+        ring_poly = np.repeat(local, nr)
         return {"ring_verts": i64(self.verts), "ring_len": i64(self.ring_len),
-                "ring_poly": i64(self.ring_poly), "poly_solid": i64(self.solid),
+                "ring_poly": ring_poly, "poly_solid": i64(self.solid),
                 "poly_shell": i64(self.shell), "poly_face": i64(self.face),
                 "poly_sem": i64(self.sem), "poly_type": np.asarray(self.stype, dtype=np.int8),
                 "poly_geom": i64(self.geom)}

@@ -184,3 +184,141 @@ def _earcut_polys(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarr
 def _ring_points(start: np.ndarray, length: np.ndarray) -> np.ndarray:
     """Indices start[i] .. start[i] + length[i] - 1 of every ring, concatenated."""
     return np.repeat(start - np.cumsum(length) + length, length) + np.arange(length.sum())
+
+
+def _orient2(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    return (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+
+
+def _incircle(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """> 0 when d is inside the circle through a, b, c (counter-clockwise), < 0 outside."""
+    ad, bd, cd = a - d, b - d, c - d
+    la, lb, lc = (ad * ad).sum(1), (bd * bd).sum(1), (cd * cd).sum(1)
+    return (ad[:, 0] * (bd[:, 1] * lc - lb * cd[:, 1])
+            - ad[:, 1] * (bd[:, 0] * lc - lb * cd[:, 0])
+            + la * (bd[:, 0] * cd[:, 1] - bd[:, 1] * cd[:, 0]))
+
+
+def cdt_rings(xy: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray,
+              ring_poly: np.ndarray, polys: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                 np.ndarray]:
+    """Constrained Delaunay triangulation of the given polygons in their planes, as val3dity
+    triangulates (CGAL's CDT of the projected rings, every ring vertex kept, even one lying
+    exactly on the line between its neighbours).
+
+    ``xy`` are the in-plane coordinates of every ring point (aligned with ``ring_verts``; any
+    similarity of the plane gives the same triangulation). Returns (faces (m, 3) of
+    ``ring_verts`` values, face → polygon, polygons that could not be triangulated). Triangles
+    are kept as they are, quads get their Delaunay diagonal (vectorised), everything else goes
+    through GEOS's constrained Delaunay triangulation in one vectorised call. Faces are not
+    oriented yet (see :func:`triangulate_rings` for orienting them like their polygon).
+    """
+    n_polys = int(ring_poly.max()) + 1 if len(ring_poly) else 0
+    empty = (np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if len(polys) == 0 or n_polys == 0:
+        return empty
+    start = np.concatenate([[0], np.cumsum(ring_len)[:-1]]).astype(np.int64)
+    nr = np.bincount(ring_poly, minlength=n_polys)
+    first = np.full(n_polys, -1, np.int64)
+    first[ring_poly[::-1]] = np.arange(len(ring_poly))[::-1]
+    sel = np.zeros(n_polys, bool)
+    sel[polys] = True
+    single = sel & (nr == 1)
+    ext_len = np.where(first >= 0, ring_len[np.maximum(first, 0)], 0)
+    out_f, out_p, failed = [], [], []
+    tri = np.flatnonzero(single & (ext_len == 3))
+    if len(tri):
+        out_f.append(ring_verts[start[first[tri]][:, None] + np.arange(3)])
+        out_p.append(tri)
+    quad = np.flatnonzero(single & (ext_len == 4))
+    rest = sel & ~(single & ((ext_len == 3) | (ext_len == 4))) & (ext_len >= 3)
+    if len(quad):
+        s0 = start[first[quad]]
+        a, b, c, d = (xy[s0 + k] for k in range(4))
+        s = np.sign(_orient2(a, b, c) + _orient2(a, c, d))
+        ac = (s * _orient2(a, b, c) > 0) & (s * _orient2(a, c, d) > 0)
+        bd = (s * _orient2(a, b, d) > 0) & (s * _orient2(b, c, d) > 0)
+        inside = s * _incircle(a, b, c, d) > 0  # d within abc's circle: flip to bd
+        use_bd = bd & (~ac | inside)
+        ok = ac | bd
+        v = ring_verts[s0[:, None] + np.arange(4)]
+        t1 = np.where(use_bd[:, None], v[:, [0, 1, 3]], v[:, [0, 1, 2]])
+        t2 = np.where(use_bd[:, None], v[:, [1, 2, 3]], v[:, [0, 2, 3]])
+        out_f += [t1[ok], t2[ok]]
+        out_p += [quad[ok], quad[ok]]
+        rest[quad[~ok]] = True
+    rest_p = np.flatnonzero(rest)
+    if len(rest_p):
+        f, p, bad = _geos_cdt(xy, ring_verts, ring_len, ring_poly, start, rest_p, sel)
+        out_f.append(f)
+        out_p.append(p)
+        failed.append(bad)
+    if not out_f:
+        return empty[0], empty[1], np.concatenate(failed) if failed else empty[2]
+    faces = np.concatenate(out_f).astype(np.int64)
+    fpoly = np.concatenate(out_p).astype(np.int64)
+    order = np.argsort(fpoly, kind="stable")
+    return faces[order], fpoly[order], (np.concatenate(failed) if failed else empty[2])
+
+
+def _geos_cdt(xy: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndarray,
+              ring_poly: np.ndarray, start: np.ndarray, polys: np.ndarray, sel: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GEOS constrained Delaunay triangles of ``polys`` (one vectorised call), matched back to
+    ring vertices by their coordinates (GEOS copies them exactly)."""
+    import shapely
+
+    mask = np.zeros(len(sel), bool)
+    mask[polys] = True
+    rings = np.flatnonzero(mask[ring_poly])
+    rl = ring_len[rings]
+    pt = np.repeat(start[rings] - np.cumsum(rl) + rl, rl) + np.arange(rl.sum())
+    local = np.searchsorted(polys, ring_poly[rings])       # 0..k-1 per polygon
+    ring_id = np.repeat(np.arange(len(rings)), rl)
+    try:
+        lr = shapely.linearrings(xy[pt], indices=ring_id)
+        geoms = shapely.polygons(lr, indices=local)
+        tris = shapely.constrained_delaunay_triangles(geoms)
+    except shapely.errors.GEOSException:
+        tris = None
+    if tris is None:  # one bad polygon spoils the vectorised call: one at a time
+        tris = np.empty(len(polys), dtype=object)
+        for k in range(len(polys)):
+            sel_r = local == k
+            r_xy = [xy[pt][ring_id == r] for r in np.flatnonzero(sel_r)]
+            try:
+                tris[k] = shapely.constrained_delaunay_triangles(
+                    shapely.Polygon(r_xy[0], r_xy[1:]))
+            except (shapely.errors.GEOSException, ValueError):
+                tris[k] = shapely.GeometryCollection()
+    coords, gi = shapely.get_coordinates(tris, return_index=True)
+    corner = coords.reshape(-1, 4, 2)[:, :3].reshape(-1, 2)
+    cpoly = gi[::4].repeat(3) if len(gi) else np.zeros(0, np.int64)
+    # join corners to ring points on (polygon, x, y): a 64-bit hash of the three, sorted
+    # once, then checked for equality (a collision or a miss fails that polygon)
+    pxy, ppoly = xy[pt], local[np.repeat(np.arange(len(rings)), rl)]
+    h_pt, h_co = _hash(ppoly, pxy), _hash(cpoly, corner)
+    order = np.argsort(h_pt, kind="stable")
+    pos = np.minimum(np.searchsorted(h_pt[order], h_co), len(order) - 1)
+    src = order[pos]
+    okj = ((h_pt[src] == h_co) & (ppoly[src] == cpoly) & (pxy[src, 0] == corner[:, 0])
+           & (pxy[src, 1] == corner[:, 1]))
+    vid = np.where(okj, ring_verts[pt][src], -1)
+    f = vid.reshape(-1, 3)
+    fp = cpoly[::3]
+    n_tri = np.bincount(fp, minlength=len(polys))
+    broken = np.bincount(fp[(f < 0).any(axis=1)], minlength=len(polys)) > 0
+    failed = (n_tri == 0) | broken
+    good = ~failed[fp]
+    return f[good], polys[fp[good]], polys[failed]
+
+
+def _hash(poly: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of (polygon, x, y) with x and y taken bit for bit."""
+    with np.errstate(over="ignore"):
+        bits = np.ascontiguousarray(xy, np.float64).view(np.uint64).reshape(-1, 2)
+        h = poly.astype(np.uint64) * np.uint64(0x9E3779B97F4A7C15)
+        h ^= bits[:, 0] * np.uint64(0xC2B2AE3D27D4EB4F)
+        h = (h ^ (h >> np.uint64(29))) * np.uint64(0x165667B19E3779F9)
+        h ^= bits[:, 1] * np.uint64(0x27D4EB2F165667C5)
+        return h ^ (h >> np.uint64(32))
