@@ -302,11 +302,13 @@ def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
 
 
 def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
-    """Osaka 52350302 has buildings with shell errors (non-manifold vertices, 303): the default
-    ``shell`` mode skips exactly those as invalid geometry, ``minimal`` keeps them."""
+    """NRW tile 326_5726 has buildings with shell errors that repair does not mend (an open
+    shell, 302, and a non-manifold one, 303; val3dity 2.6.0 agrees): the default ``shell``
+    mode skips exactly those as invalid geometry, ``minimal`` keeps them. (Osaka 52350302,
+    used before, has none: its 303s came from the validator's earcut, issue 21.)"""
     from cityweaver.data.build import BuildOptions, build_dataset
 
-    src = [corpus / "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"]
+    src = [corpus / "citygml-de/nrw/LoD2_32_326_5726_1_NW.gml"]
     shell = build_dataset(src, tmp_path / "a", BuildOptions(progress=False))
     minimal = build_dataset(src, tmp_path / "b", BuildOptions(progress=False, validate="minimal"))
     skipped = shell["validation"]["error_codes_skipped"]

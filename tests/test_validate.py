@@ -225,9 +225,10 @@ def test_cityjson_11_upgraded_on_read(corpus, tmp_path):
 def test_batch_reports_equal_one_by_one(osaka, corpus):
     """validate_features on a batch (what the CLI runs, BATCH buildings at a time) reports
     every building exactly as validate_feature does alone: real PLATEAU buildings plus
-    Vienna's parts (geometries sharing rings) and Rotterdam's open shells in one batch."""
+    Vienna's parts (geometries sharing rings) and Rotterdam's faulty rings (102, 104) in one
+    batch."""
     feats = osaka + list(open_buildings([corpus / "cityjson/vienna/vienna.jsonl"]))[:15] \
-        + list(open_buildings(sorted((corpus / "cityjson/rotterdam").glob("*.json"))))[:30]
+        + list(open_buildings(sorted((corpus / "cityjson/rotterdam").glob("*.json"))))[:60]
     batch = validate_features(feats)
     assert sum(r is not None for r in batch) > 60
     codes = set()

@@ -2,10 +2,13 @@
 
 Codes, names and meaning follow val3dity (https://val3dity.readthedocs.io, "Errors"), at its
 default tolerances: snap 0.001, planarity 0.01 m to the fitted plane, 20° normal deviation.
-As in val3dity, checks are hierarchical: a polygon with a ring error (1xx) is not tested for
-planarity (2xx), and a shell with polygon errors is not tested as a shell (3xx).
+As in val3dity, checks are hierarchical: a polygon gets the first test it fails (see
+:func:`cityweaver.quality.polygons.polygon_checks`), 204 is tested only in shells whose every
+polygon passed the others, and a shell with polygon errors is not tested as a shell (3xx).
+Points merge, polygons triangulate (constrained Delaunay) and shells are judged as val3dity
+2.6.0's code does; the README lists where this module differs on purpose.
 
-Implemented: 101 102 104 201 202 203 204 206 207 208 301 302 303 305 307 405 902. 103
+Implemented: 101 102 104 201 202 203 204 205 206 207 208 301 302 303 305 307 405 902. 103
 RING_NOT_CLOSED is a GML notion: CityJSON rings are closed implicitly and the CityGML importer
 drops the repeated closing point, so an unclosed GML ring cannot be told apart after reading;
 it is reported as not checked. Not implemented (reported as such, never as "valid"): see
@@ -18,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.geometry.mesh import SNAP_TOLERANCE, snap_groups
+from cityweaver.geometry.mesh import SNAP_TOLERANCE
+from cityweaver.geometry.snapping import snap_first
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet, flatten_each
 from cityweaver.quality.polygons import polygon_checks
 from cityweaver.quality.records import (
@@ -107,9 +111,15 @@ def _batch(items: list[tuple[dict[str, Any], np.ndarray]], outs: list[GeometryCh
     gv = np.repeat(np.arange(len(sss)), nrv)
     rv_in = np.concatenate([s.ring_verts for s in sss]) \
         + np.repeat([voff[arrays[id(items[i][1])]] for i in primary], nrv)
-    used, inv = np.unique(gv * (len(verts) + 1) + rv_in, return_inverse=True)
+    used, first, inv = np.unique(gv * (len(verts) + 1) + rv_in, return_index=True,
+                                 return_inverse=True)
+    # val3dity adds a shell's points in ring order, each merged into the first point kept
+    # before it within the snap tolerance: the same here, geometry by geometry
+    order = np.argsort(first, kind="stable")
     used_g = used // (len(verts) + 1)
-    pts, snapped = snap_groups(verts[used % (len(verts) + 1)], used_g, snap)
+    pts, snapped_o = snap_first(verts[used[order] % (len(verts) + 1)], used_g[order], snap)
+    snapped = np.empty(len(used), np.int64)
+    snapped[order] = snapped_o
     pts_g = np.empty(len(pts), np.int64)
     pts_g[snapped] = used_g
     def cat(name):

@@ -30,9 +30,9 @@ DESCRIPTIONS = {
     501: "INTERSECTION_SOLIDS", 502: "DUPLICATED_SOLIDS", 503: "DISCONNECTED_SOLIDS",
     601: "BUILDINGPARTS_OVERLAP", 902: "EMPTY_PRIMITIVE",
 }
-IMPLEMENTED = [101, 102, 104, 201, 202, 203, 204, 206, 207, 208, 301, 302, 303, 305, 307,
+IMPLEMENTED = [101, 102, 104, 201, 202, 203, 204, 205, 206, 207, 208, 301, 302, 303, 305, 307,
                405, 902]
-NOT_IMPLEMENTED = [103, 205, 306, 401, 402, 403, 404, 501, 502, 503, 601]
+NOT_IMPLEMENTED = [103, 306, 401, 402, 403, 404, 501, 502, 503, 601]
 
 
 @dataclass
@@ -90,15 +90,18 @@ class CheckBatch:
     vert_start: np.ndarray        # (G + 1,) first snapped point of each batch geometry
     normals: np.ndarray | None = None
     xy: np.ndarray | None = None  # in-plane coordinates of every ring point, once computed
-    has_xy: np.ndarray | None = None  # per geometry: it had 104 candidates (see _cdt_deviation)
     mesh_parts: dict[str, Any] | None = None  # faces, face → polygon, cleaned rings (batch)
 
     @cached_property
     def ring_start(self) -> np.ndarray:
         return self.ss.ring_start
 
+    @cached_property
+    def _poly_geom(self) -> list[int]:
+        return np.repeat(np.arange(len(self.poly_start) - 1), np.diff(self.poly_start)).tolist()
+
     def geom_of(self, p: int) -> int:
-        return int(np.searchsorted(self.poly_start, p, side="right")) - 1
+        return self._poly_geom[p]
 
     def add_at(self, p: int, code: int, info: str, value: float | None = None) -> None:
         g = self.geom_of(p)

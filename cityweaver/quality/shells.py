@@ -1,8 +1,10 @@
 """val3dity's shell checks (301-307, 405) of a batch of geometries, one graph for all shells.
 
 A shell is tested only when all its polygons passed the ring and polygon checks, as in
-val3dity: 301 too few polygons, 305 several components, 302 open, 303 non-manifold, 307
-an edge used twice in one direction, 405 a shell oriented the wrong way (signed volume).
+val3dity, and gets its first error in val3dity 2.6.0's order: 301 too few polygons; 303
+non-manifold (an edge with more than two faces, or a vertex where a closed fan meets another
+fan) and/or 307 an edge used twice in one direction; else 305 several components; else 302
+open; else 405 a shell oriented the wrong way (signed volume).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
     t["wrong"] = np.where(pshell[p0] == 0, t["vol"] < 0, t["vol"] > 0)
     n_faces = np.bincount(fs[keep], minlength=n_sh)
     report = few | (active & ((n_faces == 0) | (t["n_comp"] > 1) | (is_solid & (t["open"] > 0))
-                              | t["nm"] | (t["n307"] > 0) | t["wrong"]))
+                              | (t["many"] > 0) | t["pinch"] | (t["n307"] > 0) | t["wrong"]))
     for s in np.flatnonzero(report).tolist():
         out, q = outs[entries[int(entry[s])][0]], int(p0[s])
         label = (f"solid={int(psolid[q])}|shell={int(pshell[q])}" if gt[s] in MULTISOLID_TYPES
@@ -58,8 +60,6 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
             out.add(301, label, f"{int(n_poly_sh[s])} polygons")
         elif n_faces[s] == 0:
             out.add(902, label, "shell without usable polygons")
-        elif t["n_comp"][s] > 1:
-            out.add(305, label, f"{int(t['n_comp'][s])} connected components")
         else:
             _shell_errors(out, label, {k: v[s] for k, v in t.items()}, bool(is_solid[s]),
                           int(pshell[q]))
@@ -67,15 +67,27 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
 
 def _shell_errors(out: GeometryCheck, label: str, t: dict[str, Any], is_solid: bool,
                   shell_index: int) -> None:
-    """302, then 303 or 307 or 405 of one connected shell, from its :func:`_topology` row."""
-    if is_solid and t["open"] > 0:
-        out.add(302, label, f"{int(t['open'])} edges with one face")
-    if t["nm"]:
+    """The first shell error of one shell, from its :func:`_topology` row, in val3dity's
+    order: 303 and/or 307 (the faces do not make a 2-manifold; val3dity's construction of the
+    shell reports each face it cannot add, then stops), else 305, else 302 (solids), else 405
+    (solids)."""
+    # a vertex where separate fans meet: in a solid's shell when one of them is closed
+    # (val3dity's shell construction cannot add a face at a vertex whose disk is complete);
+    # two open fans — where two holes touch — it accepts and reports the holes (302). In a
+    # CompositeSurface always, as val3dity's border test does.
+    nm = t["many"] > 0 or (t["pinch_closed"] if is_solid else t["pinch"])
+    if nm:
         out.add(303, label, f"{int(t['many'])} edges with > 2 faces or a vertex "
                 "where separate fans meet")
-    elif t["n307"] > 0:
+    if t["n307"] > 0:
         out.add(307, label, f"{int(t['n307'])} edges used twice in the same direction")
-    elif is_solid and t["open"] == 0 and t["wrong"]:
+    if nm or t["n307"] > 0:
+        return
+    if t["n_comp"] > 1:
+        out.add(305, label, f"{int(t['n_comp'])} connected components")
+    elif is_solid and t["open"] > 0:
+        out.add(302, label, f"{int(t['open'])} edges with one face")
+    elif is_solid and t["wrong"]:
         vol = float(t["vol"])
         out.add(405, label, f"signed volume {vol:.3f}: normals point "
                 f"{'inwards' if shell_index == 0 else 'outwards'}")
@@ -90,7 +102,8 @@ def _topology(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, n_sh: int) -> dict
     """
     if len(f) == 0:
         z = np.zeros(n_sh, np.int64)
-        return {"n_comp": z, "open": z, "many": z, "nm": z > 0, "n307": z, "vol": z * 0.0}
+        return {"n_comp": z, "open": z, "many": z, "pinch": z > 0, "pinch_closed": z > 0,
+                "n307": z, "vol": z * 0.0}
     n = len(pts) + 1
     nodes, node_of = np.unique(fs[:, None] * n + f, return_inverse=True)
     node_shell = nodes // n
@@ -106,12 +119,12 @@ def _topology(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, n_sh: int) -> dict
     n_comp = np.bincount(node_shell[comp == np.arange(len(nodes))], minlength=n_sh)
     n_open = np.bincount(edge_shell, cnt == 1, n_sh).astype(np.int64)
     many = np.bincount(edge_shell, cnt > 2, n_sh).astype(np.int64)
-    nm = (many > 0) | _non_manifold_shells(fn, edges, inv, node_shell, n_sh)
+    pinch, pinch_closed = _non_manifold_shells(fn, edges, inv, cnt, node_shell, n_sh)
     fwd = np.bincount(inv, weights=(e[:, 0] == lo).astype(np.int64), minlength=len(uniq))
     n307 = np.bincount(edge_shell, (cnt == 2) & (fwd != 1), n_sh).astype(np.int64)
     vol = _signed_volumes(pts, f, fs, n_sh)
-    return {"n_comp": n_comp, "open": n_open, "many": many, "nm": nm, "n307": n307,
-            "vol": vol}
+    return {"n_comp": n_comp, "open": n_open, "many": many, "pinch": pinch,
+            "pinch_closed": pinch_closed, "n307": n307, "vol": vol}
 
 
 def _signed_volumes(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, n_sh: int) -> np.ndarray:
@@ -123,9 +136,10 @@ def _signed_volumes(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, n_sh: int) -
     return np.bincount(fs, np.einsum("ij,ij->i", a - mf, cross(b - mf, c - mf)), n_sh) / 6
 
 
-def _non_manifold_shells(f: np.ndarray, edges: np.ndarray, inv: np.ndarray,
-                         node_shell: np.ndarray, n_sh: int) -> np.ndarray:
-    """Per shell, whether some vertex has incident faces forming more than one fan.
+def _non_manifold_shells(f: np.ndarray, edges: np.ndarray, inv: np.ndarray, cnt: np.ndarray,
+                         node_shell: np.ndarray, n_sh: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per shell, whether some vertex has incident faces forming more than one fan, and
+    whether one of those fans is closed (``cnt``: faces per edge).
 
     The link of vertex v in face (v, a, b) is the edge (v,a)-(v,b); fans are the components of
     that link graph. A node (v, a) is the undirected mesh edge v-a seen from v, so it is
@@ -141,5 +155,14 @@ def _non_manifold_shells(f: np.ndarray, edges: np.ndarray, inv: np.ndarray,
     used[node_a] = used[node_b] = True
     roots = np.flatnonzero(used & (lab == np.arange(len(lab))))
     owner = edges.reshape(-1)[roots]
-    multi = np.flatnonzero(np.bincount(owner, minlength=len(node_shell)) > 1)
-    return np.bincount(node_shell[multi], minlength=n_sh) > 0
+    n_fans = np.bincount(owner, minlength=len(node_shell))
+    multi = np.flatnonzero(n_fans > 1)
+    # a fan is closed (a whole disk round its vertex) when each of its edges has two faces
+    open_node = used & (np.repeat(cnt, 2) < 2)
+    fan_open = np.zeros(len(lab), bool)
+    fan_open[lab[open_node]] = True
+    closed_fan_at = np.zeros(len(node_shell), bool)
+    closed_fan_at[owner[~fan_open[roots]]] = True
+    any_multi = np.bincount(node_shell[multi], minlength=n_sh) > 0
+    with_closed = np.bincount(node_shell[multi[closed_fan_at[multi]]], minlength=n_sh) > 0
+    return any_multi, with_closed
