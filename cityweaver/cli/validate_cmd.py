@@ -71,9 +71,9 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
     """Validate the LoD2 buildings of INPUT (CityJSON 1.1/2.0, CityJSONSeq, `-`, CityGML).
 
     Every Building / BuildingPart geometry of LoD ≥ 2 gets val3dity's checks (codes 101-405,
-    902, at val3dity's tolerances), the LoD2.0 findings 1001 (facade tilted more than
-    --tilt-tol), 1002 (surface beyond the footprint by more than --protrusion-tol), warning
-    1003 (no roof), and its BMQI.
+    902, at val3dity's tolerances; 601 between a building's solids), the LoD2.0 findings 1001
+    (facade tilted more than --tilt-tol), 1002 (surface beyond the footprint by more than
+    --protrusion-tol), warning 1003 (no roof), and its BMQI.
 
     \b
     Examples:

@@ -8,11 +8,11 @@ polygon passed the others, and a shell with polygon errors is not tested as a sh
 Points merge, polygons triangulate (constrained Delaunay) and shells are judged as val3dity
 2.6.0's code does; the README lists where this module differs on purpose.
 
-Implemented: 101 102 104 201 202 203 204 205 206 207 208 301 302 303 305 307 405 902. 103
-RING_NOT_CLOSED is a GML notion: CityJSON rings are closed implicitly and the CityGML importer
-drops the repeated closing point, so an unclosed GML ring cannot be told apart after reading;
-it is reported as not checked. Not implemented (reported as such, never as "valid"): see
-NOT_IMPLEMENTED.
+Implemented: 101 102 104 201 202 203 204 205 206 207 208 301 302 303 305 307 405 902 (601 is
+per building, in quality.overlap). 103 RING_NOT_CLOSED is a GML notion: CityJSON rings are
+closed implicitly and the CityGML importer drops the repeated closing point, so an unclosed
+GML ring cannot be told apart after reading; it is reported as not checked. Not implemented
+(reported as such, never as "valid"): see NOT_IMPLEMENTED.
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from cityweaver.geometry.snapping import snap_first
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES, SurfaceSet, flatten_each
 from cityweaver.quality.polygons import polygon_checks
 from cityweaver.quality.records import (
+    BUILDING_CODES,
     DESCRIPTIONS,
     IMPLEMENTED,
     NOT_IMPLEMENTED,
@@ -175,5 +176,6 @@ def _reuse(out: GeometryCheck, done: GeometryCheck, ss: SurfaceSet, gtype: str) 
     return ~ok
 
 
-__all__ = ["DESCRIPTIONS", "IMPLEMENTED", "NOT_IMPLEMENTED", "PLANARITY_D2P_TOL",
-           "PLANARITY_N_TOL", "GeometryCheck", "check_geometries", "check_geometry"]
+__all__ = ["BUILDING_CODES", "DESCRIPTIONS", "IMPLEMENTED", "NOT_IMPLEMENTED",
+           "PLANARITY_D2P_TOL", "PLANARITY_N_TOL", "GeometryCheck", "check_geometries",
+           "check_geometry"]

@@ -32,7 +32,8 @@ DESCRIPTIONS = {
 }
 IMPLEMENTED = [101, 102, 104, 201, 202, 203, 204, 205, 206, 207, 208, 301, 302, 303, 305, 307,
                405, 902]
-NOT_IMPLEMENTED = [103, 306, 401, 402, 403, 404, 501, 502, 503, 601]
+BUILDING_CODES = [601]  # checked per building, over its geometries (quality.overlap)
+NOT_IMPLEMENTED = [103, 306, 401, 402, 403, 404, 501, 502, 503]
 
 
 @dataclass

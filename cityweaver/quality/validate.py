@@ -2,7 +2,8 @@
 
 For every Building / BuildingPart geometry of LoD ≥ ``min_lod`` (surfaces and solids):
 
-- the val3dity checks of :mod:`cityweaver.quality.checks` (codes 1xx-4xx, 902),
+- the val3dity checks of :mod:`cityweaver.quality.checks` (codes 1xx-4xx, 902) and 601
+  between the building's solids (:mod:`cityweaver.quality.overlap`),
 - LoD2.0 findings, each with the object, geometry index, surface index and measured value:
   1001 LOD2_FACADE_TILTED (a facade — WallSurface, or a facade by the semantics-free
   classification — more than ``tilt_tol`` degrees from vertical), 1002 LOD2_OUTSIDE_FOOTPRINT
@@ -44,7 +45,9 @@ from cityweaver.geometry.mesh import (
 from cityweaver.geometry.surfaces import MESH_TYPES, SurfaceSet
 from cityweaver.quality import bmqi
 from cityweaver.quality.checks import check_geometries
+from cityweaver.quality.overlap import part_overlaps
 from cityweaver.quality.records import (
+    BUILDING_CODES,
     DESCRIPTIONS,
     IMPLEMENTED,
     NOT_IMPLEMENTED,
@@ -82,7 +85,8 @@ class FeatureReport:
         return sorted({e["code"] for e in self.errors})
 
     def object_codes(self, oid: str) -> list[int]:
-        return sorted({e["code"] for e in self.errors if e.get("object") == oid})
+        return sorted({e["code"] for e in self.errors if e.get("object") == oid
+                       or (e.get("other") or {}).get("object") == oid})
 
     def as_dict(self) -> dict[str, Any]:
         out = {"id": self.id, "type": self.type, "validity": self.validity,
@@ -270,9 +274,10 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
           _poly_types(features[todo[i]], oid, gi, g, checks[todo[i]][(oid, gi)], meshes[i]),
           int(bounds[i])) for i, oid, gi, g in lod2], outside, tilt_tol, protrusion_tol)
     out: list[FeatureReport | None] = [None] * len(features)
+    overlaps = part_overlaps([geoms[k] for k in todo], [checks[k] for k in todo])
     reports = [_feature_report(features[k], geoms[k], checks[k], meshes[i],
-                               scores[i] if meshes[i] is not None else None) for i, k in
-               enumerate(todo)]
+                               scores[i] if meshes[i] is not None else None, overlaps[i])
+               for i, k in enumerate(todo)]
     for (i, oid, gi, _), meas in zip(lod2, measures, strict=True):
         reports[i].measures[(oid, gi)] = meas
     for i, k in enumerate(todo):
@@ -282,18 +287,23 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
 
 def _feature_report(feature: Any, geoms: list[tuple[str, int, dict]],
                     checks: dict[tuple[str, int], GeometryCheck], mesh: Any,
-                    score: bmqi.BMQIResult | None) -> FeatureReport:
-    """One building's report from its checked geometries (LoD2 findings included), mesh and
-    BMQI."""
+                    score: bmqi.BMQIResult | None,
+                    overlaps: list[dict] | None = None) -> FeatureReport:
+    """One building's report from its checked geometries (LoD2 findings included), mesh,
+    BMQI and 601 errors."""
     rep = FeatureReport(feature.id, feature.root.get("type", "Building"))
     rep.bmqi = score
+    overlapping = {(o["object"], o["geometry"]) for o in overlaps or []} | {
+        (o["other"]["object"], o["other"]["geometry"]) for o in overlaps or []}
     for oid, gi, g in geoms:
         chk = checks[(oid, gi)]
         for e in chk.errors:
             e["object"], e["geometry"] = oid, gi
         rep.errors += chk.errors
         rep.primitives.append({"object": oid, "geometry": gi, "type": g.get("type", ""),
-                               "lod": str(g.get("lod")), "validity": not chk.errors})
+                               "lod": str(g.get("lod")),
+                               "validity": not chk.errors and (oid, gi) not in overlapping})
+    rep.errors += overlaps or []
     if mesh is not None and len(mesh.faces) and not (mesh.face_type == SURFACE_ROOF).any():
         rep.warnings.append({"code": 1003, "description": LOD2_DESCRIPTIONS[1003], "id": "",
                              "info": "LoD2 geometry without any roof surface (a box?)"})
@@ -335,7 +345,7 @@ def build_report(reports: list[FeatureReport], params: dict[str, Any], skipped: 
         "errors_overview": [{"code": c, "description": DESCRIPTIONS_ALL[c], "count": n}
                             for c, n in sorted(Counter(e["code"] for r in reports
                                                        for e in r.errors).items())],
-        "checked_codes": IMPLEMENTED + sorted(LOD2_DESCRIPTIONS),
+        "checked_codes": IMPLEMENTED + BUILDING_CODES + sorted(LOD2_DESCRIPTIONS),
         "not_checked": [{"code": c, "description": DESCRIPTIONS[c],
                          "note": ("rings are read closed (CityJSON implicitly; the CityGML "
                                   "importer drops the closing point)" if c == 103 else

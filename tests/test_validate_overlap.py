@@ -1,0 +1,136 @@
+"""601 BUILDINGPARTS_OVERLAP: val3dity's own cases, and the shared volume against shapely."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from cityweaver.quality.overlap import OVERLAP_VOLUME_TOL, overlap_volumes
+
+
+def _validate(path, tmp_path, *args):
+    report = tmp_path / "r.json"
+    subprocess.run([sys.executable, "-m", "cityweaver", "validate", str(path), "--report",
+                    str(report), "-q", "--fail-on", "never", *args], check=True)
+    return json.loads(report.read_text())
+
+
+def _pairs(rep):
+    return {tuple(sorted(e["id"].split("&&"))) for f in rep["features"] for e in f["errors"]
+            if e["code"] == 601}
+
+
+def test_val3dity_601_cases(corpus, tmp_path):
+    """val3dity's test_geometry_specific/601 (two parts overlapping by 50 units, LoD1),
+    601_1 (six Den Haag parts overlapping by < 1 cm: invalid at the default, no tolerance)
+    and test_cityjson/several_lods_* (two LoD1.3 solids of one part overlap)."""
+    root = corpus / "invalid" / "val3dity"
+    rep = _validate(root / "test_geometry_specific" / "601.json", tmp_path, "--min-lod", "1")
+    assert _pairs(rep) == {("elvisisstillalive-1|geom=0", "elvisisstillalive-2|geom=0")}
+    assert not rep["features"][0]["validity"]
+    rep = _validate(root / "test_geometry_specific" / "601_1.json", tmp_path)
+    assert len(_pairs(rep)) == 5
+    assert all(p["validity"] is False for p in rep["features"][0]["primitives"]
+               if any(p["object"] in e["id"] for e in rep["features"][0]["errors"]))
+    vols = [e["value"] for e in rep["features"][0]["errors"] if e["code"] == 601]
+    assert max(vols) < 0.02 and min(vols) > OVERLAP_VOLUME_TOL  # millimetres deep
+    assert 601 in rep["checked_codes"]
+    assert 601 not in [c["code"] for c in rep["not_checked"]]
+    rep = _validate(root / "test_cityjson" / "several_lods_invalid.json", tmp_path,
+                    "--min-lod", "1")
+    assert {c for f in rep["features"] for e in f["errors"] for c in [e["code"]]} == {601}
+    rep = _validate(root / "test_cityjson" / "several_lods_valid.json", tmp_path,
+                    "--min-lod", "1")
+    assert rep["validity"]
+
+
+def _prism(poly: shapely.Polygon, z0: float, z1: float) -> np.ndarray:
+    """Outward-oriented triangles (m, 3, 3) of a convex polygon extruded from z0 to z1."""
+    xy = np.asarray(shapely.geometry.polygon.orient(poly, 1).exterior.coords)[:-1]
+    n = len(xy)
+    lo = np.c_[xy, np.full(n, z0)]
+    hi = np.c_[xy, np.full(n, z1)]
+    tri = [[lo[0], lo[i + 1], lo[i]] for i in range(1, n - 1)]       # bottom, facing down
+    tri += [[hi[0], hi[i], hi[i + 1]] for i in range(1, n - 1)]      # top, facing up
+    for i in range(n):
+        j = (i + 1) % n
+        tri += [[lo[i], lo[j], hi[j]], [lo[i], hi[j], hi[i]]]         # walls, outwards
+    return np.asarray(tri)
+
+
+coord = st.floats(-5, 5, allow_nan=False).map(lambda v: round(v, 3))  # a millimetre grid
+
+
+@st.composite
+def convex_prism(draw):
+    pts = draw(st.lists(st.tuples(coord, coord), min_size=3, max_size=8))
+    hull = shapely.MultiPoint(pts).convex_hull
+    if not isinstance(hull, shapely.Polygon) or hull.area < 1e-3:
+        hull = shapely.box(0, 0, 1, 1)
+    z0 = draw(coord)
+    z1 = z0 + draw(st.floats(0.01, 5).map(lambda v: round(v, 3)))
+    return hull, z0, z1
+
+
+@settings(max_examples=150, deadline=None)
+@given(convex_prism(), convex_prism(), st.sampled_from([0.0, 360000.0]))
+def test_shared_volume_of_prisms_equals_shapely(a, b, offset):
+    """The shared volume of two prisms (any convex footprints, any heights, touching or not,
+    at small or at UTM-sized coordinates) is the area of the footprints' intersection times
+    the overlap of the height ranges."""
+    (pa, a0, a1), (pb, b0, b1) = a, b
+    expect = pa.intersection(pb).area * max(0.0, min(a1, b1) - max(a0, b0))
+    shift = np.array([offset, offset, 0.0])
+    got = overlap_volumes([_prism(pa, a0, a1) + shift, _prism(pb, b0, b1) + shift],
+                          [(0, 1), (1, 0)])
+    assert got == pytest.approx([expect, expect], abs=1e-6)
+
+
+def test_touching_and_stacked_parts_share_nothing():
+    """Parts sharing a wall, a part standing on another, a part sharing a corner: 0 (no
+    tolerance needed); a part 1 mm into its neighbour over 1 m × 3 m: 0.003 m³."""
+    a = _prism(shapely.box(0, 0, 10, 5), 0, 3)
+    cases = {"wall": _prism(shapely.box(10, 0, 20, 5), 0, 3),
+             "stacked": _prism(shapely.box(2, 1, 8, 4), 3, 6),
+             "corner": _prism(shapely.box(10, 5, 12, 7), 0, 3),
+             "into": _prism(shapely.box(9.999, 1, 20, 2), 0, 3)}
+    off = np.array([364000.0, 5646000.0, 50.0])
+    vols = overlap_volumes([a + off] + [c + off for c in cases.values()],
+                           [(0, k + 1) for k in range(len(cases))])
+    assert np.all(np.abs(vols[:3]) <= OVERLAP_VOLUME_TOL)
+    assert vols[3] == pytest.approx(0.003, rel=1e-6)
+
+
+@pytest.mark.xfail(strict=True, reason="issue 21, generation side (open): `generate` does not "
+                   "yet keep each part's footprint inside its input footprint; parts "
+                   "UUID_f5d4cc46… and GUID_…95386104 overlap in the LoD2.0 output only "
+                   "(val3dity 2.6.0 reports the same 601)")
+def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path):
+    """Issue 21: NRW tile 357_5639 (28 BuildingParts; two of its parts overlap in the LoD2
+    ground truth, 601, as val3dity finds too): the procedural LoD2.0 solids `generate` writes
+    beside the input have no 601 that the input's LoD2 solids of the same parts do not have."""
+    src = tmp_path / "in.city.json"
+    out = tmp_path / "gen.city.json"
+    def run(*a):
+        return subprocess.run([sys.executable, "-m", "cityweaver", *a], check=True,
+                              capture_output=True)
+    run("import", str(corpus / "citygml-de/nrw/LoD2_32_357_5639_1_NW.gml"), "-o", str(src))
+    run("generate", str(src), "--method", "procedural", "-o", str(out))
+    rep = _validate(out, tmp_path)
+    by_lod: dict[str, set] = {"2": set(), "2.0": set()}
+    lods = {(p["object"], p["geometry"]): p["lod"] for f in rep["features"]
+            for p in f["primitives"]}
+    for f in rep["features"]:
+        for e in f["errors"]:
+            if e["code"] == 601:
+                lod = lods[(e["object"], e["geometry"])]
+                by_lod[lod].add(tuple(sorted((e["object"], e["other"]["object"]))))
+    assert by_lod["2"], "the input's overlapping parts are found"
+    assert by_lod["2.0"] <= by_lod["2"], by_lod["2.0"] - by_lod["2"]
