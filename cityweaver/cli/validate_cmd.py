@@ -9,11 +9,13 @@ from collections import Counter
 from typing import Any
 
 import click
+import orjson
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors, quiet_option
 from cityweaver.io.atomic import atomic_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
+from cityweaver.io.jsonable import jsonable
 from cityweaver.quality import bmqi
 from cityweaver.quality.annotate import annotate_feature
 from cityweaver.quality.validate import build_report, parameters, validate_stream
@@ -46,6 +48,17 @@ def summary_lines(report: dict[str, Any], seconds: float, worst: int = 5) -> lis
     rate = ov["total"] / seconds if seconds > 0 else 0.0
     lines.append(f"done in {seconds:.1f} s ({rate:.0f} buildings/s)")
     return lines
+
+
+def _dumps(report: dict[str, Any]) -> str:
+    """The report as JSON text: orjson (a sixth of json's time on a large report; NaN
+    becomes null, as JSON requires), json of :func:`jsonable` where orjson cannot encode a
+    value."""
+    try:
+        return orjson.dumps(report, option=orjson.OPT_INDENT_2 | orjson.OPT_SERIALIZE_NUMPY
+                            | orjson.OPT_NON_STR_KEYS).decode("utf-8")
+    except TypeError:
+        return json.dumps(jsonable(report), ensure_ascii=False, indent=1)
 
 
 @click.command("validate")
@@ -114,7 +127,7 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
                           input_)
     if report_path:
         with atomic_output(report_path, "w") as fh:
-            json.dump(report, fh, ensure_ascii=False, indent=1)
+            fh.write(_dumps(report))
     if not quiet:
         for line in summary_lines(report, time.perf_counter() - start):
             click.echo(f"cityweaver validate: {line}", err=True)

@@ -32,7 +32,7 @@ faces. Calibration: ``bench/bmqi_calibration.py``.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
@@ -82,7 +82,9 @@ class BMQIResult:
     s_geom: float
 
     def as_dict(self) -> dict[str, float]:
-        return asdict(self)
+        # what dataclasses.asdict gives, without its deep copy (a report has one per building)
+        return {"bmqi": self.bmqi, "r_aa": self.r_aa, "r_fv": self.r_fv, "r_oe": self.r_oe,
+                "s_adj": self.s_adj, "s_smo": self.s_smo, "s_geom": self.s_geom}
 
 
 @dataclass
@@ -253,8 +255,42 @@ def outside_distances(xy: np.ndarray, which: np.ndarray, fps: list[BaseGeometry 
     inside = shapely.intersects_xy(g, xy[sel, 0], xy[sel, 1])
     far = sel[~inside]
     if len(far):
-        out[far] = shapely.distance(g[~inside], shapely.points(xy[far]))
+        out[far] = _boundary_distances(xy[far], which[far], geoms)
     return out
+
+
+def _boundary_distances(xy: np.ndarray, which: np.ndarray, geoms: np.ndarray) -> np.ndarray:
+    """Distance of each point to the boundary of its footprint ``geoms[which]`` (for points
+    outside it, its distance to the footprint), in numpy over (point, boundary segment)
+    pairs of the same footprint: what shapely.distance gives, without a Point per point."""
+    used = np.unique(which)
+    # boundary(...) of a (Multi)Polygon is a (Multi)LineString: segments join consecutive
+    # coordinates of the same part
+    parts = shapely.get_parts(shapely.boundary(geoms[used]), return_index=True)
+    pcoords, pidx = shapely.get_coordinates(parts[0], return_index=True)
+    fp_of_part = parts[1][pidx]
+    same = pidx[1:] == pidx[:-1]
+    a, b = pcoords[:-1][same], pcoords[1:][same]
+    seg_fp = used[fp_of_part[:-1][same]]
+    order = np.argsort(seg_fp, kind="stable")
+    a, b, seg_fp = a[order], b[order], seg_fp[order]
+    lo = np.searchsorted(seg_fp, which, "left")
+    cnt = np.searchsorted(seg_fp, which, "right") - lo
+    pt = np.repeat(np.arange(len(xy)), cnt)
+    sg = np.repeat(lo - np.cumsum(cnt) + cnt, cnt) + np.arange(cnt.sum())
+    ab = b[sg] - a[sg]
+    ap = xy[pt] - a[sg]
+    t = np.clip(np.einsum("ij,ij->i", ap, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
+                                                          1e-300), 0.0, 1.0)
+    d = ap - t[:, None] * ab
+    d2 = np.einsum("ij,ij->i", d, d)
+    best = np.full(len(xy), np.inf)
+    np.minimum.at(best, pt, d2)
+    best = np.sqrt(best)
+    odd = np.flatnonzero(~np.isfinite(best))  # a footprint without polygon boundary segments
+    if len(odd):
+        best[odd] = shapely.distance(geoms[which[odd]], shapely.points(xy[odd]))
+    return best
 
 
 def _r_oe(m: _Meshes, fps: list[BaseGeometry | None]) -> np.ndarray:

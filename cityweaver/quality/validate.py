@@ -38,6 +38,7 @@ from cityweaver.geometry.footprint import footprints
 from cityweaver.geometry.mesh import (
     BUILDING_TYPES,
     SNAP_TOLERANCE,
+    BuildingMesh,
     feature_geometries,
     mesh_from_triangles,
     snap_groups,
@@ -109,20 +110,28 @@ def validated_geometries(feature: Any, min_lod: float = 2) -> list[tuple[str, in
 
 
 def _poly_types(feature: Any, oid: str, gi: int, geom: dict, chk: GeometryCheck,
-                mesh: Any) -> np.ndarray:
-    """Surface type per polygon: semantics, else the mesh classification of that geometry."""
+                mesh: Any, cache: dict[int, np.ndarray] | None = None) -> np.ndarray:
+    """Surface type per polygon: semantics, else the mesh classification of that geometry.
+
+    ``cache`` (triangles' id → classification) gives a geometry with the very same rings as
+    one classified before (Vienna's MultiSurface and Solid of one LoD) that classification."""
     ptype = chk.surfaces.poly_type.copy()
     if (ptype >= 0).all():
         return ptype
-    if mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries, strict=True):
+    mp = chk.mesh_parts
+    key = id(mp["faces"]) if mp is not None else None
+    if cache is not None and key in cache:
+        guess = cache[key]
+    elif mesh is not None and (oid, gi) in zip(mesh.objects, mesh.geometries, strict=True):
         k = list(zip(mesh.objects, mesh.geometries, strict=True)).index((oid, gi))
         guess = mesh.poly_type[mesh.poly_object == k]
-    elif chk.mesh_parts is not None:
-        mp = chk.mesh_parts
+    elif mp is not None:
         guess = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"],
                                     mp["rings"]).poly_type
     else:
         guess = mesh_from_geometry(geom, feature.vertices).poly_type
+    if cache is not None and key is not None:
+        cache[key] = guess
     if len(guess) == len(ptype):
         ptype[ptype < 0] = guess[ptype < 0]
     return ptype
@@ -186,6 +195,7 @@ def _building_meshes(features: list[Any], min_lod: float,
     every multi-part building of the batch in one :func:`snap_groups` call)."""
     out: list[Any] = [None] * len(features)
     multi: list[tuple[int, list[dict[str, Any]]]] = []
+    single: list[tuple[int, dict[str, Any], list[tuple[str, int]]]] = []
     for k, (feature, chk) in enumerate(zip(features, checks, strict=True)):
         picked = feature_geometries(feature, min_lod)
         found = [chk[g].mesh_parts if g in chk else None for g in picked]
@@ -196,9 +206,8 @@ def _building_meshes(features: list[Any], min_lod: float,
         if len(parts) > 1:
             multi.append((k, parts))
             continue
-        mp = parts[0]
-        out[k] = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], mp["rings"])
-        out[k].objects, out[k].geometries = [g[0] for g in picked], [g[1] for g in picked]
+        single.append((k, parts[0], picked))
+    _single_meshes(single, out)
     if not multi:
         return out
     n_v = [sum(len(p["vertices"]) for p in parts) for _, parts in multi]
@@ -215,6 +224,32 @@ def _building_meshes(features: list[Any], min_lod: float,
         picked = feature_geometries(features[k], min_lod)
         out[k].objects, out[k].geometries = [g[0] for g in picked], [g[1] for g in picked]
     return out
+
+
+def _single_meshes(single: list[tuple[int, dict[str, Any], list[tuple[str, int]]]],
+                   out: list[Any]) -> None:
+    """:func:`mesh_from_triangles` of every one-geometry building, its degenerate-triangle
+    test done once for all of them; buildings whose surfaces lack semantics are classified
+    one by one (that needs the mesh)."""
+    if not single:
+        return
+    faces = np.concatenate([mp["faces"] for _, mp, _ in single]).reshape(-1, 3)
+    keep = ~((faces[:, 0] == faces[:, 1]) | (faces[:, 1] == faces[:, 2])
+             | (faces[:, 0] == faces[:, 2]))
+    bounds = np.cumsum([0] + [len(mp["faces"]) for _, mp, _ in single]).tolist()
+    typed = [bool((mp["rings"].poly_type >= 0).all()) for _, mp, _ in single]
+    for j, (k, mp, picked) in enumerate(single):
+        rings = mp["rings"]
+        if typed[j] and rings.n_polys:
+            sel = keep[bounds[j]:bounds[j + 1]]
+            f, fp = mp["faces"][sel], mp["face_poly"][sel]
+            ptype = rings.poly_type.astype(np.int8)
+            out[k] = BuildingMesh(vertices=mp["vertices"], faces=f, face_type=ptype[fp],
+                                  face_poly=fp, semantic=True, surfaces=rings, poly_type=ptype,
+                                  poly_object=np.zeros(rings.n_polys, np.int64))
+        else:
+            out[k] = mesh_from_triangles(mp["vertices"], mp["faces"], mp["face_poly"], rings)
+        out[k].objects, out[k].geometries = [g[0] for g in picked], [g[1] for g in picked]
 
 
 def _combined_mesh(parts: list[dict[str, Any]], merged: np.ndarray, remap: np.ndarray) -> Any:
@@ -269,10 +304,20 @@ def validate_features(features: list[Any], tilt_tol: float = 1.0, protrusion_tol
     bounds = np.cumsum([0] + [len(x) for x in xy])
     lod2 = [(i, oid, gi, g) for i, k in enumerate(todo) for oid, gi, g in geoms[k]
             if checks[k][(oid, gi)].normals is not None and lod_value(g.get("lod")) >= 2]
+    # the geometries in a building's mesh first, so that same-ring twins reuse their types
+    picked = [set(zip(m.objects, m.geometries, strict=True)) if m is not None else set()
+              for m in meshes]
+    order = sorted(range(len(lod2)), key=lambda j: (lod2[j][0], (lod2[j][1], lod2[j][2])
+                                                    not in picked[lod2[j][0]]))
+    cache: dict[int, np.ndarray] = {}
+    types: dict[int, np.ndarray] = {}
+    for j in order:
+        i, oid, gi, g = lod2[j]
+        types[j] = _poly_types(features[todo[i]], oid, gi, g, checks[todo[i]][(oid, gi)],
+                               meshes[i], cache)
     measures = _lod2_findings(
-        [(checks[todo[i]][(oid, gi)], g.get("type", ""),
-          _poly_types(features[todo[i]], oid, gi, g, checks[todo[i]][(oid, gi)], meshes[i]),
-          int(bounds[i])) for i, oid, gi, g in lod2], outside, tilt_tol, protrusion_tol)
+        [(checks[todo[i]][(oid, gi)], g.get("type", ""), types[j], int(bounds[i]))
+         for j, (i, oid, gi, g) in enumerate(lod2)], outside, tilt_tol, protrusion_tol)
     out: list[FeatureReport | None] = [None] * len(features)
     overlaps = part_overlaps([geoms[k] for k in todo], [checks[k] for k in todo])
     reports = [_feature_report(features[k], geoms[k], checks[k], meshes[i],
@@ -310,7 +355,7 @@ def _feature_report(feature: Any, geoms: list[tuple[str, int, dict]],
     return rep
 
 
-BATCH = 256  # buildings validated together by validate_stream (check_geometries batch)
+BATCH = 1024  # buildings validated together by validate_stream (check_geometries batch)
 
 
 def validate_stream(stream: Iterable[Any], tilt_tol: float = 1.0, protrusion_tol: float = 0.1,
