@@ -320,6 +320,24 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     assert "validate" in shell["invalid_geometry_check"]
 
 
+def test_overlapping_parts_are_not_fatal_in_shell_mode(corpus) -> None:
+    """601 (two BuildingParts overlapping, by millimetres in Vienna's data) does not skip a
+    building in the default ``shell`` mode, whose fatal codes are the shell and solid errors
+    3xx-4xx only; ``strict`` still skips it."""
+    from cityweaver.data.samples import fatal_codes, validation_codes
+    from cityweaver.io.inputs import open_buildings
+    from cityweaver.quality.validate import validate_features
+
+    assert fatal_codes([102, 204, 302, 303, 405, 601, 1001], "shell") == [302, 303, 405]
+    assert fatal_codes([601], "strict") == [601] and fatal_codes([601], "minimal") == []
+    feats = list(open_buildings([corpus / "cityjson/vienna/vienna.jsonl"]))
+    only_601 = [f for f, r in zip(feats, validate_features(feats), strict=True)
+                if r is not None and {c for c in r.codes if c < 1000} == {601}]
+    assert len(only_601) >= 5
+    codes = validation_codes(only_601[0])  # what the dataset build asks, one building
+    assert 601 in codes and fatal_codes(codes, "shell") == []
+
+
 def test_face_cap_follows_the_model_context(samples) -> None:
     """The triangle cap is what the model's context holds (BOS + 9 a triangle + SEP + EOS),
     counted on the triangles the tokenizer keeps; --max-faces can only lower it."""

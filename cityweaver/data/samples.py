@@ -98,12 +98,14 @@ def validation_codes(feature: Feature) -> list[int]:
 def fatal_codes(codes: list[int], mode: str) -> list[int]:
     """The codes that make a building unusable: ``strict`` all; ``shell`` shell and solid
     errors (3xx-4xx: not closed, non-manifold, wrongly oriented, self-intersecting, ...) and
-    not ring or polygon defects (1xx-2xx), which meshing absorbs, nor LoD2.0 findings (10xx),
-    which are about quality rather than validity; ``minimal`` none."""
+    not ring or polygon defects (1xx-2xx), which meshing absorbs, nor 601 (two BuildingParts
+    overlapping, by millimetres in Vienna's and NRW's data: each part's solid is still
+    closed), nor LoD2.0 findings (10xx), which are about quality rather than validity;
+    ``minimal`` none."""
     if mode == "strict":
         return codes
     if mode == "shell":
-        return [c for c in codes if 300 <= c < 1000]
+        return [c for c in codes if 300 <= c < 500]
     return []
 
 
