@@ -1,3 +1,3 @@
-from cityweaver.cli import main
+from cityweaver.cli import entry
 
-main()
+entry()

@@ -1,13 +1,20 @@
-"""The ``cityweaver`` command group. Each command lives in its own module of this package and
-only parses options, calls the library, and reports; the work is done in the library."""
+"""The ``cityweaver`` command line. Each command lives in its own module of this package and
+only parses options, calls the library, and reports; the work is done in the library.
+
+:func:`entry` is the console script: it answers ``cityweaver --version`` before click or numpy
+is imported, starts BLAS with one thread where the command needs no more, then runs the click
+group :data:`main` (:mod:`cityweaver.cli.group`, loaded on first use, so that importing this
+package costs nothing).
+"""
 
 from __future__ import annotations
 
 import importlib
+import os
+import sys
+from typing import Any
 
-import click
-
-from cityweaver import __version__, log
+from cityweaver import __version__
 
 # command name -> ("module:function" in this package, one-line help). A command's module (and
 # the library it imports) is loaded only when that command runs, so `cityweaver --help` and
@@ -27,40 +34,44 @@ COMMANDS = {
                  "Compare GENERATED buildings with GROUND_TRUTH (RMSE, Chamfer, BMQI)."),
 }
 
-
-class LazyGroup(click.Group):
-    """A group whose subcommands are imported on first use."""
-
-    def list_commands(self, ctx: click.Context) -> list[str]:
-        return list(COMMANDS)
-
-    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
-        entry = COMMANDS.get(cmd_name)
-        if entry is None:
-            return None
-        module, func = entry[0].split(":")
-        command: click.Command = getattr(importlib.import_module(f"cityweaver.cli.{module}"),
-                                         func)
-        return command
-
-    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
-        """The command list from :data:`COMMANDS`, without importing a single command."""
-        with formatter.section("Commands"):
-            formatter.write_dl([(name, text) for name, (_, text) in COMMANDS.items()])
+# Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which
+# costs CPU at start-up and buys nothing here (no command does large matrix products). Unless
+# the user set one of these variables, every command gets OPENBLAS_NUM_THREADS=1, and the
+# commands that do not run torch also OMP_NUM_THREADS=1 and MKL_NUM_THREADS=1; train and
+# generate keep torch's own thread choice (their --threads).
+THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+TORCH_COMMANDS = ("train", "generate")
 
 
-@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
-@click.version_option(__version__, prog_name="cityweaver")
-def main() -> None:
-    """cityweaver: PLATEAU CityGML to CityJSON, LoD2.0 validation (BMQI), generation.
+def load_command(name: str) -> Any:
+    """The click command ``name`` of :data:`COMMANDS`, its module imported now."""
+    module, func = COMMANDS[name][0].split(":")
+    return getattr(importlib.import_module(f"cityweaver.cli.{module}"), func)
 
-    \b
-    Examples:
-      cityweaver import data/samples/52350301_bldg_6697_op.gml -o osaka.city.json
-      cityweaver import plateau_city.zip --seq | cjio --suppress_msg stdin info
-      cityweaver validate osaka.city.json --report report.json
 
-    Data goes to stdout only when no -o is given; progress and summaries go to stderr.
-    Exit codes: 0 success, 1 invalid buildings / partial failure, 2 bad usage or input.
-    """
-    log.set_quiet(False)  # each run starts loud; a command's -q silences it
+def limit_threads(args: list[str], environ: Any = os.environ) -> None:
+    """One BLAS (and, outside train / generate, OpenMP) thread for the command in ``args``,
+    unless the user chose a thread count; must run before numpy is first imported."""
+    if any(v in environ for v in THREAD_VARIABLES):
+        return
+    command = next((a for a in args if not a.startswith("-")), None)
+    environ["OPENBLAS_NUM_THREADS"] = "1"
+    if command not in TORCH_COMMANDS:
+        environ["OMP_NUM_THREADS"] = environ["MKL_NUM_THREADS"] = "1"
+
+
+def entry() -> None:
+    """The ``cityweaver`` console script (and ``python -m cityweaver``)."""
+    args = sys.argv[1:]
+    if args == ["--version"]:  # what click's version option prints, without loading click
+        sys.stdout.write(f"cityweaver, version {__version__}\n")
+        return
+    limit_threads(args)
+    importlib.import_module("cityweaver.cli.group").main()
+
+
+def __getattr__(name: str) -> Any:
+    """``cityweaver.cli.main``: the click group (what tests invoke), loaded on first use."""
+    if name == "main":
+        return importlib.import_module("cityweaver.cli.group").main
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
