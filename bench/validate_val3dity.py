@@ -15,7 +15,8 @@ Each run is a fresh process of each tool, alternating: val3dity on the file, ``c
 validate`` on the file, ``cityweaver validate`` on a one-building copy of it (our start-up: the
 imports and the reading of a file, what every run pays). Both tools write their JSON report in
 every timed run. CPU time (user + sys of the child, ``os.wait4``) is what is compared, medians
-of ``--runs`` runs, because the machine may be shared: wall time is printed too.
+of ``--runs`` runs, because the machine may be shared: wall time is printed too. The package is
+byte-compiled first, as an installed one is (``bench/bytecode.py``; ``--no-compile`` not).
 
 Agreement is per geometry: every Building/BuildingPart geometry of LoD ≥ 2 that ``cityweaver
 validate`` checks is valid or invalid for each tool (val3dity's error ids name the object and
@@ -38,6 +39,8 @@ import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
+
+from bytecode import compile_package
 
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
@@ -292,7 +295,11 @@ def main() -> int:
                     help="folder for imported CityGML and the one-building copies")
     ap.add_argument("--issue-only", action="store_true", help="only issue 21's five files")
     ap.add_argument("--json", help="write every figure and difference to this JSON file")
+    ap.add_argument("--no-compile", action="store_true",
+                    help="do not byte-compile cityweaver first (see bench/bytecode.py)")
     args = ap.parse_args()
+    if not args.no_compile:
+        compile_package()
     if args.val3dity:
         exe = str(Path(args.val3dity).resolve())
         if not os.access(exe, os.X_OK):
