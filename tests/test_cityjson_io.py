@@ -71,3 +71,35 @@ def test_output_gets_the_usual_file_mode(tmp_path, corpus):
     mask = os.umask(0)
     os.umask(mask)
     assert target.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_reader_reads_what_json_reads(tmp_path):
+    """The reader parses with orjson but gives json's values: an integer beyond 64 bits stays
+    an int (orjson would make it a float), NaN is read (orjson refuses it), in a document and
+    in a CityJSONSeq line; boundaries are re-indexed per feature."""
+    big = 123456789012345678901234567890
+    building = {"type": "Building", "attributes": {"big": big, "nan": float("nan")},
+                "geometry": [{"type": "MultiSurface", "lod": "2",
+                              "boundaries": [[[7, 5, 6]], [[5, 6, 7], [7, 6, 5]]]},
+                             {"type": "MultiPoint", "lod": "1", "boundaries": [6, 7]}]}
+    doc = {"type": "CityJSON", "version": "2.0", "transform": {"scale": [1, 1, 1],
+                                                               "translate": [0, 0, 0]},
+           "CityObjects": {"b": building}, "vertices": [[k, k, k] for k in range(8)]}
+    path = tmp_path / "d.city.json"
+    path.write_text(json.dumps(doc))
+    (f,) = read_cityjson(path)
+    attrs = f.city_objects["b"]["attributes"]
+    assert attrs["big"] == big and type(attrs["big"]) is int and attrs["nan"] != attrs["nan"]
+    assert f.city_objects["b"]["geometry"][0]["boundaries"] == [[[2, 0, 1]], [[0, 1, 2],
+                                                                             [2, 1, 0]]]
+    assert f.city_objects["b"]["geometry"][1]["boundaries"] == [1, 2]
+    assert f.vertices.tolist() == [[5, 5, 5], [6, 6, 6], [7, 7, 7]]
+    header = {k: v for k, v in doc.items() if k != "CityObjects"} | {"CityObjects": {},
+                                                                      "vertices": []}
+    feature = {"type": "CityJSONFeature", "id": "b", "CityObjects": {"b": building},
+               "vertices": doc["vertices"]}
+    seq = tmp_path / "d.city.jsonl"
+    seq.write_text(json.dumps(header) + "\n" + json.dumps(feature) + "\n")
+    (g,) = read_cityjson(seq)
+    assert type(g.city_objects["b"]["attributes"]["big"]) is int
+    assert g.city_objects["b"]["geometry"] == f.city_objects["b"]["geometry"]

@@ -5,6 +5,12 @@ with all its descendants; vertices are de-quantised with ``transform`` and re-in
 feature. CityJSON 1.x is upgraded on read: the differences that matter here are the optional
 ``transform``, the CRS spelling and numeric ``lod`` values (strings in 2.0), handled below.
 CityJSONSeq is read line by line, so a sequence of any length streams in flat memory.
+
+JSON is parsed by orjson (json where orjson would read a value differently: an integer beyond
+64 bits, which it makes a float, or text json accepts and orjson refuses, such as NaN; json also
+gives the error messages), and each feature's boundaries are re-indexed through a lookup table
+of its own vertices, a C-level ``map`` per ring (Rotterdam Delfshaven, 853 buildings, CPU best
+of 5 on the shared host: 0.46-0.51 s with json and a numpy call per ring, 0.34-0.40 s so).
 """
 
 from __future__ import annotations
@@ -12,13 +18,15 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Iterator
+from itertools import chain
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+import orjson
 
 from cityweaver.errors import InputError
-from cityweaver.io.cityjson.writer import map_boundaries
+from cityweaver.io.cityjson.writer import NotPlain, map_boundaries, map_rings
 from cityweaver.io.features import Feature
 
 SUPPORTED_VERSIONS = ("1.0", "1.1", "2.0")
@@ -30,6 +38,24 @@ def epsg_from_url(url: str | None) -> int | None:
         return None
     tail = url.rstrip("/").replace("::", ":").split("/")[-1].split(":")[-1]
     return int(tail) if tail.isdigit() else None
+
+
+# every digit → "0", every other byte → " ": 20 zeros in a row are a number of 20 digits or
+# more, which orjson may read as a float where json reads an int (> 64 bits); one C-level pass
+# (a regular expression takes ten times as long on a document full of coordinates)
+_DIGITS = bytes(48 if 48 <= c <= 57 else 32 for c in range(256))
+_LONG = b"0" * 20
+
+
+def loads(text: str) -> Any:
+    """``json.loads(text)``, by orjson where it reads the same (see the module's docstring)."""
+    data = text.encode("utf-8", "surrogatepass")
+    if _LONG not in data.translate(_DIGITS):
+        try:
+            return orjson.loads(data)
+        except orjson.JSONDecodeError:
+            pass
+    return json.loads(text)
 
 
 def _collect_indices(boundaries: Any, out: list[int]) -> None:
@@ -58,23 +84,56 @@ def _lod_as_string(geometry: dict[str, Any]) -> dict[str, Any]:
     return {}
 
 
+_INT = {int}
+
+
+def _flat_indices(boundaries: Any, out: list[int]) -> None:
+    """:func:`_collect_indices`, by C-level chains where the nesting is regular lists of
+    ints (every CityJSON geometry's), else by the recursive walk; the same list either way."""
+    level = boundaries
+    try:
+        while type(level) is list and level and type(level[0]) is list:
+            level = list(chain.from_iterable(level))
+    except TypeError:  # an int beside a list: irregular
+        level = None
+    if type(level) is list and set(map(type, level)) <= _INT:
+        out.extend(level)
+    else:
+        _collect_indices(boundaries, out)
+
+
 def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray) -> Feature:
     """Copy objects, keeping only the vertices they use, re-indexed from 0."""
     used: list[int] = []
     for obj in objects.values():
         for g in obj.get("geometry", []) or []:
-            _collect_indices(g.get("boundaries"), used)
+            _flat_indices(g.get("boundaries"), used)
     uniq = np.unique(np.asarray(used, dtype=np.int64)) if used else np.zeros(0, np.int64)
-    remap = np.full(len(verts), -1, dtype=np.int64)
-    remap[uniq] = np.arange(len(uniq))
+    # the feature's own table (old index → new); a whole-document array only for boundaries
+    # the table cannot map (not plain lists of ints, or negative indices)
+    get = dict(zip(uniq.tolist(), range(len(uniq)), strict=True)).__getitem__ \
+        if not len(uniq) or uniq[0] >= 0 else None
+    remap: np.ndarray | None = None
+
+    def mapped(b: Any) -> Any:
+        nonlocal remap
+        if get is not None:
+            try:
+                return map_rings(b, get)
+            except (NotPlain, KeyError):
+                pass
+        if remap is None:
+            remap = np.full(len(verts), -1, dtype=np.int64)
+            remap[uniq] = np.arange(len(uniq))
+        return map_boundaries(b, remap)
+
     out: dict[str, dict] = {}
     for oid, obj in objects.items():
         obj = dict(obj)
         geoms = obj.get("geometry")
         if geoms:
             obj["geometry"] = [
-                {**g, "boundaries": map_boundaries(g["boundaries"], remap),
-                 **_lod_as_string(g)}
+                {**g, "boundaries": mapped(g["boundaries"]), **_lod_as_string(g)}
                 for g in geoms if g.get("type") != "GeometryInstance"
             ]
         out[oid] = obj
@@ -157,7 +216,7 @@ class CityJSONStream:
             if not line:
                 continue
             try:
-                feat = json.loads(line)
+                feat = loads(line)
             except json.JSONDecodeError as e:
                 raise InputError(f"malformed JSON in CityJSONSeq: {e.msg}", self.path,
                                  lineno) from None
@@ -199,12 +258,12 @@ def _first_json_value(fh: IO[str], path: str) -> tuple[Any, bool]:
     if not first_line:
         return None, False
     try:
-        return json.loads(first_line), True
+        return loads(first_line), True
     except json.JSONDecodeError:
         pass
     text = first_line + fh.read()
     try:
-        return json.loads(text), False
+        return loads(text), False
     except json.JSONDecodeError as e:
         raise InputError(f"malformed JSON: {e.msg}", path, e.lineno) from None
 

@@ -47,7 +47,7 @@ def crs_url(epsg: int) -> str:
     return f"https://www.opengis.net/def/crs/EPSG/0/{epsg}"
 
 
-class _NotPlain(Exception):
+class NotPlain(Exception):
     """A feature the fast path does not vouch for: it is written by the general one."""
 
 
@@ -56,15 +56,15 @@ _LISTS = {list}
 _STR = {str}
 
 
-def _map_rings(boundaries: list, get: Any) -> list:
+def map_rings(boundaries: list, get: Any) -> list:
     """:func:`map_boundaries` over nested lists of ints only, ``get`` the table's __getitem__.
 
     A ring is a handful of indices, so a C-level ``map`` over a list beats a numpy fancy
     index (three array conversions per ring); a surface's rings go in one comprehension.
-    Anything but lists of ints raises _NotPlain (the general path decides).
+    Anything but lists of ints raises NotPlain (the general path decides).
     """
     if type(boundaries) is not list:
-        raise _NotPlain
+        raise NotPlain
     if not boundaries:
         return []
     head = boundaries[0]
@@ -75,8 +75,8 @@ def _map_rings(boundaries: list, get: Any) -> list:
                 set(map(type, boundaries)) == _LISTS:  # a surface: its rings at once
             return [list(map(get, ring)) for ring in boundaries]  # a ring of lists: TypeError
     except TypeError:
-        raise _NotPlain from None
-    return [_map_rings(b, get) for b in boundaries]
+        raise NotPlain from None
+    return [map_rings(b, get) for b in boundaries]
 
 
 def _plain(value: Any) -> bool:
@@ -110,8 +110,8 @@ def _plain_except(mapping: dict[str, Any], skip: str | None) -> bool:
 def _plain_geometry(g: dict[str, Any], get: Any) -> dict[str, Any]:
     """``{**g, "boundaries": mapped}`` (key order kept) when the rest of ``g`` is plain."""
     if not _plain_except(g, "boundaries"):
-        raise _NotPlain
-    return {**g, "boundaries": _map_rings(g["boundaries"], get)}
+        raise NotPlain
+    return {**g, "boundaries": map_rings(g["boundaries"], get)}
 
 
 def _dumps(value: Any) -> str:
@@ -244,7 +244,7 @@ class CityJSONWriter:
             members = orjson.dumps(objects).decode()[1:-1]
             verts_text = orjson.dumps(uniq, option=orjson.OPT_SERIALIZE_NUMPY).decode()[1:-1]
             return members, verts_text
-        except (_NotPlain, TypeError):  # TypeError: orjson refused a value
+        except (NotPlain, TypeError):  # TypeError: orjson refused a value
             return None
 
     def _emit(self, text: str | tuple[str, str], n_objects: int, n_verts: int) -> None:
@@ -278,15 +278,15 @@ class CityJSONWriter:
 
     def _remap_plain(self, feature: Feature, get: Any) -> dict[str, Any]:
         """:meth:`_remap_objects` for the orjson path (same keys in the same order);
-        _NotPlain unless every value is :func:`_plain` (boundaries: see :func:`_map_rings`)."""
+        NotPlain unless every value is :func:`_plain` (boundaries: see :func:`map_rings`)."""
         out: dict[str, Any] = {}
         for oid, obj in feature.city_objects.items():
             if type(oid) is not str:
-                raise _NotPlain
+                raise NotPlain
             obj = dict(obj)
             geometry = obj.get("geometry")
             if not _plain_except(obj, "geometry" if geometry else None):
-                raise _NotPlain
+                raise NotPlain
             if geometry:
                 obj["geometry"] = [_plain_geometry(g, get) for g in geometry]
             out[oid] = obj
