@@ -302,11 +302,13 @@ def test_corpus_cityjson_dataset(corpus, tmp_path) -> None:
 
 
 def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
-    """Osaka 52350302 has buildings with shell errors (non-manifold vertices, 303): the default
-    ``shell`` mode skips exactly those as invalid geometry, ``minimal`` keeps them."""
+    """NRW tile 326_5726 has buildings with shell errors that repair does not mend (an open
+    shell, 302, and a non-manifold one, 303; val3dity 2.6.0 agrees): the default ``shell``
+    mode skips exactly those as invalid geometry, ``minimal`` keeps them. (Osaka 52350302,
+    used before, has none: its 303s came from the validator's earcut, issue 21.)"""
     from cityweaver.data.build import BuildOptions, build_dataset
 
-    src = [corpus / "plateau/27100_osaka-shi/52350302_bldg_6697_op.gml"]
+    src = [corpus / "citygml-de/nrw/LoD2_32_326_5726_1_NW.gml"]
     shell = build_dataset(src, tmp_path / "a", BuildOptions(progress=False))
     minimal = build_dataset(src, tmp_path / "b", BuildOptions(progress=False, validate="minimal"))
     skipped = shell["validation"]["error_codes_skipped"]
@@ -316,6 +318,24 @@ def test_validator_errors_skip_buildings(corpus, tmp_path) -> None:
     extra = shell["skipped"]["invalid_geometry"] - minimal["skipped"]["invalid_geometry"]
     assert extra > 0 and n(minimal) - n(shell) == extra
     assert "validate" in shell["invalid_geometry_check"]
+
+
+def test_overlapping_parts_are_not_fatal_in_shell_mode(corpus) -> None:
+    """601 (two BuildingParts overlapping, by millimetres in Vienna's data) does not skip a
+    building in the default ``shell`` mode, whose fatal codes are the shell and solid errors
+    3xx-4xx only; ``strict`` still skips it."""
+    from cityweaver.data.samples import fatal_codes, validation_codes
+    from cityweaver.io.inputs import open_buildings
+    from cityweaver.quality.validate import validate_features
+
+    assert fatal_codes([102, 204, 302, 303, 405, 601, 1001], "shell") == [302, 303, 405]
+    assert fatal_codes([601], "strict") == [601] and fatal_codes([601], "minimal") == []
+    feats = list(open_buildings([corpus / "cityjson/vienna/vienna.jsonl"]))
+    only_601 = [f for f, r in zip(feats, validate_features(feats), strict=True)
+                if r is not None and {c for c in r.codes if c < 1000} == {601}]
+    assert len(only_601) >= 5
+    codes = validation_codes(only_601[0])  # what the dataset build asks, one building
+    assert 601 in codes and fatal_codes(codes, "shell") == []
 
 
 def test_face_cap_follows_the_model_context(samples) -> None:
