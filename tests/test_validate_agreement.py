@@ -8,6 +8,8 @@ GUIDs.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -143,3 +145,17 @@ def test_snap_first_is_vals3ditys_rule(cells, origin, step):
     merged, idx = snap_first(p, np.zeros(len(p), np.int64), 0.001)
     want_p, want_i = _greedy(p, 0.001)
     assert np.array_equal(merged, want_p) and np.array_equal(idx, want_i)
+
+
+@pytest.mark.parametrize("name", ["roof_sliver_wall", "roof_gable_around_hole",
+                                  "roof_step_around_hole"])
+def test_roof_kernel_solids_val3dity_accepts_are_valid(name):
+    """Three solids the roof kernel (geometry.roof_solid) wrote, which val3dity 2.6.0 finds
+    VALID: the validator before val3dity's snapping and triangulation said 302 (collinear
+    vertices on the inner rings of a roof and its floor) and 303 (a thin vertical sliver wall).
+    Fixtures in tests/fixtures/, made by the kernel from primitive roofs."""
+    path = Path(__file__).parent / "fixtures" / f"{name}.city.json"
+    feats = list(open_buildings([path]))
+    results = validate_features(feats)
+    assert len(results) == 1 and results[0] is not None
+    assert results[0].primitives and results[0].errors == []
