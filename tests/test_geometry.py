@@ -204,3 +204,36 @@ def test_snap_groups_equals_one_group_at_a_time(sizes, scale, offset, seed):
         assert np.abs(g - alone[inv_alone]).max() <= SNAP_TOLERANCE * (1 + 1e-6)  # one cell
         m0, i0 = m0 + len(alone), i0 + len(g)
     assert m0 == len(merged)
+
+
+@st.composite
+def _jagged_footprints(draw):
+    """Star-shaped polygons with corners jittered by millimetres to decimetres: dents and
+    bumps on both sides of every edge, short edges, near-collinear runs."""
+    n = draw(st.integers(4, 40))
+    cx, cy = draw(st.floats(-1e5, 1e5)), draw(st.floats(-1e5, 1e5))
+    base = draw(st.floats(3, 40))
+    pts = []
+    for k in range(n):
+        r = base * (1 + draw(st.floats(-0.01, 0.01)) + draw(st.sampled_from([0, 0, 0.3, -0.2])))
+        a = 2 * math.pi * k / n
+        pts.append((cx + r * math.cos(a), cy + r * math.sin(a)))
+    poly = shapely.Polygon(pts)
+    return poly if poly.is_valid else shapely.convex_hull(poly)
+
+
+@given(_jagged_footprints(), st.sampled_from([0.01, 0.05, 0.2]))
+@settings(max_examples=300, deadline=None)
+def test_cleaned_footprints_stay_inside_their_input(poly, tol):
+    """clean_footprint only cuts area off (issue 21: parts sharing a wall must not overlap in
+    the generated solids): the result is valid, inside the input, and loses at most a strip of
+    tol (or MIN_EDGE on short edges) along the outline."""
+    from cityweaver.geometry.footprint import MIN_EDGE, FootprintError, clean_footprint
+
+    try:
+        out = clean_footprint(poly, tol=tol)
+    except FootprintError:
+        return
+    assert out.is_valid and out.exterior.is_ccw
+    assert out.difference(poly).area <= 1e-9 * poly.area
+    assert poly.area - out.area <= max(tol, MIN_EDGE) * poly.length

@@ -7,14 +7,14 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from shapely.geometry import Polygon, box
 from shapely.geometry.polygon import orient
 
 from cityweaver.generate.baselines import choose_shape, lod1_shell, procedural_shell
 from cityweaver.generate.options import RoofParams
-from cityweaver.geometry.footprint import FootprintError, clean_footprint
+from cityweaver.geometry.footprint import MIN_EDGE, FootprintError, clean_footprint
 from cityweaver.geometry.shell import compact, is_closed, shell_from_triangles, solid_geometry
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
 from cityweaver.io.cityjson import write_stream
@@ -134,6 +134,10 @@ def orthogonal_non_convex_footprints(draw) -> Polygon:
         poly = poly.difference(cut)
     if not isinstance(poly, Polygon) or poly.interiors:
         poly = Polygon([(0, 0), (10, 0), (10, 4), (4, 4), (4, 10), (0, 10)])
+    # two notches a centimetre apart make a step the cleaning cuts off at a slant (inwards,
+    # tested in test_geometry): then the corners are no longer right angles
+    ring = np.asarray(poly.exterior.coords)
+    assume(np.hypot(*np.diff(ring, axis=0).T).min() >= 2 * MIN_EDGE)
     return orient(poly, 1.0)
 
 
@@ -188,7 +192,10 @@ def _non_convex_roofs(paths: list[str]) -> list[str]:
             b = building_input(f, oid)
             if b.problem:
                 continue
-            poly = clean_footprint(b.footprint)
+            try:
+                poly = clean_footprint(b.footprint)
+            except FootprintError:  # e.g. a 22 m x 4 cm "building" in Osaka: no solid at all
+                continue
             ring = ring_coords(poly.exterior.coords)
             if (is_convex(ring) or poly.interiors or poly.area > params.max_area
                     or len(ring) > params.max_corners):

@@ -108,21 +108,21 @@ def test_touching_and_stacked_parts_share_nothing():
     assert vols[3] == pytest.approx(0.003, rel=1e-6)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 21, generation side (open): `generate` does not "
-                   "yet keep each part's footprint inside its input footprint; parts "
-                   "UUID_f5d4cc46… and GUID_…95386104 overlap in the LoD2.0 output only "
-                   "(val3dity 2.6.0 reports the same 601)")
-def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path):
-    """Issue 21: NRW tile 357_5639 (28 BuildingParts; two of its parts overlap in the LoD2
-    ground truth, 601, as val3dity finds too): the procedural LoD2.0 solids `generate` writes
-    beside the input have no 601 that the input's LoD2 solids of the same parts do not have."""
+@pytest.mark.parametrize("tile", ["LoD2_32_357_5639_1_NW", "LoD2_32_360_5641_1_NW"])
+@pytest.mark.parametrize("method", ["procedural", "model"])
+def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path, tile, method):
+    """Issue 21: on NRW tiles with BuildingParts (357_5639: 28 parts, two of which overlap in
+    the LoD2 ground truth, 601, as val3dity finds too; 360_5641, where simplified footprints
+    made 18 buildings fail with 601), the LoD2.0 solids `generate` writes beside the input
+    have no 601 that the input's LoD2 solids of the same parts do not have: footprints are
+    only simplified inwards (geometry.footprint.simplify_inward)."""
     src = tmp_path / "in.city.json"
     out = tmp_path / "gen.city.json"
     def run(*a):
         return subprocess.run([sys.executable, "-m", "cityweaver", *a], check=True,
                               capture_output=True)
-    run("import", str(corpus / "citygml-de/nrw/LoD2_32_357_5639_1_NW.gml"), "-o", str(src))
-    run("generate", str(src), "--method", "procedural", "-o", str(out))
+    run("import", str(corpus / f"citygml-de/nrw/{tile}.gml"), "-o", str(src))
+    run("generate", str(src), "--method", method, "-o", str(out))
     rep = _validate(out, tmp_path)
     by_lod: dict[str, set] = {"2": set(), "2.0": set()}
     lods = {(p["object"], p["geometry"]): p["lod"] for f in rep["features"]
@@ -132,5 +132,6 @@ def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path):
             if e["code"] == 601:
                 lod = lods[(e["object"], e["geometry"])]
                 by_lod[lod].add(tuple(sorted((e["object"], e["other"]["object"]))))
-    assert by_lod["2"], "the input's overlapping parts are found"
+    if tile == "LoD2_32_357_5639_1_NW":
+        assert by_lod["2"], "the input's overlapping parts are found"
     assert by_lod["2.0"] <= by_lod["2"], by_lod["2.0"] - by_lod["2"]

@@ -26,7 +26,7 @@ from cityweaver.generate.methods import Method
 from cityweaver.generate.options import RoofParams
 from cityweaver.generate.scoring import Outcome, safe_score
 from cityweaver.geometry.extrude import add_walls, prism, ring_coords
-from cityweaver.geometry.footprint import MIN_EDGE, FootprintError, clean_footprint
+from cityweaver.geometry.footprint import FootprintError, clean_footprint
 from cityweaver.geometry.shell import Shell, compact, fix_t_junctions
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF
 from cityweaver.geometry.targets import BuildingInput
@@ -192,18 +192,20 @@ def skeleton_faces(ring: np.ndarray) -> tuple[np.ndarray, list[list[int]]] | Non
 
 
 def _skeleton_ring(ring: np.ndarray, v: np.ndarray) -> np.ndarray | None:
-    """The corners CGAL kept, in ring order; None if dropping the others moves the outline.
+    """The corners CGAL kept, in ring order; None if dropping the others moves the outline
+    outwards.
 
     CGAL merges nearly collinear edges (a corner a centimetre off the line); the walls and
-    floor then follow the merged outline, which stays within ``MIN_EDGE`` of the footprint.
+    floor then follow the merged outline, which must stay inside the footprint so that parts
+    sharing a wall do not overlap.
     """
     base = v[v[:, 2] <= 1e-9, :2]
     d = np.abs(ring[:, None, :] - base[None, :, :]).max(axis=2).min(axis=1)
     kept = ring[d < 1e-9]
     if len(kept) == len(ring):
         return ring
-    if len(kept) < 3 or Polygon(kept).hausdorff_distance(Polygon(ring)) > MIN_EDGE:
-        return None
+    if len(kept) < 3 or not Polygon(ring).buffer(1e-7).contains(Polygon(kept)):
+        return None  # the merged outline would reach outside the footprint (issue 21: 601)
     return kept
 
 

@@ -123,7 +123,8 @@ class MeshMethod(Method):
         box = NormBox.from_footprint(np.array([[x0, y0], [x1, y1]]), 0.0, 1.0)
         step = float(self.runner.tokenizer.bin_size(box)[:2].min())  # the prompt's bins
         try:
-            fp = clean_footprint(b.footprint, tol=max(0.01, self.options.simplify * step))
+            fp = clean_footprint(b.footprint, tol=max(0.01, self.options.simplify * step),
+                                 inward=False)
         except FootprintError:
             return b
         return replace(b, footprint=fp)

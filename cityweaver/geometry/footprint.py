@@ -100,8 +100,12 @@ class FootprintError(ValueError):
     """A footprint no solid can be built on (empty, self-intersecting, zero height...)."""
 
 
-def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Polygon:
-    """A valid, counter-clockwise polygon without collinear/duplicate corners (within ``tol``).
+def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01, inward: bool = True
+                    ) -> Polygon:
+    """A valid, counter-clockwise polygon without collinear/duplicate corners (within ``tol``),
+    inside the given one (:func:`simplify_inward`). ``inward=False`` simplifies to either side
+    (shapely's Douglas-Peucker), for the triangle-token model, whose quantised prompt moves
+    corners to either side anyway.
 
     A MultiPolygon keeps its largest part (one solid per building); a self-intersecting
     polygon is an error, not silently repaired, because its "area" is ambiguous.
@@ -112,19 +116,28 @@ def clean_footprint(footprint: Polygon | MultiPolygon, tol: float = 0.01) -> Pol
         footprint = max(footprint.geoms, key=lambda g: g.area)
     if not footprint.is_valid:
         raise FootprintError("footprint is not a valid polygon (self-intersection?)")
-    footprint = _drop_bad_holes(footprint)
+    footprint = _drop_bad_holes(orient(footprint, sign=1.0))
+    poly = simplify_inward(footprint, tol) if inward else _simplify_any_side(footprint, tol)
+    if poly is None or not poly.is_valid:
+        raise FootprintError(f"footprint cannot be cleaned into a simple polygon "
+                             f"({footprint.area:.2f} m²)")
+    if poly.area < MIN_AREA:
+        raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
+    if 2 * poly.area / poly.length < MIN_EDGE:  # mean width: a sliver, not a building
+        raise FootprintError(f"footprint is a sliver ({2 * poly.area / poly.length * 100:.1f} "
+                             f"cm wide on average)")
+    return poly
+
+
+def _simplify_any_side(footprint: Polygon, tol: float) -> Polygon | None:
+    """Douglas-Peucker within ``tol`` after dropping corners closer than MIN_EDGE."""
     # corners closer than MIN_EDGE would make slivers the millimetre grid cannot keep apart
     short = shapely.remove_repeated_points(footprint, MIN_EDGE)
     poly = orient(short.simplify(tol, preserve_topology=True), sign=1.0)
     if isinstance(poly, Polygon) and not poly.is_valid:
         # dropping a short edge pinched a narrow part: keep the footprint's own corners
         poly = orient(footprint.simplify(tol, preserve_topology=True), sign=1.0)
-    if not isinstance(poly, Polygon) or poly.is_empty or not poly.is_valid:
-        raise FootprintError(f"footprint cannot be cleaned into a simple polygon "
-                             f"({footprint.area:.2f} m²)")
-    if poly.area < MIN_AREA:
-        raise FootprintError(f"footprint too small ({footprint.area:.2f} m²)")
-    return poly
+    return poly if isinstance(poly, Polygon) and not poly.is_empty else None
 
 
 def _drop_bad_holes(poly: Polygon) -> Polygon:
@@ -146,3 +159,89 @@ def _drop_bad_holes(poly: Polygon) -> Polygon:
     return Polygon(poly.exterior.coords, [k.coords for k in keep])
 
 
+
+
+def simplify_inward(poly: Polygon, tol: float, min_edge: float = MIN_EDGE) -> Polygon | None:
+    """``poly`` (exterior counter-clockwise, holes clockwise) without the corners that lie
+    within ``tol`` of the chord of the corners kept around them, and without edges shorter
+    than ``min_edge``, removing only corners whose removal cuts area off: the result lies
+    inside ``poly``.
+
+    Why not shapely's simplify: Douglas-Peucker moves an edge to either side, and two
+    BuildingParts sharing a wall then overlap by millimetres in the generated solids
+    (val3dity 601) where their input did not. Corners on a straight line (within 1e-9 m) go
+    whatever side they bend to; a short edge between two reflex corners (a slot narrower than
+    ``min_edge``) stays. None where a ring collapses to fewer than three corners.
+    """
+    rings = [np.asarray(poly.exterior.coords)[:-1]] + [np.asarray(r.coords)[:-1]
+                                                       for r in poly.interiors]
+    every = np.concatenate(rings)
+    kept = [_simplify_ring(r, tol, min_edge, every) for r in rings]
+    if len(kept[0]) < 3:
+        return None
+    holes = [h for h in kept[1:] if len(h) >= 3 and Polygon(h).area >= MIN_HOLE]
+    return Polygon(kept[0], holes)
+
+
+def _simplify_ring(ring: np.ndarray, tol: float, min_edge: float, others: np.ndarray
+                   ) -> np.ndarray:
+    """One ring of :func:`simplify_inward`: the cheapest allowed removal first, repeated
+    (only the two neighbours' costs change with each removal)."""
+    keep = list(range(len(ring)))
+
+    def cost(k: int) -> float:
+        n = len(keep)
+        return _removal_cost(ring, keep[k - 1], keep[k], keep[(k + 1) % n], tol, min_edge,
+                             others)
+
+    costs = [cost(k) for k in range(len(keep))]
+    while len(keep) > 3:
+        best = int(np.argmin(costs))
+        if not np.isfinite(costs[best]):
+            break
+        del keep[best], costs[best]
+        n = len(keep)
+        for k in ((best - 1) % n, best % n):
+            costs[k] = cost(k)
+    return ring[keep]
+
+
+def _removal_cost(ring: np.ndarray, u: int, v: int, w: int, tol: float, min_edge: float,
+                  others: np.ndarray) -> float:
+    """How far corner ``v`` (between kept corners ``u`` and ``w``) strays from the chord u-w,
+    over every original corner it stands for (0 where ``v`` is on the chord itself); inf where
+    removing it is not allowed."""
+    a, b, c = ring[u], ring[v], ring[w]
+    turn = (b[0] - a[0]) * (c[1] - b[1]) - (b[1] - a[1]) * (c[0] - b[0])
+    chord = c - a
+    length = float(np.hypot(*chord))
+    if length < 1e-12:
+        return 0.0  # a spike back onto itself: nothing lost either way
+    if abs(turn) / length <= 1e-9:
+        return 0.0  # on the line through its neighbours: the outline does not change
+    if turn < 0:
+        return np.inf  # a reflex corner: removing it would add area outside the input
+    pts = ring[_between(u, w, len(ring))]
+    worst = float(np.max(np.abs(chord[0] * (pts[:, 1] - a[1])
+                                - chord[1] * (pts[:, 0] - a[0]))) / length)
+    short = min(np.hypot(*(b - a)), np.hypot(*(c - b))) < min_edge
+    if worst > tol and not short:
+        return np.inf
+    if _corners_in_triangle(a, b, c, others):
+        return np.inf  # the new edge would cross another part of the outline
+    return worst
+
+
+def _between(u: int, w: int, n: int) -> np.ndarray:
+    """Original corner indices strictly between ``u`` and ``w``, going forward round a ring."""
+    return np.arange(u + 1, u + (w - u) % n) % n
+
+
+def _corners_in_triangle(a: np.ndarray, b: np.ndarray, c: np.ndarray, pts: np.ndarray
+                         ) -> bool:
+    """Whether any point lies strictly inside triangle a, b, c (counter-clockwise)."""
+    def side(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+        return (q[0] - p[0]) * (pts[:, 1] - p[1]) - (q[1] - p[1]) * (pts[:, 0] - p[0])
+    eps = 1e-12
+    inside = (side(a, b) > eps) & (side(b, c) > eps) & (side(c, a) > eps)
+    return bool(inside.any())
