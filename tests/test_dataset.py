@@ -261,13 +261,18 @@ def test_cli_dataset_and_errors(tmp_path, samples) -> None:
     one = str(samples / "51357382_bldg_6697_op.gml")
     r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "--bins", "64",
                              "--vocab", "unified", "-q"])
+    assert r.exit_code == 2 and "--bins, --vocab: only for --kind mesh" in r.output
+    assert not (tmp_path / "ds").exists()
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "--kind", "mesh",
+                             "--bins", "64", "--vocab", "unified", "-q"])
     assert r.exit_code == 0, r.output
     m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert m["tokenizer"]["mode"] == "unified" and m["counts"]["train"] == 4
     assert m["counts"]["without_image"] == 4  # no --images: the model's "no image" input
     assert m["max_faces"] == (2048 - 3) // 9  # the default cap: what a 2048-token context holds
     # rebuilding replaces the old dataset in place; a shorter context lowers the cap
-    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "-q", "--max-len", "1024"])
+    r = runner.invoke(main, ["dataset", one, "-o", str(tmp_path / "ds"), "-q", "--max-len", "1024",
+                             "--kind", "mesh"])
     assert r.exit_code == 0
     m = json.loads((tmp_path / "ds" / "manifest.json").read_text())
     assert m["tokenizer"]["mode"] == "axis" and m["max_faces"] == (1024 - 3) // 9

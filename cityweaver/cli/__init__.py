@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import signal
 import sys
 from typing import Any
 
@@ -27,7 +28,8 @@ COMMANDS = {
     "render-ortho": ("render_ortho_cmd:render_ortho",
                      "Render the buildings of INPUT into stand-in orthophoto tiles."),
     "dataset": ("dataset_cmd:dataset", "Build a training dataset from every LoD2 building."),
-    "train": ("train_cmd:train", "Train the mesh generator on a dataset."),
+    "train": ("train_cmd:train",
+              "Train a generator (the roof model, or the triangle-token model) on a dataset."),
     "generate": ("generate_cmd:generate",
                  "Generate a LoD2.0 solid per building (model, procedural or lod1)."),
     "evaluate": ("evaluate_cmd:evaluate",
@@ -67,7 +69,15 @@ def entry() -> None:
         sys.stdout.write(f"cityweaver, version {__version__}\n")
         return
     limit_threads(args)
+    signal.signal(signal.SIGTERM, _terminated)
     importlib.import_module("cityweaver.cli.group").main()
+
+
+def _terminated(signum: int, _frame: Any) -> None:
+    """SIGTERM unwinds like Ctrl-C: every open output's temp file is removed on the way out
+    (a SIGKILL cannot be caught: its ``.NAME.*.part`` file stays, and may be deleted)."""
+    sys.stderr.write("cityweaver: terminated\n")
+    raise SystemExit(128 + signum)
 
 
 def __getattr__(name: str) -> Any:

@@ -30,7 +30,7 @@ from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
                    "drops degenerate ones). Default and upper bound: what --max-len holds.")
 @click.option("--max-len", default=2048, show_default=True, type=click.IntRange(min=16),
               help="Context of the model to train, in tokens (tiny/small 2048, base 4096).")
-@click.option("--split", default=None, type=float,
+@click.option("--split", default=None, type=click.FloatRange(0, 1, min_open=True),
               help="Share of each source's LoD2 buildings (estimated, whole areas) that goes "
                    "to training (default: roof 0.8, mesh 0.9).")
 @click.option("--styles", default=2, show_default=True, type=click.IntRange(min=1),
@@ -75,13 +75,16 @@ def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None
       cityweaver render-ortho data/samples -o tiles
       cityweaver dataset data/samples --kind mesh --images tiles -o ds_mesh --max-faces 150
     """
+    _refuse_options_of_the_other_kind(kind)
     if kind == "roof":
-        _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=split or 0.8, seed=seed,
+        share = 0.8 if split is None else split
+        _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=share, seed=seed,
                                                 images=images, height=height, jobs=jobs,
                                                 progress=not quiet), quiet)
         return
     opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
-                        max_len=max_len, split=split or 0.9, bins=bins, mode=mode,
+                        max_len=max_len, split=0.9 if split is None else split, bins=bins,
+                        mode=mode,
                         image_size=image_size, margin=margin, mask_outside=mask_outside,
                         validate=validate_mode,
                         progress=not quiet)
@@ -96,6 +99,23 @@ def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None
                    f"{m['seconds']} s -> {out_dir}", err=True)
     if m["failed_files"]:
         raise SystemExit(EXIT_INVALID)
+
+
+MESH_ONLY = ("images_crs", "max_faces", "max_len", "bins", "mode", "image_size", "margin",
+             "mask_outside", "validate_mode")
+ROOF_ONLY = ("styles", "height", "seed", "jobs")
+
+
+def _refuse_options_of_the_other_kind(kind: str) -> None:
+    """A usage error (exit 2) for an option the chosen --kind ignores, named as typed."""
+    ctx = click.get_current_context()
+    other = MESH_ONLY if kind == "roof" else ROOF_ONLY
+    given = [p for p in ctx.command.params if p.name in other
+             and ctx.get_parameter_source(p.name) == click.core.ParameterSource.COMMANDLINE]
+    if given:
+        names = ", ".join(max(p.opts, key=len) for p in given)
+        wanted = "mesh" if kind == "roof" else "roof"
+        raise click.UsageError(f"{names}: only for --kind {wanted}")
 
 
 def _roof(inputs: tuple[str, ...], out_dir: str, opts: RoofBuildOptions, quiet: bool) -> None:

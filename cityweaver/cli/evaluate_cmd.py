@@ -11,6 +11,7 @@ from cityweaver.evaluate import plots
 from cityweaver.evaluate.matching import evaluate as evaluate_files
 from cityweaver.evaluate.metrics import SAMPLES, SEED, STATUS_ERROR, STATUS_NO_MESH_GENERATED
 from cityweaver.evaluate.report import markdown_report, write_json, write_text
+from cityweaver.io.atomic import refuse_input_as_output
 
 
 @click.command("evaluate")
@@ -46,6 +47,7 @@ def evaluate(generated, ground_truth, report, json_path, plots_dir, samples, see
 
     Exit codes: 0 evaluated, 1 some buildings could not be measured, 2 bad input.
     """
+    refuse_input_as_output([generated, *ground_truth], [report, json_path])
     ev = evaluate_files([generated], list(ground_truth), method=label, samples=samples,
                         seed=seed)
     figures: list[str] = []

@@ -22,6 +22,7 @@ from cityweaver.generate import (
     RoofParams,
     generate_stream,
 )
+from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.inputs import open_buildings
 from cityweaver.model.kinds import method_of_model
@@ -107,6 +108,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
+    refuse_input_as_output(inputs, [output])
     chosen = method or (method_of_model(model_path) if model_path else "model")
     try:
         gen = generate_stream(open_buildings(list(inputs)), images=images, method=chosen,

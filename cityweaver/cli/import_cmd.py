@@ -9,6 +9,7 @@ from typing import Any
 import click
 
 from cityweaver.cli.common import Progress, handle_errors, quiet_option
+from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson import write_stream
 
@@ -75,6 +76,7 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
       cityweaver import 13100_tokyo23-ku_2022_citygml_1_op.zip --seq > tokyo.city.jsonl
       cityweaver import LoD2_32_360_5641_1_NW.gml --lod 2 -o nrw.city.json
     """
+    refuse_input_as_output(inputs, [output])
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)
     write_stream(stream if quiet else Progress(stream, "import"), output, seq=seq)

@@ -12,7 +12,7 @@ import click
 import orjson
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors, quiet_option
-from cityweaver.io.atomic import atomic_output
+from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
 from cityweaver.io.jsonable import jsonable
@@ -96,6 +96,7 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
 
     Exit codes: 0 all valid, 1 some building invalid, 2 bad input.
     """
+    refuse_input_as_output([input_], [output, report_path])
     start = time.perf_counter()
     stream = open_buildings([input_], lod="all")
     reports, skipped = [], 0

@@ -1,20 +1,62 @@
-"""Write-then-rename output files, so a failed run never leaves a truncated file behind."""
+"""Write-then-rename output files, so a failed run never leaves a truncated file behind.
+
+The rename is only safe onto a regular file: a device, a FIFO or a directory at the target is
+refused (renaming over ``/dev/full`` would delete the device node), and a symlink is written
+through (the file it points to is replaced, the link stays). A run killed with SIGKILL can
+leave a hidden ``.NAME.XXXXXXXX.part`` file beside the target; such files may be deleted.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import os
+import stat
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO
+
+from cityweaver.errors import InputError
 
 
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def output_path(target: str | os.PathLike) -> Path:
+    """The regular file ``target`` names (through a symlink), or an InputError naming
+    ``target`` where it is a directory, a device or another special file."""
+    path = Path(os.path.realpath(target))
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        return path
+    except OSError as e:
+        raise InputError(f"cannot write the output ({e.strerror})", str(target)) from None
+    if stat.S_ISDIR(mode):
+        raise InputError("the output is a directory, not a file", str(target))
+    if not stat.S_ISREG(mode):
+        raise InputError("the output is not a regular file (a device, FIFO or socket); "
+                         "write to a file, or to stdout with -o -", str(target))
+    return path
+
+
+def refuse_input_as_output(inputs: Iterable[str | os.PathLike | None],
+                           outputs: Iterable[str | os.PathLike | None]) -> None:
+    """An InputError when an output file is one of the inputs (same inode): writing it would
+    destroy the input before it is read."""
+    ins = [Path(p) for p in inputs if p is not None and str(p) != "-"]
+    for out in outputs:
+        if out is None or str(out) == "-" or not Path(out).exists():
+            continue
+        for src in ins:
+            with contextlib.suppress(OSError):
+                if src.is_file() and os.path.samefile(src, out):
+                    raise InputError(f"the output is the input file {src}: choose another "
+                                     "output", str(out))
 
 
 @contextlib.contextmanager
@@ -29,9 +71,12 @@ def atomic_output(target: str | os.PathLike | None, mode: str = "w") -> Iterator
         yield stream
         stream.flush()
         return
-    path = Path(target)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    path = output_path(target)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
+    except OSError as e:  # name the user's path, not our temp file
+        raise InputError(f"cannot write the output ({e.strerror or e})", str(target)) from None
     try:
         os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; outputs get the usual mode
         encoding = None if "b" in mode else "utf-8"

@@ -228,7 +228,7 @@ class RoofTrainer:
             fh.write(json.dumps(line) + "\n")
         eta = (self.total - self.step) * self.s.batch_size / max(rate, 1e-9)
         val = m.get("val", {})
-        log.info(f"train: step {self.step}/{self.total} loss {float(parts['loss']):.4f} "
+        log.info(f"train: step {self.step}/{self.total} loss {float(parts['loss'].detach()):.4f} "
                  f"val height MAE {val.get('height_mae', float('nan')):.4f} kind acc "
                  f"{val.get('kind_accuracy', float('nan')):.3f}, {rate:.0f} samples/s, "
                  f"ETA {eta / 60:.0f} min")

@@ -186,18 +186,25 @@ class CityJSONWriter:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
+        failure: BaseException | None = exc
         try:
             if exc_type is None:
                 if not self._started:
                     self._start(np.zeros((0, 3)))
                 if not self.seq:
                     self._finish_document()
+        except BaseException as e:  # the document's end failed (disk full): roll back, too
+            failure = e
+            raise
         finally:
             for fh in (self._objects, self._verts):
                 if fh is not None:
                     fh.close()
             assert self._out_cm is not None
-            self._out_cm.__exit__(exc_type, exc, tb)
+            if failure is None:
+                self._out_cm.__exit__(None, None, None)
+            else:
+                self._out_cm.__exit__(type(failure), failure, failure.__traceback__)
 
     # public ---------------------------------------------------------------------------
     def write(self, feature: Feature) -> None:

@@ -1,0 +1,138 @@
+"""Issue 18: no output target can lose data — devices, FIFOs, symlinks, the input itself, a
+full disk, SIGTERM. Each case runs the command line as a user would (a subprocess), and checks
+the exit code, the one-line message naming the path given, and what is left on disk."""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import signal
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cityweaver.io.cityjson.schema import validate_file
+
+GML = "51357382_bldg_6697_op.gml"
+CITYJSON = "osaka_51357382.city.json"
+
+
+def _cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cityweaver", *args], capture_output=True,
+                          text=True, check=False, **kw)
+
+
+def _one_error_line(res: subprocess.CompletedProcess, *names: str) -> str:
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert lines[0].startswith("cityweaver: error:") and all(n in lines[0] for n in names)
+    return lines[0]
+
+
+def _no_part_files(folder: Path) -> None:
+    assert not [p.name for p in folder.rglob("*.part")]
+
+
+def test_output_onto_a_fifo_is_refused_and_left_alone(samples, tmp_path):
+    """Renaming a temp file over a device or FIFO would delete it (-o /dev/full as root)."""
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    res = _cli("import", str(samples / GML), "-o", str(fifo))
+    assert "not a regular file" in _one_error_line(res, str(fifo))
+    assert stat.S_ISFIFO(fifo.stat().st_mode)
+    _no_part_files(tmp_path)
+
+
+def test_output_onto_a_directory_is_refused(samples, tmp_path):
+    res = _cli("import", str(samples / GML), "-o", str(tmp_path))
+    assert "is a directory" in _one_error_line(res, str(tmp_path))
+
+
+def test_output_through_a_symlink_replaces_the_file_and_keeps_the_link(samples, tmp_path):
+    real = tmp_path / "real.city.json"
+    real.write_text("old")
+    link = tmp_path / "link.city.json"
+    link.symlink_to(real)
+    res = _cli("import", str(samples / GML), "-o", str(link), "-q")
+    assert res.returncode == 0, res.stderr
+    assert link.is_symlink() and os.readlink(link) == str(real)
+    assert validate_file(real) == []
+    _no_part_files(tmp_path)
+
+
+@pytest.mark.parametrize("command", ["import", "validate", "generate", "evaluate"])
+def test_the_input_is_never_the_output(samples, tmp_path, command):
+    """`import in.gml -o in.gml` used to exit 0 with in.gml turned into CityJSON."""
+    name = GML if command == "import" else CITYJSON
+    src = tmp_path / name
+    shutil.copy(samples / name, src)
+    before = src.read_bytes()
+    args = {"import": ["import", str(src), "-o", str(src)],
+            "validate": ["validate", str(src), "--report", str(src)],
+            "generate": ["generate", str(src), "--method", "lod1", "-o", str(src)],
+            "evaluate": ["evaluate", str(src), str(src), "--json", str(src)]}[command]
+    res = _cli(*args)
+    assert "is the input file" in _one_error_line(res, str(src))
+    assert src.read_bytes() == before
+    # the same file under another name (a hard link) is the same input
+    alias = tmp_path / "alias.json"
+    os.link(src, alias)
+    res = _cli(*[str(alias) if a == str(src) and k > 2 else a for k, a in enumerate(args)])
+    assert res.returncode == 2 and src.read_bytes() == before
+
+
+def test_a_full_disk_leaves_no_truncated_output(samples, tmp_path):
+    """The document's end failing (here: the file-size limit, as a full disk fails it) used to
+    commit a truncated file: CityJSONWriter passed 'no exception' on to the atomic output."""
+    out = tmp_path / "out.city.json"
+    src = samples / "52350301_bldg_6697_op.gml"
+    size = len(_cli("import", str(src), "-q").stdout.encode())
+    limit = size * 9 // 10  # the writer's spooled parts fit; the document fails as it is copied
+
+    def small_files() -> None:
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # EFBIG instead of a kill
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    res = subprocess.run([sys.executable, "-m", "cityweaver", "import", str(src),
+                          "-o", str(out)], capture_output=True, text=True, check=False,
+                         preexec_fn=small_files)
+    assert res.returncode == 2 and "File too large" in res.stderr.strip().splitlines()[-1]
+    assert not out.exists()
+    _no_part_files(tmp_path)
+
+
+def test_sigterm_removes_the_temp_file(samples, tmp_path):
+    """A run stopped with SIGTERM (a scheduler's stop) cleans up like Ctrl-C."""
+    seq = _cli("import", str(samples / GML), "--seq", "-q").stdout.splitlines()
+    out = tmp_path / "annotated.city.json"
+    proc = subprocess.Popen([sys.executable, "-m", "cityweaver", "validate", "-", "-o",
+                             str(out), "--fail-on", "never"], stdin=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    assert proc.stdin is not None
+    proc.stdin.write("\n".join(seq) + "\n")  # header and features; stdin stays open
+    proc.stdin.flush()
+    deadline = time.monotonic() + 60
+    while not list(tmp_path.glob(".*.part")) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert list(tmp_path.glob(".*.part")), "validate opened its output"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM and "terminated" in err
+    assert not out.exists()
+    _no_part_files(tmp_path)
+
+
+def test_an_output_that_cannot_be_created_names_the_path_given(samples, tmp_path):
+    """Not our temp file's name: the path the user typed."""
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    target = blocker / "out.city.json"
+    res = _cli("import", str(samples / GML), "-o", str(target))
+    line = _one_error_line(res, str(target))
+    assert ".part" not in line
+    assert blocker.read_text() == "x"
