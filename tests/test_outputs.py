@@ -136,3 +136,24 @@ def test_an_output_that_cannot_be_created_names_the_path_given(samples, tmp_path
     line = _one_error_line(res, str(target))
     assert ".part" not in line
     assert blocker.read_text() == "x"
+
+
+def test_outputs_name_no_absolute_input_paths(samples, tmp_path):
+    """Issue 18: metadata and reports named inputs by absolute path (``/home/…/x.gml``),
+    leaking local folder and user names into shared files. Outside the working folder only the
+    file name is kept; below it, the path relative to it."""
+    out = tmp_path / "out.city.json"
+    res = _cli("import", str(samples.resolve() / GML), "-o", str(out), "-q", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    text = out.read_text()
+    assert str(samples.resolve()) not in text
+    assert '"inputs":["51357382_bldg_6697_op.gml"]' in text
+    gen, rep = tmp_path / "gen.city.json", tmp_path / "rep.json"
+    res = _cli("generate", str(out), "--images", str(samples.resolve() / "tiles"), "-o",
+               str(gen), "-q", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    res = _cli("validate", str(gen), "--report", str(rep), "-q", cwd=tmp_path)
+    assert res.returncode == 0, res.stderr
+    for f in (gen, rep):
+        assert str(samples.resolve()) not in f.read_text() and str(tmp_path) not in f.read_text()
+    assert '"input_file":"gen.city.json"' in rep.read_text().replace(" ", "")

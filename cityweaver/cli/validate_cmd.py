@@ -16,6 +16,7 @@ from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
 from cityweaver.io.jsonable import jsonable
+from cityweaver.io.names import shareable_name
 from cityweaver.quality import bmqi
 from cityweaver.quality.annotate import annotate_feature
 from cityweaver.quality.validate import build_report, parameters, validate_stream
@@ -125,7 +126,7 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
     if writer is not None:
         writer.__exit__(None, None, None)
     report = build_report(reports, parameters(tilt_tol, protrusion_tol, min_lod), skipped,
-                          input_)
+                          shareable_name(input_))
     if report_path:
         with atomic_output(report_path, "w") as fh:
             fh.write(_dumps(report))

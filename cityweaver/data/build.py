@@ -49,6 +49,7 @@ from cityweaver.imagery.tiles import TileIndex, parse_crs
 from cityweaver.io.features import Feature
 from cityweaver.io.files import expand_inputs
 from cityweaver.io.inputs import open_buildings
+from cityweaver.io.names import shareable_name
 
 MAX_SKIP_EXAMPLES = 40  # per skip reason, so that rare reasons are not crowded out
 SKIP_REASONS = ("no_lod2", "too_many_faces", "invalid_geometry", "no_footprint", "duplicate")
@@ -116,7 +117,7 @@ class _Build:
     def skip(self, reason: str, fid: str, path: str) -> None:
         self.skipped[reason] += 1
         if self.skipped[reason] <= MAX_SKIP_EXAMPLES:
-            self.skip_examples.append({"id": fid, "file": path, "reason": reason})
+            self.skip_examples.append({"id": fid, "file": shareable_name(path), "reason": reason})
 
     def run_file(self, path: str) -> None:
         src, area = source_label(path), area_of(path)
@@ -129,11 +130,11 @@ class _Build:
                 seen += 1
                 self.building(feature, stream.epsg, src, area, split, path)
         except InputError as e:
-            self.failed_files.append({"file": path, "error": str(e)})
+            self.failed_files.append({"file": shareable_name(path), "error": str(e)})
             log.warn(f"skipped {e}")
         n = sum(self.counts[split].values()) - before
-        self.files.append({"file": path, "source": src, "area": area, "split": split,
-                           "buildings": seen, "samples": n})
+        self.files.append({"file": shareable_name(path), "source": src, "area": area,
+                           "split": split, "buildings": seen, "samples": n})
 
     def building(self, feature: Any, epsg: int | None, src: str, area: str, split: str,
                  path: str) -> None:
@@ -194,7 +195,7 @@ class _Build:
         self.repair_holes.update(fix.holes)
         self.repair_sources[src] += 1
         self.repair_codes.update(fatal)
-        self.repaired.append({"id": fix.feature.id, "file": path, "codes": fatal,
+        self.repaired.append({"id": fix.feature.id, "file": shareable_name(path), "codes": fatal,
                               "t_junction_vertices": fix.t_junctions, "holes": fix.holes})
 
     def fatal(self, codes: list[int], mesh: Any) -> list[int]:

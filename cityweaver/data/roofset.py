@@ -58,6 +58,7 @@ from cityweaver.imagery.window import SceneIndex, render_window
 from cityweaver.io.features import Feature
 from cityweaver.io.files import expand_inputs
 from cityweaver.io.inputs import open_buildings
+from cityweaver.io.names import shareable_name
 
 ROOF_DATASET_VERSION = 1
 LABEL_SIZE = 64       # pixels of the ground-truth height map the labels are fitted on
@@ -154,8 +155,8 @@ class _Build:
             self.shards[split].add(row)
             self.counts[split][src] += 1
             self.kinds[KINDS[row["kind"]]] += 1
-        self.files.append({"file": path, "area": area, "source": src, "split": split,
-                           "samples": len(rows)})
+        self.files.append({"file": shareable_name(path), "area": area, "source": src,
+                           "split": split, "samples": len(rows)})
 
     def _samples(self, feature: Feature, epsg: int | None, index: SceneIndex | None,
                  split: str) -> Iterator[dict[str, Any]]:

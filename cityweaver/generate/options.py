@@ -14,6 +14,7 @@ from typing import Any
 
 from cityweaver.errors import InputError
 from cityweaver.io.jsonable import jsonable
+from cityweaver.io.names import shareable_name
 
 MODELS = Path(__file__).resolve().parents[1] / "models"
 DEFAULT_ROOF_MODEL = MODELS / "roof"  # --method model: the roof model
@@ -75,7 +76,11 @@ class GenerateOptions:
 
     def header(self) -> dict[str, Any]:
         """Every field as plain JSON (``metadata.cw_generate`` of the output)."""
-        return dict(jsonable(asdict(self)))
+        head = dict(jsonable(asdict(self)))
+        for key in ("images", "model"):  # no local folder names in shared files
+            if head.get(key):
+                head[key] = shareable_name(head[key])
+        return head
 
     @classmethod
     def from_header(cls, header: dict[str, Any]) -> GenerateOptions:

@@ -34,6 +34,7 @@ from cityweaver import log
 from cityweaver.data.roof_inputs import IMAGE_MEAN, IMAGE_STD
 from cityweaver.data.roofset import read_roof_shards
 from cityweaver.errors import InputError
+from cityweaver.io.names import shareable_name
 from cityweaver.model.checkpoint import load_optimizer, save_optimizer, write_json
 from cityweaver.model.roofnet import SCALARS, RoofNet, RoofNetConfig, load_roofnet, save_roofnet
 
@@ -235,7 +236,8 @@ class RoofTrainer:
 
     def _extra(self, final: dict[str, Any]) -> dict[str, Any]:
         return {"training": asdict(self.s), "final": final,
-                "dataset": {"path": str(self.dataset), "manifest_sha256": self.manifest_sha}}
+                "dataset": {"path": shareable_name(self.dataset),
+                            "manifest_sha256": self.manifest_sha}}
 
     def _checkpoint(self) -> None:
         folder = self.run / "ckpt" / f"step-{self.step}"

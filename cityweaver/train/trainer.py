@@ -33,6 +33,7 @@ import torch
 from cityweaver import log
 from cityweaver.data.tokenizer import PAD, MeshTokenizer
 from cityweaver.errors import InputError
+from cityweaver.io.names import shareable_name
 from cityweaver.model.checkpoint import (
     config_by_name,
     load_model,
@@ -211,7 +212,8 @@ class Trainer:
                    "converted_from": self._dataset_mode()}
         return {"tokenizer": tok,
                 "training": asdict(self.s), "step": self.step, "total_steps": self.total,
-                "dataset": {"path": str(self.dataset_dir), "manifest_sha256": self.manifest_hash}}
+                "dataset": {"path": shareable_name(self.dataset_dir),
+                            "manifest_sha256": self.manifest_hash}}
 
     def save_checkpoint(self) -> None:
         if not self.dist.main:

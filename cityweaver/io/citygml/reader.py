@@ -38,6 +38,7 @@ from cityweaver.io.citygml.runs import Runs, free_element, top_level_members
 from cityweaver.io.citygml.shells import ShellChecker
 from cityweaver.io.citygml.tags import APP_NS, BLDG_NS, CORE_NS, local_name, namespace
 from cityweaver.io.features import Feature
+from cityweaver.io.names import shareable_name
 
 MEMBER_TAGS = [f"{{{ns}}}cityObjectMember" for ns in CORE_NS] + [f"{{{GML}}}featureMember"]
 # appearance is not converted: its (often file-sized) members are dropped as they are read
@@ -282,7 +283,8 @@ class CityGMLStream:
         return out
 
     def _header_metadata(self, srs: SourceCRS) -> dict[str, Any]:
-        src: dict[str, Any] = {"inputs": self.inputs, "srsName": srs.srs_name,
+        src: dict[str, Any] = {"inputs": [shareable_name(i) for i in self.inputs],
+                               "srsName": srs.srs_name,
                                "sourceCRS": f"EPSG:{srs.epsg}",
                                "citygmlVersion": sorted(self._versions)}
         if srs.vertical:
