@@ -157,3 +157,38 @@ def test_outputs_name_no_absolute_input_paths(samples, tmp_path):
     for f in (gen, rep):
         assert str(samples.resolve()) not in f.read_text() and str(tmp_path) not in f.read_text()
     assert '"input_file":"gen.city.json"' in rep.read_text().replace(" ", "")
+
+
+def _osaka_doc(samples) -> dict:
+    import json
+
+    return json.loads((samples / CITYJSON).read_text())
+
+
+@pytest.mark.parametrize("case", ["nan_height", "nan_vertex", "huge_z"])
+def test_non_finite_and_huge_numbers_never_reach_the_output(samples, tmp_path, case):
+    """Issue 18: measuredHeight NaN was written as NaN (invalid JSON); a NaN vertex made
+    translate NaN; z = 1e20 wrapped to -2^63 when quantised. Now: exit 2, one line naming the
+    object, no output."""
+    import json
+
+    out = tmp_path / "out.city.json"
+    if case == "nan_height":
+        gml = (samples / GML).read_text(encoding="utf-8")
+        start = gml.index("<bldg:measuredHeight")
+        end = gml.index("</bldg:measuredHeight>", start)
+        head = gml[start:end].split(">")[0] + ">"
+        src = tmp_path / "nan.gml"
+        src.write_text(gml[:start] + head + "NaN" + gml[end:], encoding="utf-8")
+        res = _cli("import", str(src), "-o", str(out))
+    else:
+        doc = _osaka_doc(samples)
+        doc["vertices"][3] = ([float("nan"), 0, 0] if case == "nan_vertex"
+                              else [0, 0, int(1e20)])
+        src = tmp_path / "bad.city.json"
+        src.write_text(json.dumps(doc))
+        res = _cli("generate", str(src), "--method", "lod1", "-o", str(out))
+    line = _one_error_line(res)
+    assert "finite" in line or "range" in line or "too far" in line, line
+    assert not out.exists()
+    _no_part_files(tmp_path)

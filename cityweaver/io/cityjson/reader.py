@@ -67,11 +67,33 @@ def _collect_indices(boundaries: Any, out: list[int]) -> None:
                 _collect_indices(b, out)
 
 
-def _real_vertices(doc: dict[str, Any]) -> np.ndarray:
-    verts = np.asarray(doc.get("vertices", []), dtype=np.float64).reshape(-1, 3)
-    tr = doc.get("transform")
-    if tr:
-        verts = verts * np.asarray(tr["scale"]) + np.asarray(tr["translate"])
+MAX_COORDINATE = 1e10  # metres (or degrees): beyond any CRS's range, a broken number
+
+
+def _real_vertices(doc: dict[str, Any], path: str | None = None, line: int | None = None
+                   ) -> np.ndarray:
+    """The document's (or feature's) vertices with its ``transform`` applied, checked once
+    here so that no command behind the reader sees a malformed or non-finite coordinate."""
+    try:
+        verts = np.asarray(doc.get("vertices", []), dtype=np.float64)
+        if verts.size == 0:
+            verts = verts.reshape(0, 3)
+        if verts.ndim != 2 or verts.shape[1] != 3:
+            raise ValueError("not a list of [x, y, z]")
+        tr = doc.get("transform")
+        if tr:
+            if not isinstance(tr, dict):
+                raise InputError("transform is not an object", path, line)
+            scale = np.asarray(tr.get("scale"), dtype=np.float64).reshape(3)
+            translate = np.asarray(tr.get("translate"), dtype=np.float64).reshape(3)
+            verts = verts * scale + translate
+    except (ValueError, TypeError) as e:
+        raise InputError(f"vertices or transform malformed ({e})", path, line) from None
+    bad = ~np.isfinite(verts).all(axis=1) | (np.abs(verts) > MAX_COORDINATE).any(axis=1)
+    if bad.any():
+        k = int(np.flatnonzero(bad)[0])
+        raise InputError(f"vertex {k} is not a usable coordinate ({verts[k].tolist()}); "
+                         f"{int(bad.sum())} such vertices", path, line)
     return verts
 
 
@@ -199,7 +221,7 @@ class CityJSONStream:
     def _iter_document(self, doc: dict[str, Any]) -> Iterator[Feature]:
         self._set_header(doc)
         objects = doc.get("CityObjects", {})
-        verts = _real_vertices(doc)
+        verts = _real_vertices(doc, self.path)
         for oid, obj in objects.items():
             if obj.get("parents"):
                 continue
@@ -225,7 +247,7 @@ class CityJSONStream:
                                  self.path, lineno)
             if tr and "transform" not in feat:
                 feat["transform"] = tr
-            verts = _real_vertices(feat)
+            verts = _real_vertices(feat, self.path, lineno)
             objects = feat.get("CityObjects", {})
             root = feat.get("id") or next(
                 (k for k, o in objects.items() if not o.get("parents")), None)

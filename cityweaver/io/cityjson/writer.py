@@ -24,6 +24,7 @@ from typing import IO, Any, Self
 import numpy as np
 import orjson
 
+from cityweaver.errors import InputError
 from cityweaver.geo.crs import is_geographic
 from cityweaver.io.atomic import atomic_output
 from cityweaver.io.features import Feature, FeatureStream
@@ -31,6 +32,8 @@ from cityweaver.io.features import Feature, FeatureStream
 CITYJSON_VERSION = "2.0"
 METRIC_SCALE = 0.001
 GEOGRAPHIC_SCALE = (1e-8, 1e-8, 0.001)
+# quantised offsets from translate must stay exact integers (and far inside int64)
+MAX_QUANTISED = float(2 ** 53)
 
 
 def map_boundaries(boundaries: Any, index: np.ndarray) -> Any:
@@ -116,7 +119,7 @@ def _plain_geometry(g: dict[str, Any], get: Any) -> dict[str, Any]:
 
 def _dumps(value: Any) -> str:
     """The compact json.dumps form (see the module docstring)."""
-    return json.dumps(value, ensure_ascii=False, separators=(",", ":"))
+    return json.dumps(value, ensure_ascii=False, separators=(",", ":"), allow_nan=False)
 
 
 _PACK = np.array([1 << 42, 1 << 21, 1], dtype=np.int64)
@@ -210,6 +213,9 @@ class CityJSONWriter:
     def write(self, feature: Feature) -> None:
         """Quantise and write one feature (in seq mode to stdout, flushed at once)."""
         verts = np.asarray(feature.vertices, dtype=np.float64).reshape(-1, 3)
+        if not np.isfinite(verts).all():
+            raise InputError("vertex coordinates are not finite numbers (NaN or Infinity)",
+                             str(feature.id))
         if not self._started:
             self._start(verts)
         if len(verts) and not self.seq:  # the extent is in the document's header only
@@ -217,23 +223,34 @@ class CityJSONWriter:
             self._hi = np.maximum(self._hi, verts.max(axis=0))
         q = verts - self._translate
         q /= self._scale
+        if len(q) and np.abs(q).max() >= MAX_QUANTISED:
+            raise InputError(f"coordinates too far from the others ({np.abs(verts).max():.3g}): "
+                             "beyond CityJSON's integer vertex range", str(feature.id))
         ints = np.rint(q, out=q).astype(np.int64)  # rint: np.round(x) without its wrapper
         uniq, inverse = unique_rows(ints)
         if not self.seq:
             inverse = inverse + self._nverts
         text = self._encode_plain(feature, inverse, uniq)
         if text is None:  # the general path: json for everything
-            objects = self._remap_objects(feature, inverse)
-            if self.seq:
-                text = _dumps({"type": "CityJSONFeature", "id": feature.id,
-                               "CityObjects": objects, "vertices": uniq.tolist()})
-            else:
-                text = ",".join(json.dumps(oid, ensure_ascii=False) + ":" + _dumps(obj)
-                                for oid, obj in objects.items())
-                verts_text = ",".join(f"[{a},{b},{c}]" for a, b, c in uniq.tolist())
-                text = (text, verts_text)
+            try:
+                text = self._encode_general(feature, inverse, uniq)
+            except ValueError as e:  # json's allow_nan=False: NaN/Infinity are not JSON
+                raise InputError(f"a value is not a finite number ({e})",
+                                 str(feature.id)) from None
         self._emit(text, len(feature.city_objects), len(uniq))
         self.count += 1
+
+    def _encode_general(self, feature: Feature, inverse: np.ndarray, uniq: np.ndarray
+                        ) -> str | tuple[str, str]:
+        """The feature's text by json (every value type json knows; NaN refused)."""
+        objects = self._remap_objects(feature, inverse)
+        if self.seq:
+            return _dumps({"type": "CityJSONFeature", "id": feature.id,
+                           "CityObjects": objects, "vertices": uniq.tolist()})
+        text = ",".join(json.dumps(oid, ensure_ascii=False) + ":" + _dumps(obj)
+                        for oid, obj in objects.items())
+        verts_text = ",".join(f"[{a},{b},{c}]" for a, b, c in uniq.tolist())
+        return text, verts_text
 
     def _encode_plain(self, feature: Feature, inverse: np.ndarray,
                       uniq: np.ndarray) -> str | tuple[str, str] | None:
