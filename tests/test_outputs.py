@@ -192,3 +192,37 @@ def test_non_finite_and_huge_numbers_never_reach_the_output(samples, tmp_path, c
     assert "finite" in line or "range" in line or "too far" in line, line
     assert not out.exists()
     _no_part_files(tmp_path)
+
+
+@pytest.mark.parametrize("command", ["generate", "validate"])
+def test_no_building_is_silently_lost_to_parent_links(samples, tmp_path, command):
+    """Issue 18: a parent/child cycle (4 buildings in, 2 out) and a child whose parent is
+    missing (4 in, 3 out) were lost with exit 0. Now an orphan is kept as a feature of its own
+    (warning naming it), and a cycle is an error naming the objects."""
+    import json
+
+    def run(doc: dict) -> tuple[subprocess.CompletedProcess, Path]:
+        src, out = tmp_path / "in.city.json", tmp_path / "out.city.json"
+        src.write_text(json.dumps(doc))
+        out.unlink(missing_ok=True)
+        args = (["generate", str(src), "--method", "lod1"] if command == "generate"
+                else ["validate", str(src), "--fail-on", "never"])
+        return _cli(*args, "-o", str(out)), out
+
+    doc = _osaka_doc(samples)
+    ids = list(doc["CityObjects"])
+    doc["CityObjects"][ids[2]]["parents"] = ["gone"]
+    res, out = run(doc)
+    assert res.returncode == 0, res.stderr
+    assert f"{ids[2]}: parent 'gone' is not in the file" in res.stderr
+    written = json.loads(out.read_text())["CityObjects"]
+    assert set(ids) <= set(written) and "parents" not in written[ids[2]]
+    assert validate_file(out) == []
+
+    doc = _osaka_doc(samples)
+    a, b = doc["CityObjects"][ids[0]], doc["CityObjects"][ids[1]]
+    a["children"], b["parents"] = [ids[1]], [ids[0]]
+    b["children"], a["parents"] = [ids[0]], [ids[1]]
+    res, out = run(doc)
+    line = _one_error_line(res, "in.city.json", "cycle", ids[0])
+    assert "2 objects" in line and not out.exists()

@@ -25,6 +25,7 @@ from typing import IO, Any
 import numpy as np
 import orjson
 
+from cityweaver import log
 from cityweaver.errors import InputError
 from cityweaver.io.cityjson.writer import NotPlain, map_boundaries, map_rings
 from cityweaver.io.features import Feature
@@ -174,6 +175,24 @@ def _descendants(root: str, objects: dict[str, dict]) -> dict[str, dict]:
     return picked
 
 
+def feature_roots(objects: dict[str, Any], path: str | None = None) -> list[str]:
+    """Ids of the objects that start a feature: those without parents, and those whose
+    parents are all missing from the document (with a warning: a child whose parent was
+    lost would otherwise vanish)."""
+    roots = []
+    for oid, obj in objects.items():
+        if not isinstance(obj, dict):
+            raise InputError(f"CityObject {oid!r} is not an object", path)
+        parents = obj.get("parents") or []
+        if not parents:
+            roots.append(oid)
+        elif not any(p in objects for p in parents):
+            log.warn(f"{path}: {oid}: parent {parents[0]!r} is not in the file; kept as a "
+                     "feature of its own")
+            roots.append(oid)
+    return roots
+
+
 def _check_version(doc: dict[str, Any], path: str) -> None:
     version = str(doc.get("version", ""))
     if not any(version == v or version.startswith(v + ".") for v in SUPPORTED_VERSIONS):
@@ -221,14 +240,25 @@ class CityJSONStream:
     def _iter_document(self, doc: dict[str, Any]) -> Iterator[Feature]:
         self._set_header(doc)
         objects = doc.get("CityObjects", {})
+        if not isinstance(objects, dict):
+            raise InputError("CityObjects is not an object", self.path)
         verts = _real_vertices(doc, self.path)
-        for oid, obj in objects.items():
-            if obj.get("parents"):
-                continue
+        emitted: set[str] = set()
+        for oid in feature_roots(objects, self.path):
+            obj = objects[oid]
             self.stats["features"] += 1
             if obj.get("type") == "Building":
                 self.stats["buildings"] += 1
-            yield _make_feature(oid, _descendants(oid, objects), verts)
+            members = _descendants(oid, objects)
+            emitted.update(members)
+            if obj.get("parents"):  # an orphan: no dangling reference in what we write
+                members[oid] = {k: v for k, v in obj.items() if k != "parents"}
+            yield _make_feature(oid, members, verts)
+        lost = [k for k in objects if k not in emitted]
+        if lost:  # only a parent/child cycle leaves objects unreached
+            raise InputError(f"parent/child cycle: {', '.join(lost[:5])}"
+                             f"{' …' if len(lost) > 5 else ''} ({len(lost)} objects) reach no "
+                             "object without parents", self.path)
 
     def _iter_seq(self, header: dict[str, Any], fh: IO[str]) -> Iterator[Feature]:
         self._set_header(header)
