@@ -226,3 +226,27 @@ def test_no_building_is_silently_lost_to_parent_links(samples, tmp_path, command
     res, out = run(doc)
     line = _one_error_line(res, "in.city.json", "cycle", ids[0])
     assert "2 objects" in line and not out.exists()
+
+
+def test_duplicate_ids_get_unique_keys(samples, tmp_path):
+    """Issue 18: two Buildings with one gml:id became duplicate JSON keys (a reader keeps
+    one). Now the second gets a suffix, keeps the original id in cw_original_id, and a warning
+    names it; the README says so."""
+    import json
+
+    gml = (samples / GML).read_text(encoding="utf-8")
+    start = gml.index("<core:cityObjectMember>")
+    end = gml.index("</core:cityObjectMember>", start) + len("</core:cityObjectMember>")
+    src = tmp_path / "dup.gml"
+    src.write_text(gml[:end] + gml[start:end] + gml[end:], encoding="utf-8")
+    out = tmp_path / "out.city.json"
+    res = _cli("import", str(src), "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    objects = json.loads(out.read_text())["CityObjects"]
+    dup = [k for k, o in objects.items() if "cw_original_id" in o.get("attributes", {})]
+    assert len(dup) == 1 and dup[0].endswith("_2")
+    original = objects[dup[0]]["attributes"]["cw_original_id"]
+    assert original in objects and f"duplicate CityObject id {original!r}" in res.stderr
+    assert len(objects) == 1 + len(json.loads(_cli("import", str(samples / GML)).stdout)
+                                   ["CityObjects"])
+    assert validate_file(out) == []

@@ -24,6 +24,7 @@ from typing import IO, Any, Self
 import numpy as np
 import orjson
 
+from cityweaver import log
 from cityweaver.errors import InputError
 from cityweaver.geo.crs import is_geographic
 from cityweaver.io.atomic import atomic_output
@@ -177,6 +178,8 @@ class CityJSONWriter:
         self._scale = np.ones(3)
         self._lo = np.full(3, np.inf)
         self._hi = np.full(3, -np.inf)
+        self._ids: set[str] = set()  # every CityObject id written: JSON keys must be unique
+        self.renamed = 0
 
     # context management -------------------------------------------------------------
     def __enter__(self) -> Self:
@@ -212,6 +215,7 @@ class CityJSONWriter:
     # public ---------------------------------------------------------------------------
     def write(self, feature: Feature) -> None:
         """Quantise and write one feature (in seq mode to stdout, flushed at once)."""
+        feature = self._unique_ids(feature)
         verts = np.asarray(feature.vertices, dtype=np.float64).reshape(-1, 3)
         if not np.isfinite(verts).all():
             raise InputError("vertex coordinates are not finite numbers (NaN or Infinity)",
@@ -239,6 +243,37 @@ class CityJSONWriter:
                                  str(feature.id)) from None
         self._emit(text, len(feature.city_objects), len(uniq))
         self.count += 1
+
+    def _unique_ids(self, feature: Feature) -> Feature:
+        """``feature`` with every CityObject id not written before: a repeated id (two
+        Buildings with one gml:id) gets a ``_2``, ``_3``… suffix, keeps the original in
+        ``cw_original_id`` and is warned about; a JSON reader would keep one of the two."""
+        objects = feature.city_objects
+        clash = [k for k in objects if k in self._ids]
+        if not clash:
+            self._ids.update(objects)
+            return feature
+        new: dict[str, str] = {}
+        for k in clash:
+            n = 2
+            while f"{k}_{n}" in self._ids or f"{k}_{n}" in objects:
+                n += 1
+            new[k] = f"{k}_{n}"
+        out: dict[str, dict[str, Any]] = {}
+        for k, obj in objects.items():
+            obj = dict(obj)
+            for rel in ("parents", "children"):
+                if isinstance(obj.get(rel), list):
+                    obj[rel] = [new.get(x, x) for x in obj[rel]]
+            if k in new:
+                obj["attributes"] = {**(obj.get("attributes") or {}), "cw_original_id": k}
+            out[new.get(k, k)] = obj
+        for k in clash:
+            log.warn(f"duplicate CityObject id {k!r}: written as {new[k]!r} "
+                     "(cw_original_id keeps the original)")
+        self.renamed += len(clash)
+        self._ids.update(out)
+        return Feature(new.get(feature.id, feature.id), out, feature.vertices)
 
     def _encode_general(self, feature: Feature, inverse: np.ndarray, uniq: np.ndarray
                         ) -> str | tuple[str, str]:
