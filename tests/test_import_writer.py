@@ -102,7 +102,7 @@ def test_write_stream_to_a_file_equals_the_reference(samples: Path, tmp_path: Pa
 
 
 scalars = (st.none() | st.booleans() | st.integers(-(2**70), 2**70)
-           | st.floats(allow_nan=True, allow_infinity=True)
+           | st.floats(allow_nan=False, allow_infinity=False)  # NaN/inf: refused, below
            | st.floats(min_value=-1e-3, max_value=1e-3) | st.floats(min_value=1e15, max_value=1e17)
            | st.text(st.characters(blacklist_categories=("Cs",)), max_size=8)
            | st.builds(np.float64, st.floats(-1e6, 1e6)))
@@ -133,6 +133,25 @@ def features(draw: st.DrawFn) -> Feature:
 @given(st.lists(features(), min_size=1, max_size=3, unique_by=lambda f: f.id))
 def test_any_attributes_equal_json_dumps(tmp_path_factory, feats: list[Feature]) -> None:
     check_outputs(feats, tmp_path_factory.mktemp("w"), epsg=6677)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), [1.0, float("-inf")],
+                                 {"k": np.float64("nan")}])
+@pytest.mark.parametrize("seq", [False, True])
+def test_non_finite_attributes_are_refused_and_nothing_is_written(tmp_path, bad, seq):
+    """JSON has no NaN/Infinity (json.dumps would write the invalid token NaN): an error
+    naming the object, and no output file."""
+    from cityweaver.errors import InputError
+    from cityweaver.io.cityjson.writer import CityJSONWriter
+
+    verts = np.array([[0.0, 0, 0], [1, 0, 0], [1, 1, 0]])
+    f = Feature("b1", {"b1": {"type": "Building", "attributes": {"h": bad}, "geometry": [
+        {"type": "MultiSurface", "lod": "2", "boundaries": [[[0, 1, 2]]]}]}}, verts)
+    out = tmp_path / "o.city.json"
+    with pytest.raises(InputError, match="b1: a value is not a finite number"):
+        with CityJSONWriter(str(out), seq=seq, epsg=6677) as w:
+            w.write(f)
+    assert list(tmp_path.iterdir()) == []
 
 
 @settings(max_examples=100, deadline=None)

@@ -250,3 +250,46 @@ def test_duplicate_ids_get_unique_keys(samples, tmp_path):
     assert len(objects) == 1 + len(json.loads(_cli("import", str(samples / GML)).stdout)
                                    ["CityObjects"])
     assert validate_file(out) == []
+
+
+@pytest.mark.parametrize("damage", ["minus_one", "string", "float", "null", "too_big",
+                                    "too_deep", "too_shallow", "solid_of_surfaces"])
+@pytest.mark.parametrize("command", ["generate", "validate", "evaluate"])
+def test_bad_vertex_indices_are_one_line_errors(samples, tmp_path, damage, command):
+    """Issue 18: index -1 silently became the last vertex (evaluate: 22.8 m RMSE), "3", 1.5
+    and null were copied into schema-invalid output, wrong depths crashed. The reader now
+    checks every geometry once: exit 2, one line naming the file and the object."""
+    import json
+
+    doc = _osaka_doc(samples)
+    oid = next(iter(doc["CityObjects"]))
+    geom = doc["CityObjects"][oid]["geometry"][-1]
+    assert geom["type"] == "Solid"
+    ring = geom["boundaries"][0][0][0]
+    if damage == "minus_one":
+        ring[0] = -1
+    elif damage == "string":
+        ring[0] = str(ring[0])
+    elif damage == "float":
+        ring[0] = ring[0] + 0.5
+    elif damage == "null":
+        ring[0] = None
+    elif damage == "too_big":
+        ring[0] = len(doc["vertices"]) + 10**12
+    elif damage == "too_deep":
+        geom["boundaries"] = [geom["boundaries"]]
+    elif damage == "too_shallow":
+        geom["boundaries"] = geom["boundaries"][0]
+    else:
+        geom["type"] = "Solid"
+        geom["boundaries"] = geom["boundaries"][0]  # a MultiSurface's nesting
+    src = tmp_path / "bad.city.json"
+    src.write_text(json.dumps(doc))
+    out = tmp_path / "out.json"
+    args = {"generate": ["generate", str(src), "--method", "lod1", "-o", str(out)],
+            "validate": ["validate", str(src), "-o", str(out)],
+            "evaluate": ["evaluate", str(samples / CITYJSON), str(src), "--json", str(out)]}
+    res = _cli(*args[command])
+    _one_error_line(res, "bad.city.json", oid)
+    assert not out.exists()
+    _no_part_files(tmp_path)

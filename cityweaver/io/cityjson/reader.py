@@ -59,15 +59,6 @@ def loads(text: str) -> Any:
     return json.loads(text)
 
 
-def _collect_indices(boundaries: Any, out: list[int]) -> None:
-    if isinstance(boundaries, list):
-        if boundaries and isinstance(boundaries[0], int):
-            out.extend(boundaries)
-        else:
-            for b in boundaries:
-                _collect_indices(b, out)
-
-
 MAX_COORDINATE = 1e10  # metres (or degrees): beyond any CRS's range, a broken number
 
 
@@ -110,27 +101,57 @@ def _lod_as_string(geometry: dict[str, Any]) -> dict[str, Any]:
 _INT = {int}
 
 
-def _flat_indices(boundaries: Any, out: list[int]) -> None:
-    """:func:`_collect_indices`, by C-level chains where the nesting is regular lists of
-    ints (every CityJSON geometry's), else by the recursive walk; the same list either way."""
-    level = boundaries
+# how deep each geometry type nests its vertex indices
+BOUNDARY_DEPTH = {"MultiPoint": 1, "MultiLineString": 2, "MultiSurface": 3,
+                  "CompositeSurface": 3, "Solid": 4, "MultiSolid": 5, "CompositeSolid": 5}
+
+
+def checked_indices(g: Any, n: int, where: str, path: str | None = None,
+                    line: int | None = None) -> list[int]:
+    """The vertex indices of geometry ``g``, flat; an InputError naming ``where`` (object and
+    geometry) unless they are integers in [0, n) nested as deep as its type requires. Checked
+    once here, so that no command behind the reader meets index -1 (silently the last vertex)
+    or "3", 1.5, null, or a Solid holding MultiSurface boundaries."""
+    if not isinstance(g, dict):
+        raise InputError(f"{where}: a geometry is not an object", path, line)
+    want = BOUNDARY_DEPTH.get(g.get("type"))  # type: ignore[arg-type]
+    if want is None:
+        raise InputError(f"{where}: unknown geometry type {g.get('type')!r}", path, line)
+    level = g.get("boundaries")
+    if type(level) is not list:
+        raise InputError(f"{where}: boundaries is not a list", path, line)
+    depth = 1
     try:
-        while type(level) is list and level and type(level[0]) is list:
+        while level and type(level[0]) is list:
             level = list(chain.from_iterable(level))
-    except TypeError:  # an int beside a list: irregular
+            depth += 1
+    except TypeError:  # a number beside a list
         level = None
-    if type(level) is list and set(map(type, level)) <= _INT:
-        out.extend(level)
-    else:
-        _collect_indices(boundaries, out)
+    if level == []:
+        return []
+    if level is None or depth != want or not set(map(type, level)) <= _INT:
+        raise InputError(f"{where}: a {g['type']}'s boundaries must be lists nested {want} "
+                         "deep around integer vertex indices", path, line)
+    arr = np.asarray(level, dtype=np.int64)
+    if arr.min() < 0 or arr.max() >= n:
+        bad = int(arr[(arr < 0) | (arr >= n)][0])
+        raise InputError(f"{where}: vertex index {bad} out of range (the file has {n} "
+                         "vertices)", path, line)
+    return level
 
 
-def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray) -> Feature:
+def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray,
+                  path: str | None = None, line: int | None = None) -> Feature:
     """Copy objects, keeping only the vertices they use, re-indexed from 0."""
     used: list[int] = []
-    for obj in objects.values():
-        for g in obj.get("geometry", []) or []:
-            _flat_indices(g.get("boundaries"), used)
+    for oid, obj in objects.items():
+        geoms = obj.get("geometry", []) or []
+        if not isinstance(geoms, list):
+            raise InputError(f"{oid}: geometry is not a list", path, line)
+        for k, g in enumerate(geoms):
+            if isinstance(g, dict) and g.get("type") == "GeometryInstance":
+                continue
+            used.extend(checked_indices(g, len(verts), f"{oid} geometry {k}", path, line))
     uniq = np.unique(np.asarray(used, dtype=np.int64)) if used else np.zeros(0, np.int64)
     # the feature's own table (old index → new); a whole-document array only for boundaries
     # the table cannot map (not plain lists of ints, or negative indices)
@@ -253,7 +274,7 @@ class CityJSONStream:
             emitted.update(members)
             if obj.get("parents"):  # an orphan: no dangling reference in what we write
                 members[oid] = {k: v for k, v in obj.items() if k != "parents"}
-            yield _make_feature(oid, members, verts)
+            yield _make_feature(oid, members, verts, self.path)
         lost = [k for k in objects if k not in emitted]
         if lost:  # only a parent/child cycle leaves objects unreached
             raise InputError(f"parent/child cycle: {', '.join(lost[:5])}"
@@ -286,7 +307,7 @@ class CityJSONStream:
             self.stats["features"] += 1
             if objects.get(root, {}).get("type") == "Building":
                 self.stats["buildings"] += 1
-            yield _make_feature(root, _descendants(root, objects), verts)
+            yield _make_feature(root, _descendants(root, objects), verts, self.path, lineno)
 
 
 def _open_text(path: str) -> IO[str]:
