@@ -27,16 +27,16 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
     exp = load_experiment()
     area = corpus / "cityjson" / "3dbag" / "tile_901_trimmed.jsonl"
     code = exp.main(["-o", str(tmp_path), "--areas", str(area), "--max-buildings", "8",
-                     "--methods", "full,procedural,lod1", "--samples", "64", "--no-render"])
+                     "--methods", "model,procedural,lod1", "--samples", "64", "--no-render"])
     assert code == 0
     text = (tmp_path / "experiment.md").read_text(encoding="utf-8")
-    assert "| model (full) | all | – | not available |" in text  # no tiles: never faked
+    assert "| model | all | – | not available |" in text  # no tiles: never faked
     assert "| procedural | tile_901_trimmed | 8 / 8 |" in text
     assert "| lod1 | **overall** | 8 / 8 |" in text
     assert "paper's method | 0.22 / 0.25 / 0.23" in text
     assert "| (ground truth itself) | 8 | 0 |" in text and "## Per area" in text
     data = json.loads((tmp_path / "experiment.json").read_text(encoding="utf-8"))
-    assert isinstance(data["methods"]["model (full)"], str)
+    assert isinstance(data["methods"]["model"], str)
     lod1 = data["methods"]["lod1"]["summary"]["overall"]
     proc = data["methods"]["procedural"]["summary"]["overall"]
     assert lod1["pairs"] == proc["pairs"] == 8

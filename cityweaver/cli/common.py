@@ -81,5 +81,7 @@ def handle_errors(func: Callable[..., Any]) -> Callable[..., Any]:
         except KeyboardInterrupt:
             click.echo("cityweaver: interrupted", err=True)
             sys.exit(130)
+        finally:  # -q lasts one command (in-process callers go on with warnings shown)
+            log.set_quiet(False)
 
     return wrapper
