@@ -42,12 +42,13 @@ def test_experiment_on_a_3dbag_tile(corpus: Path, tmp_path: Path) -> None:
     assert lod1["pairs"] == proc["pairs"] == 8
     assert lod1["rmse"]["mean"] > 0 and proc["rmse"]["mean"] > 0
     # the stripped input and the ground truth are valid CityJSON, and the input has no LoD2
+    # (its LoD0 and LoD1 stay, as a PLATEAU user's LoD1 everywhere does)
     stripped = tmp_path / "input" / "tile_901_trimmed.city.json"
     for p in (stripped, tmp_path / "truth" / "tile_901_trimmed.city.json"):
         assert validate_file(p) == []
     lods = {g["lod"] for o in json.loads(stripped.read_text())["CityObjects"].values()
             for g in o.get("geometry", [])}
-    assert lods == {"0"}
+    assert "0" in lods and all(float(lod) < 2 for lod in lods)
     figures = sorted((tmp_path / "figures").glob("*.png"))
     assert {f.name for f in figures} == {"rmse-histogram.png", "renders-procedural.png",
                                          "map-procedural-tile_901_trimmed.png"}
