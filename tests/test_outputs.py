@@ -293,3 +293,22 @@ def test_bad_vertex_indices_are_one_line_errors(samples, tmp_path, damage, comma
     _one_error_line(res, "bad.city.json", oid)
     assert not out.exists()
     _no_part_files(tmp_path)
+
+
+def test_a_zip_member_with_a_bad_crc_is_a_one_line_error(samples, tmp_path):
+    """Issue 18: zipfile.BadZipFile ("Bad CRC-32") was a traceback with exit 1."""
+    import zipfile
+
+    good = tmp_path / "good.zip"
+    with zipfile.ZipFile(good, "w", zipfile.ZIP_STORED) as zf:
+        zf.write(samples / GML, "udx/bldg/" + GML)
+    data = bytearray(good.read_bytes())
+    pos = data.index(b"<bldg:measuredHeight")  # a byte of the member's content, not a header
+    data[pos + 1] ^= 0x01
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(bytes(data))
+    out = tmp_path / "out.city.json"
+    res = _cli("import", str(bad), "-o", str(out))
+    assert "damaged zip member" in _one_error_line(res, "bad.zip!udx/bldg/" + GML)
+    assert not out.exists()
+    _no_part_files(tmp_path)

@@ -12,6 +12,8 @@ CityGML never needs one.
 from __future__ import annotations
 
 import re
+import zipfile
+import zlib
 from collections import Counter
 from collections.abc import Generator, Iterable, Iterator
 from dataclasses import dataclass
@@ -116,7 +118,10 @@ class CityGMLStream:
     def __iter__(self) -> Iterator[Feature]:
         for source in self.sources:
             self.current_source = source.name
-            yield from self._iter_source(source)
+            try:
+                yield from self._iter_source(source)
+            except (zipfile.BadZipFile, zlib.error, EOFError) as e:  # a damaged archive member
+                raise InputError(f"damaged zip member ({e})", source.name) from None
             self._finish_check()
             self.stats["lods"] = {str(i): self.stats[f"lod{i}"] for i in range(5)
                                   if self.stats[f"lod{i}"]}
