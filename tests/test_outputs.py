@@ -312,3 +312,20 @@ def test_a_zip_member_with_a_bad_crc_is_a_one_line_error(samples, tmp_path):
     assert "damaged zip member" in _one_error_line(res, "bad.zip!udx/bldg/" + GML)
     assert not out.exists()
     _no_part_files(tmp_path)
+
+
+def test_a_doctype_behind_a_long_comment_is_refused(samples, tmp_path):
+    """Issue 18: the DOCTYPE check looked at the first 64 KiB only; behind a 70 kB comment a
+    DOCTYPE was accepted and its entities silently became ''."""
+    gml = (samples / GML).read_text(encoding="utf-8")
+    decl_end = gml.index("?>") + 2
+    root = gml.index("<core:CityModel")
+    doctype = '<!DOCTYPE core:CityModel [<!ENTITY e "expanded">]>\n'
+    src = tmp_path / "doctype.gml"
+    src.write_text(gml[:decl_end] + "\n<!-- " + "x" * 70_000 + " -->\n" + doctype
+                   + gml[root:].replace("<bldg:measuredHeight", "&e;<bldg:measuredHeight", 1),
+                   encoding="utf-8")
+    out = tmp_path / "out.city.json"
+    res = _cli("import", str(src), "-o", str(out))
+    assert "DOCTYPE" in _one_error_line(res, "doctype.gml")
+    assert not out.exists()

@@ -66,9 +66,12 @@ def new_stats() -> dict[str, Any]:
 
 
 def sniff(source: GMLSource) -> str:
-    """Check the document's head before parsing; return the CityGML version ("1.0"/"2.0")."""
+    """Check the document's head before parsing; return the CityGML version ("1.0"/"2.0").
+
+    The head is the whole prolog (everything before the root element, however long: a
+    DOCTYPE behind a 70 kB comment is still refused) and 64 KiB beyond it."""
     with source.open() as fh:
-        head = fh.read(1 << 16)
+        head = _prolog_and_more(fh)
     if not head.strip(b" \t\r\n\xef\xbb\xbf\x00"):
         raise InputError("empty file", source.name)
     for marker in (b"<!DOCTYPE", b"<!ENTITY"):
@@ -88,6 +91,45 @@ def sniff(source: GMLSource) -> str:
         return "1.0"
     raise InputError("not CityGML 1.0/2.0 (no http://www.opengis.net/citygml/ namespace)",
                      source.name)
+
+
+MAX_PROLOG = 64 << 20  # bytes of comments and PIs before the root element that we read through
+
+
+def _prolog_and_more(fh: Any, more: int = 1 << 16) -> bytes:
+    """The bytes up to the root element's start tag (comments, PIs, a DOCTYPE), plus
+    ``more``; stops at MAX_PROLOG (the rest is then the parser's to refuse)."""
+    buf = fh.read(more)
+    pos = 0
+    while len(buf) < MAX_PROLOG:
+        pos = _prolog_end(buf, pos)
+        if pos >= 0:
+            return buf + fh.read(more)
+        pos = -pos - 1  # resume from the last complete construct
+        chunk = fh.read(1 << 20)
+        if not chunk:
+            return buf
+        buf += chunk
+    return buf
+
+
+def _prolog_end(buf: bytes, pos: int) -> int:
+    """Where the root element starts in ``buf`` (scanning from ``pos``), or -(p + 1) where
+    the buffer ends inside the prolog at construct start p."""
+    while True:
+        while pos < len(buf) and buf[pos] in b" \t\r\n\xef\xbb\xbf\x00":
+            pos += 1
+        if pos >= len(buf) - 9:
+            return -(pos + 1)
+        for start, end in ((b"<?", b"?>"), (b"<!--", b"-->")):
+            if buf.startswith(start, pos):
+                stop = buf.find(end, pos + len(start))
+                if stop < 0:
+                    return -(pos + 1)
+                pos = stop + len(end)
+                break
+        else:
+            return pos  # a DOCTYPE (found by the marker check) or the root element
 
 
 class CityGMLStream:
