@@ -122,3 +122,21 @@ def test_resume_refuses_other_settings_and_damaged_state(roof_dataset, tmp_path)
                                   "5", "--resume"])
     assert r.exit_code == 2 and "model.safetensors" in r.output
     assert len(r.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "garbage"])
+def test_a_damaged_shard_is_a_one_line_error(roof_dataset, tmp_path, damage):
+    """Issue 18: a truncated shard was a BadZipFile traceback, a 0-byte one "Aborted!"."""
+    import shutil
+
+    ds = tmp_path / "ds"
+    shutil.copytree(roof_dataset, ds)
+    shard = sorted((ds / "train").iterdir())[0]
+    data = shard.read_bytes()
+    shard.write_bytes({"truncated": data[: len(data) // 2], "empty": b"",
+                       "garbage": b"not a shard" * 10}[damage])
+    r = CliRunner().invoke(main, ["train", str(ds), "-o", str(tmp_path / "run"), "--steps", "2"])
+    lines = r.output.strip().splitlines()
+    assert r.exit_code == 2 and len(lines) == 1, r.output
+    assert "unreadable shard" in lines[0] and shard.name in lines[0]
+    assert not (tmp_path / "run" / "model.safetensors").exists()

@@ -19,6 +19,8 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import zipfile
+import zlib
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
@@ -115,10 +117,18 @@ def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:
     return manifest
 
 
+SHARD_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, zlib.error)
+
+
 def read_shard(path: str | Path) -> dict[str, np.ndarray]:
-    """All arrays of one shard (no pickle)."""
-    with np.load(path, allow_pickle=False) as z:
-        return {k: z[k] for k in z.files}
+    """All arrays of one shard (no pickle); a damaged shard (truncated, empty, not an npz)
+    is an InputError naming it."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except SHARD_ERRORS as e:
+        raise InputError(f"unreadable shard ({type(e).__name__}: {e}); rebuild the dataset",
+                         str(path)) from None
 
 
 class ShardData:
