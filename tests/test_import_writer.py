@@ -148,9 +148,9 @@ def test_non_finite_attributes_are_refused_and_nothing_is_written(tmp_path, bad,
     f = Feature("b1", {"b1": {"type": "Building", "attributes": {"h": bad}, "geometry": [
         {"type": "MultiSurface", "lod": "2", "boundaries": [[[0, 1, 2]]]}]}}, verts)
     out = tmp_path / "o.city.json"
-    with pytest.raises(InputError, match="b1: a value is not a finite number"):
-        with CityJSONWriter(str(out), seq=seq, epsg=6677) as w:
-            w.write(f)
+    with (pytest.raises(InputError, match="b1: a value is not a finite number"),
+          CityJSONWriter(str(out), seq=seq, epsg=6677) as w):
+        w.write(f)
     assert list(tmp_path.iterdir()) == []
 
 
