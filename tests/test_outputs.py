@@ -329,3 +329,32 @@ def test_a_doctype_behind_a_long_comment_is_refused(samples, tmp_path):
     res = _cli("import", str(src), "-o", str(out))
     assert "DOCTYPE" in _one_error_line(res, "doctype.gml")
     assert not out.exists()
+
+
+def test_an_absurd_height_is_named_not_built(samples, tmp_path):
+    """Issue 18: measuredHeight 1e9 built a building a million km tall, silently."""
+    import json
+
+    doc = _osaka_doc(samples)
+    oid = next(iter(doc["CityObjects"]))
+    doc["CityObjects"][oid]["attributes"]["measuredHeight"] = 1e9
+    for geom in doc["CityObjects"][oid]["geometry"]:  # no LoD2 left to pass through
+        geom["lod"] = "0" if geom["type"] == "MultiSurface" else geom["lod"]
+    src, out = tmp_path / "tall.city.json", tmp_path / "out.city.json"
+    src.write_text(json.dumps(doc))
+    res = _cli("generate", str(src), "--method", "lod1", "-o", str(out))
+    assert res.returncode == 1 and "implausible height 1e+09 m" in res.stderr
+    written = json.loads(out.read_text())["CityObjects"][oid]["attributes"]
+    assert written["cw_method"] == "failed" and "implausible" in written["cw_failure"]
+    assert validate_file(out) == []
+
+
+def test_a_nul_byte_is_a_one_line_error(samples, tmp_path):
+    """Issue 18: libxml2's message ends in a newline, so the error took two lines."""
+    gml = (samples / GML).read_bytes()
+    pos = gml.index(b"<bldg:measuredHeight")
+    src = tmp_path / "nul.gml"
+    src.write_bytes(gml[:pos] + b"\x00" + gml[pos:])
+    res = _cli("import", str(src), "-o", str(tmp_path / "out.city.json"))
+    _one_error_line(res, "nul.gml")
+    assert not (tmp_path / "out.city.json").exists()

@@ -59,8 +59,10 @@ def quiet_option(help_text: str) -> Callable[[Callable[..., Any]], Callable[...,
 
 
 def fail(message: str) -> None:
-    """Print ``cityweaver: error: message`` on stderr and exit with code 2."""
-    click.echo(f"cityweaver: error: {message}", err=True)
+    """Print ``cityweaver: error: message`` on stderr (one line: libxml2's messages end in a
+    newline, some span several) and exit with code 2."""
+    one_line = "; ".join(part.strip() for part in str(message).splitlines() if part.strip())
+    click.echo(f"cityweaver: error: {one_line}", err=True)
     sys.exit(EXIT_USAGE)
 
 

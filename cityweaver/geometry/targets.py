@@ -158,6 +158,9 @@ def _repair(footprint: Any) -> Polygon | None:
     return best if best is not None and best.area > 0.5 else None
 
 
+MAX_HEIGHT = 1000.0  # metres: above this a height is a data error, not a building
+
+
 def _height_attribute(attrs: dict[str, Any]) -> float | None:
     try:
         h = float(attrs["measuredHeight"])
@@ -218,6 +221,9 @@ def building_input(feature: Feature, oid: str) -> BuildingInput:
     elif height is None or height <= 0.1:
         raw = (obj.get("attributes") or {}).get("measuredHeight")
         problem = f"zero or missing height (measuredHeight {raw!r}, no LoD1/LoD2 top)"
+    elif height > MAX_HEIGHT:
+        problem = (f"implausible height {height:.4g} m ({hsrc}; the tallest building stands "
+                   "828 m): not generated")
     if src.endswith("(repaired)"):
         problems.append("repaired with make_valid, largest part kept")
     warnings = ("; ".join(problems),) if fp is not None and problems else ()
