@@ -36,7 +36,8 @@ def newell_normals(points: np.ndarray, ring_verts: np.ndarray, ring_len: np.ndar
     ring_of = np.repeat(np.arange(len(ring_len)), ring_len)
     pos = np.arange(len(ring_verts)) - start[ring_of]
     nxt = start[ring_of] + (pos + 1) % ring_len[ring_of]
-    centre = np.add.reduceat(points[ring_verts], start, axis=0) / ring_len[:, None]
+    # an empty ring (damaged input) has no vertex to use its centre: no division by zero
+    centre = np.add.reduceat(points[ring_verts], start, axis=0) / np.maximum(ring_len, 1)[:, None]
     a = points[ring_verts] - centre[ring_of]
     b = points[ring_verts[nxt]] - centre[ring_of]
     return np.add.reduceat(cross(a, b), start, axis=0)

@@ -114,7 +114,8 @@ def checked_indices(g: Any, n: int, where: str, path: str | None = None,
     or "3", 1.5, null, or a Solid holding MultiSurface boundaries."""
     if not isinstance(g, dict):
         raise InputError(f"{where}: a geometry is not an object", path, line)
-    want = BOUNDARY_DEPTH.get(g.get("type"))  # type: ignore[arg-type]
+    kind = g.get("type")
+    want = BOUNDARY_DEPTH.get(kind) if isinstance(kind, str) else None
     if want is None:
         raise InputError(f"{where}: unknown geometry type {g.get('type')!r}", path, line)
     level = g.get("boundaries")
@@ -132,12 +133,54 @@ def checked_indices(g: Any, n: int, where: str, path: str | None = None,
     if level is None or depth != want or not set(map(type, level)) <= _INT:
         raise InputError(f"{where}: a {g['type']}'s boundaries must be lists nested {want} "
                          "deep around integer vertex indices", path, line)
-    arr = np.asarray(level, dtype=np.int64)
+    try:
+        arr = np.asarray(level, dtype=np.int64)
+    except OverflowError:
+        raise InputError(f"{where}: a vertex index beyond 64 bits", path, line) from None
     if arr.min() < 0 or arr.max() >= n:
         bad = int(arr[(arr < 0) | (arr >= n)][0])
         raise InputError(f"{where}: vertex index {bad} out of range (the file has {n} "
                          "vertices)", path, line)
+    if "semantics" in g:
+        _check_semantics(g["semantics"], g["boundaries"], want, f"{where} semantics", path,
+                         line)
+    if "lod" in g and not isinstance(g["lod"], (str, int, float)) or isinstance(g.get("lod"),
+                                                                                   bool):
+        raise InputError(f"{where}: lod is not a number or string", path, line)
     return level
+
+
+def _check_semantics(sem: Any, boundaries: list, depth: int, where: str, path: str | None,
+                     line: int | None) -> None:
+    """``semantics``: an object whose ``surfaces`` are objects with a string ``type`` and whose
+    ``values`` mirror the boundaries down to the surfaces, each an index into ``surfaces`` or
+    null (CityJSON 2.0 §3.3.2)."""
+    def bad(what: str) -> InputError:
+        return InputError(f"{where}: {what}", path, line)
+
+    if not isinstance(sem, dict):
+        raise bad("not an object")
+    surfaces = sem.get("surfaces")
+    if not isinstance(surfaces, list) or not all(
+            isinstance(s, dict) and isinstance(s.get("type"), str) for s in surfaces):
+        raise bad("surfaces must be a list of objects with a type")
+    values = sem.get("values")
+    if values is None:
+        return
+
+    def walk(v: Any, b: Any, level: int) -> None:
+        if level == depth - 2:  # b is one surface (its rings); v its surface index
+            if v is not None and (type(v) is not int or not 0 <= v < len(surfaces)):
+                raise bad(f"value {v!r} is not an index of its {len(surfaces)} surfaces")
+            return
+        if type(v) is not list or len(v) != len(b):
+            raise bad("values do not follow the boundaries")
+        for vv, bb in zip(v, b, strict=True):
+            walk(vv, bb, level + 1)
+
+    if depth < 3:  # points and lines: values are one per primitive
+        return
+    walk(values, boundaries, 0)
 
 
 def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray,
@@ -196,14 +239,30 @@ def _descendants(root: str, objects: dict[str, dict]) -> dict[str, dict]:
     return picked
 
 
+def check_object(oid: str, obj: Any, path: str | None = None, line: int | None = None
+                 ) -> None:
+    """A CityObject's own structure (its geometries are checked with the vertices): an
+    object, a string type, attributes an object, parents and children lists of ids."""
+    if not isinstance(obj, dict):
+        raise InputError(f"CityObject {oid!r} is not an object", path, line)
+    if not isinstance(obj.get("type"), str):
+        raise InputError(f"{oid}: type is not a string", path, line)
+    if "attributes" in obj and not isinstance(obj["attributes"], (dict, type(None))):
+        raise InputError(f"{oid}: attributes is not an object", path, line)
+    for rel in ("parents", "children"):
+        ids = obj.get(rel)
+        if ids is not None and (not isinstance(ids, list)
+                                or not all(isinstance(i, str) for i in ids)):
+            raise InputError(f"{oid}: {rel} is not a list of ids", path, line)
+
+
 def feature_roots(objects: dict[str, Any], path: str | None = None) -> list[str]:
     """Ids of the objects that start a feature: those without parents, and those whose
     parents are all missing from the document (with a warning: a child whose parent was
     lost would otherwise vanish)."""
     roots = []
     for oid, obj in objects.items():
-        if not isinstance(obj, dict):
-            raise InputError(f"CityObject {oid!r} is not an object", path)
+        check_object(oid, obj, path)
         parents = obj.get("parents") or []
         if not parents:
             roots.append(oid)
@@ -251,9 +310,13 @@ class CityJSONStream:
         _check_version(doc, self.path)
         self.header = {k: v for k, v in doc.items() if k not in ("CityObjects", "vertices")}
         meta = doc.get("metadata") or {}
+        if not isinstance(meta, dict):
+            raise InputError("metadata is not an object", self.path)
         crs = meta.get("referenceSystem")
         if crs is None and isinstance(meta.get("crs"), dict):  # CityJSON 1.0
             crs = str(meta["crs"].get("epsg", ""))
+        if crs is not None and not isinstance(crs, str):
+            raise InputError("metadata.referenceSystem is not a string", self.path)
         self.epsg = epsg_from_url(crs)
         self.metadata = {k: v for k, v in meta.items()
                          if k not in ("referenceSystem", "geographicalExtent")}
@@ -293,13 +356,17 @@ class CityJSONStream:
             except json.JSONDecodeError as e:
                 raise InputError(f"malformed JSON in CityJSONSeq: {e.msg}", self.path,
                                  lineno) from None
-            if feat.get("type") != "CityJSONFeature":
-                raise InputError(f"expected a CityJSONFeature, got {feat.get('type')!r}",
-                                 self.path, lineno)
+            if not isinstance(feat, dict) or feat.get("type") != "CityJSONFeature":
+                got = feat.get("type") if isinstance(feat, dict) else type(feat).__name__
+                raise InputError(f"expected a CityJSONFeature, got {got!r}", self.path, lineno)
             if tr and "transform" not in feat:
                 feat["transform"] = tr
             verts = _real_vertices(feat, self.path, lineno)
             objects = feat.get("CityObjects", {})
+            if not isinstance(objects, dict):
+                raise InputError("CityObjects is not an object", self.path, lineno)
+            for oid, obj in objects.items():
+                check_object(oid, obj, self.path, lineno)
             root = feat.get("id") or next(
                 (k for k, o in objects.items() if not o.get("parents")), None)
             if root is None:
