@@ -358,3 +358,11 @@ def test_a_nul_byte_is_a_one_line_error(samples, tmp_path):
     res = _cli("import", str(src), "-o", str(tmp_path / "out.city.json"))
     _one_error_line(res, "nul.gml")
     assert not (tmp_path / "out.city.json").exists()
+
+
+def test_a_full_stdout_is_named(samples):
+    """Issue 18: errors writing stdout named no file."""
+    with open("/dev/full", "w") as full:
+        res = subprocess.run([sys.executable, "-m", "cityweaver", "import", str(samples / GML),
+                              "-q"], stdout=full, stderr=subprocess.PIPE, text=True, check=False)
+    assert "stdout" in _one_error_line(res) and "No space left" in res.stderr

@@ -9,6 +9,7 @@ leave a hidden ``.NAME.XXXXXXXX.part`` file beside the target; such files may be
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import stat
 import sys
@@ -18,6 +19,9 @@ from pathlib import Path
 from typing import IO
 
 from cityweaver.errors import InputError
+
+# errors of writing itself (not of reading an input inside the with-block, which name a file)
+STDOUT_ERRORS = (errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EDQUOT)
 
 
 def _umask() -> int:
@@ -68,8 +72,13 @@ def atomic_output(target: str | os.PathLike | None, mode: str = "w") -> Iterator
     """
     if target is None or str(target) == "-":
         stream = sys.stdout.buffer if "b" in mode else sys.stdout
-        yield stream
-        stream.flush()
+        try:
+            yield stream
+            stream.flush()
+        except OSError as e:  # a full disk or device behind stdout: say it was stdout
+            if e.filename is not None or e.errno not in STDOUT_ERRORS:
+                raise
+            raise InputError(f"cannot write the output ({e.strerror})", "stdout") from None
         return
     path = output_path(target)
     try:
