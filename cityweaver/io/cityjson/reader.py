@@ -78,7 +78,8 @@ def _real_vertices(doc: dict[str, Any], path: str | None = None, line: int | Non
                 raise InputError("transform is not an object", path, line)
             scale = np.asarray(tr.get("scale"), dtype=np.float64).reshape(3)
             translate = np.asarray(tr.get("translate"), dtype=np.float64).reshape(3)
-            verts = verts * scale + translate
+            with np.errstate(over="ignore", invalid="ignore"):  # non-finite: refused below
+                verts = verts * scale + translate
     except (ValueError, TypeError) as e:
         raise InputError(f"vertices or transform malformed ({e})", path, line) from None
     bad = ~np.isfinite(verts).all(axis=1) | (np.abs(verts) > MAX_COORDINATE).any(axis=1)
