@@ -145,8 +145,8 @@ def checked_indices(g: Any, n: int, where: str, path: str | None = None,
     if "semantics" in g:
         _check_semantics(g["semantics"], g["boundaries"], want, f"{where} semantics", path,
                          line)
-    if "lod" in g and not isinstance(g["lod"], (str, int, float)) or isinstance(g.get("lod"),
-                                                                                   bool):
+    lod = g.get("lod")
+    if "lod" in g and (isinstance(lod, bool) or not isinstance(lod, (str, int, float))):
         raise InputError(f"{where}: lod is not a number or string", path, line)
     return level
 
