@@ -135,3 +135,35 @@ def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path, tile
     if tile == "LoD2_32_357_5639_1_NW":
         assert by_lod["2"], "the input's overlapping parts are found"
     assert by_lod["2.0"] <= by_lod["2"], by_lod["2.0"] - by_lod["2"]
+
+
+@pytest.mark.parametrize("method", ["lod1", "procedural", "model"])
+def test_parts_whose_footprints_overlap_get_disjoint_solids(tmp_path, method):
+    """Two BuildingParts whose LoD0 footprints overlap by 2 mm (as footprints taken from LoD2
+    ground surfaces or digitised by hand do): the later part loses the overlap plus a
+    millimetre (geometry.targets.disjoint_parts), so the generated solids share no volume."""
+    scale = 0.001
+    a = [(0, 0), (10000, 0), (10000, 8000), (0, 8000)]
+    b = [(9998, 1000), (16000, 1000), (16000, 7000), (9998, 7000)]  # 2 mm into a
+    verts = [[x, y, 0] for x, y in a + b]
+    doc = {"type": "CityJSON", "version": "2.0",
+           "transform": {"scale": [scale] * 3, "translate": [1000.0, 2000.0, 10.0]},
+           "metadata": {"referenceSystem": "https://www.opengis.net/def/crs/EPSG/0/6677"},
+           "CityObjects": {
+               "b": {"type": "Building", "children": ["p1", "p2"]},
+               "p1": {"type": "BuildingPart", "parents": ["b"],
+                      "attributes": {"measuredHeight": 9.0},
+                      "geometry": [{"type": "MultiSurface", "lod": "0",
+                                    "boundaries": [[[0, 1, 2, 3]]]}]},
+               "p2": {"type": "BuildingPart", "parents": ["b"],
+                      "attributes": {"measuredHeight": 6.0},
+                      "geometry": [{"type": "MultiSurface", "lod": "0",
+                                    "boundaries": [[[4, 5, 6, 7]]]}]}},
+           "vertices": verts}
+    src, out = tmp_path / "parts.city.json", tmp_path / "gen.city.json"
+    src.write_text(json.dumps(doc))
+    subprocess.run([sys.executable, "-m", "cityweaver", "generate", str(src), "--method", method,
+                    "-o", str(out), "-q"], check=True)
+    rep = _validate(out, tmp_path)
+    assert [p["object"] for f in rep["features"] for p in f["primitives"]] == ["p1", "p2"]
+    assert all(f["errors"] == [] for f in rep["features"]), rep["features"]

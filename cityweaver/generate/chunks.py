@@ -21,7 +21,12 @@ from cityweaver.generate.methods import Method
 from cityweaver.generate.options import GenerateOptions
 from cityweaver.generate.scoring import Outcome
 from cityweaver.geometry.shell import solid_geometry
-from cityweaver.geometry.targets import BuildingInput, building_input, generation_targets
+from cityweaver.geometry.targets import (
+    BuildingInput,
+    building_input,
+    disjoint_parts,
+    generation_targets,
+)
 from cityweaver.io.features import Feature
 
 
@@ -117,8 +122,10 @@ def process_chunk(method: Method, chunk: list[Feature], index: int,
     jobs: list[tuple[Feature, BuildingInput]] = []
     failed = 0
     for feature in chunk:
-        for oid in generation_targets(feature):
-            b = building_input(feature, oid)
+        parts = disjoint_parts([building_input(feature, oid)
+                                for oid in generation_targets(feature)])
+        for b in parts:
+            oid = b.object_id
             for w in b.warnings:
                 log.warn(f"{oid}: {w}")
             if b.problem:

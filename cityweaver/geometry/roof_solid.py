@@ -175,15 +175,24 @@ def _clean(ring: list[int]) -> list[int]:
 
 
 def _simple_node_faces(faces: list[Polygon], footprint: Polygon) -> tuple[np.ndarray, list[Rings]]:
-    """Node the faces at NODE_MERGE, or at XY_SNAP where that folds a face or loses part of
-    the footprint (a face thinner than NODE_MERGE collapsing along the outline)."""
+    """Node the faces at NODE_MERGE, or at XY_SNAP where that folds a face, loses part of the
+    footprint (a face thinner than NODE_MERGE collapsing along the outline) or reaches
+    outside it (two outline nodes merged across a reflex corner: BuildingParts sharing a
+    wall would overlap, 601)."""
     for merge in (NODE_MERGE, XY_SNAP):
         xy, face_rings = _node_faces(faces, footprint, merge)
         shapes = [Polygon(xy[r[0]], [xy[h] for h in r[1:]]) for r in face_rings if r]
         lost = abs(sum(p.area for p in shapes) - footprint.area)
-        if all(p.is_valid for p in shapes) and lost <= AREA_TOL * footprint.length:
+        if all(p.is_valid for p in shapes) and lost <= AREA_TOL * footprint.length and (
+                merge == XY_SNAP or _inside(shapes, footprint)):
             return xy, face_rings
     raise PartitionError("the roof faces do not tile the footprint as simple polygons")
+
+
+def _inside(shapes: list[Polygon], footprint: Polygon) -> bool:
+    """Whether the faces stay within the footprint (up to the millimetre grid's rounding)."""
+    outside = shapely.union_all(shapes).difference(footprint.buffer(GRID))
+    return bool(outside.area <= GRID * GRID)
 
 
 def _node_faces(faces: list[Polygon], footprint: Polygon, merge: float

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -231,6 +231,37 @@ def building_input(feature: Feature, oid: str) -> BuildingInput:
     lod1 = top1 - ground if top1 is not None and ground is not None and top1 > ground else None
     return BuildingInput(oid, fp, ground, height, src, hsrc if height else "", problem, warnings,
                          dict(obj.get("attributes") or {}), lod1)
+
+
+OVERLAP_AREA = 1e-10  # m²: parts sharing more than this are cut apart (601 is 1e-8 m³)
+PART_GAP = 1e-3  # metres between parts that were cut apart
+
+
+def disjoint_parts(inputs: list[BuildingInput]) -> list[BuildingInput]:
+    """The parts of one building with footprints that do not overlap: each loses what the
+    parts before it cover. Input footprints of neighbouring parts often overlap by
+    millimetres (a footprint taken from LoD2 ground surfaces, digitising), and their solids
+    would then share volume (601 BUILDINGPARTS_OVERLAP) although every one is valid."""
+    out: list[BuildingInput] = []
+    taken: list[Any] = []
+    for b in inputs:
+        fp = b.footprint
+        if b.problem or fp is None:
+            out.append(b)
+            continue
+        near = [t for t in taken if t.intersects(fp) and t.intersection(fp).area > OVERLAP_AREA]
+        if near:
+            # a millimetre's gap: output coordinates are rounded to 1 mm, which would let the
+            # cut edge (its new corners rounded on their own) cross the neighbour's again
+            cut = fp.difference(shapely.union_all(near).buffer(PART_GAP, join_style="mitre"))
+            if cut.is_empty or cut.area <= OVERLAP_AREA:
+                b = replace(b, problem="its footprint lies inside the building's other parts")
+            else:
+                b = replace(b, footprint=cut)
+        out.append(b)
+        if b.footprint is not None and not b.problem:
+            taken.append(b.footprint)
+    return out
 
 
 def generation_targets(feature: Feature) -> list[str]:
