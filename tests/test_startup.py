@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from cityweaver import __version__
 from cityweaver.cli import THREAD_VARIABLES, limit_threads, main
 
 SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
@@ -43,7 +44,8 @@ def _probe(args: list[str], **env: str) -> tuple[str, dict]:
 
 def test_version_answered_before_click_and_numpy():
     out, seen = _probe(["--version"])
-    assert out == CliRunner().invoke(main, ["--version"]).output == "cityweaver, version 0.2.0\n"
+    assert out == CliRunner().invoke(main, ["--version"]).output == \
+        f"cityweaver, version {__version__}\n"
     assert not {"click", "numpy"} & set(seen["modules"])
 
 

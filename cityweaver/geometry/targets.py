@@ -254,6 +254,9 @@ def disjoint_parts(inputs: list[BuildingInput]) -> list[BuildingInput]:
             # a millimetre's gap: output coordinates are rounded to 1 mm, which would let the
             # cut edge (its new corners rounded on their own) cross the neighbour's again
             cut = fp.difference(shapely.union_all(near).buffer(PART_GAP, join_style="mitre"))
+            # on the output's grid: corners the cut made closer than 1 mm would round onto
+            # one point (102); the 1 mm gap leaves the parts touching at most
+            cut = shapely.set_precision(cut, PART_GAP)
             if cut.is_empty or cut.area <= OVERLAP_AREA:
                 b = replace(b, problem="its footprint lies inside the building's other parts")
             else:
