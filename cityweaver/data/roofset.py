@@ -38,7 +38,7 @@ import numpy as np
 from cityweaver import log
 from cityweaver.data.build import replace_dir
 from cityweaver.data.roof_inputs import MARGIN, SIZE, roof_input, window_of
-from cityweaver.data.shards import read_manifest_kind, read_shard
+from cityweaver.data.shards import manifest_kind, read_any_manifest, read_shard
 from cityweaver.data.splits import assign_splits
 from cityweaver.errors import InputError
 from cityweaver.geo.areas import area_of, source_label
@@ -330,10 +330,10 @@ def read_roof_shards(dataset_dir: str | Path, split: str) -> dict[str, np.ndarra
     """Every shard of one split, concatenated (the roof dataset fits in memory: ~7 kB a
     sample)."""
     folder = Path(dataset_dir)
-    if read_manifest_kind(folder) != "roof":
+    manifest = read_any_manifest(folder)
+    if manifest_kind(manifest) != "roof":
         raise InputError("not a roof dataset (build it with cityweaver dataset --kind roof)",
                          str(folder))
-    manifest = json.loads((folder / "manifest.json").read_text(encoding="utf-8"))
     parts = [read_shard(folder / split / name) for name in manifest["shards"].get(split, [])]
     if not parts:
         return {}

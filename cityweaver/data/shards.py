@@ -31,6 +31,7 @@ from cityweaver.data.augment import rotate_sample
 from cityweaver.data.tokenizer import PAD, MeshTokenizer
 from cityweaver.errors import InputError
 from cityweaver.geo.areas import AREA_LEN
+from cityweaver.io.jsonfile import read_json_object
 
 CITYWEAVER_DATASET_VERSION = 1
 SHARD_SIZE = 512
@@ -90,16 +91,20 @@ class Sample:
     id: str
 
 
+def read_any_manifest(dataset_dir: str | Path) -> dict[str, Any]:
+    """The manifest of a dataset folder of either kind, as written (no version check)."""
+    return read_json_object(Path(dataset_dir) / "manifest.json", "manifest",
+                            "no manifest.json: not a cityweaver dataset", str(dataset_dir))
+
+
+def manifest_kind(manifest: dict[str, Any]) -> str:
+    """``roof`` or ``mesh``: which model a dataset is for."""
+    return "roof" if manifest.get("kind") == "roof" else "mesh"
+
+
 def read_manifest_kind(dataset_dir: str | Path) -> str:
-    """``roof`` or ``mesh``: which model a dataset folder is for (by its manifest)."""
-    path = Path(dataset_dir) / "manifest.json"
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("no manifest.json: not a cityweaver dataset", str(dataset_dir)) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable manifest ({e})", str(path)) from None
-    return "roof" if isinstance(manifest, dict) and manifest.get("kind") == "roof" else "mesh"
+    """:func:`manifest_kind` of a dataset folder."""
+    return manifest_kind(read_any_manifest(dataset_dir))
 
 
 def read_manifest(dataset_dir: str | Path) -> dict[str, Any]:

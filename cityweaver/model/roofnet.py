@@ -18,7 +18,6 @@ plus ``config.json`` (no pickle).
 from __future__ import annotations
 
 import hashlib
-import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -30,6 +29,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from cityweaver.errors import InputError
+from cityweaver.io.jsonfile import read_json_object
 from cityweaver.model.checkpoint import atomic_write_bytes, write_json
 from cityweaver.model.kinds import ROOF_MODEL_KIND
 
@@ -104,23 +104,8 @@ def save_roofnet(model: RoofNet, folder: str | Path, extra: dict[str, Any]) -> N
 
 
 def read_config(folder: str | Path) -> dict[str, Any]:
-    path = Path(folder) / "config.json"
-    try:
-        cfg = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("no config.json: not a model folder", str(folder)) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable config.json ({e})", str(path)) from None
-    if not isinstance(cfg, dict):
-        raise InputError("config.json is not an object", str(path))
-    return cfg
-
-
-def is_roofnet(folder: str | Path) -> bool:
-    try:
-        return read_config(folder).get("kind") == ROOF_MODEL_KIND
-    except InputError:
-        return False
+    return read_json_object(Path(folder) / "config.json", "config.json",
+                            "no config.json: not a model folder", str(folder))
 
 
 def load_roofnet(folder: str | Path) -> tuple[RoofNet, dict[str, Any]]:
@@ -151,5 +136,5 @@ def model_identity(folder: str | Path) -> dict[str, str]:
     return {"name": Path(folder).resolve().name, "sha256": hashlib.sha256(data).hexdigest()[:16]}
 
 
-__all__ = ["KINDS", "SCALARS", "RoofNet", "RoofNetConfig", "is_roofnet", "load_roofnet",
+__all__ = ["KINDS", "SCALARS", "RoofNet", "RoofNetConfig", "load_roofnet",
            "model_identity", "save_roofnet"]

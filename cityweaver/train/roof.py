@@ -34,6 +34,7 @@ from cityweaver import log
 from cityweaver.data.roof_inputs import IMAGE_MEAN, IMAGE_STD
 from cityweaver.data.roofset import read_roof_shards
 from cityweaver.errors import InputError
+from cityweaver.io.jsonfile import read_json_object
 from cityweaver.io.names import shareable_name
 from cityweaver.model.checkpoint import load_optimizer, save_optimizer, write_json
 from cityweaver.model.roofnet import SCALARS, RoofNet, RoofNetConfig, load_roofnet, save_roofnet
@@ -251,7 +252,7 @@ class RoofTrainer:
                 shutil.rmtree(old, ignore_errors=True)
 
     def _resume(self) -> None:
-        latest = _read_json(self.run / "latest.json")
+        latest = read_json_object(self.run / "latest.json")
         step = latest.get("step")
         if not isinstance(step, int) or step < 0:
             raise InputError("latest.json names no step", str(self.run / "latest.json"))
@@ -260,7 +261,7 @@ class RoofTrainer:
         folder = (self.run / "ckpt" / f"step-{step}").resolve()
         if self.run.resolve() not in folder.parents:
             raise InputError("latest.json points outside the run folder", str(self.run))
-        trainer = _read_json(folder / "trainer.json")
+        trainer = read_json_object(folder / "trainer.json")
         saved = {f.name: trainer.get("settings", {}).get(f.name) for f in fields(self.s)}
         if saved != asdict(self.s):
             diff = [k for k in saved if saved[k] != getattr(self.s, k)]
@@ -290,18 +291,6 @@ def repeats(sources: np.ndarray, spec: str) -> np.ndarray:
             raise InputError(f"--repeat {item}: N must be at least 1")
         times[sources == name] = k
     return times
-
-
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        value = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("missing", str(path)) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"unreadable ({e})", str(path)) from None
-    if not isinstance(value, dict):
-        raise InputError("is not a JSON object", str(path))
-    return value
 
 
 def _sha(path: Path) -> str:
