@@ -17,7 +17,7 @@ import shutil
 import tempfile
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -270,14 +270,22 @@ def build_dataset(inputs: Sequence[str | Path], out_dir: str | Path,
     if not 0.0 < opts.split <= 1.0:
         raise InputError(f"--split must be in (0, 1], not {opts.split}")
     files = expand_inputs(inputs)
+    return build_in_place(out_dir, lambda tmp: _build_into(files, tmp, opts))
+
+
+def build_in_place(out_dir: str | Path, build: Callable[[Path], dict[str, Any]]
+                   ) -> dict[str, Any]:
+    """``build(tmp)`` into a hidden folder beside ``out_dir``, moved into place when it
+    returns (its manifest); an interrupted or failed build leaves the old dataset (or
+    nothing) behind, and a folder that is not a dataset is never replaced."""
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()) and not (out / "manifest.json").is_file():
         raise InputError("exists and is not a cityweaver dataset; choose another -o", str(out))
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
     try:
-        manifest = _build_into(files, tmp, opts)
-        replace_dir(tmp, out)
+        manifest = build(tmp)
+        _replace_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -371,7 +379,7 @@ def _validity_rule(mode: str) -> str:
     return f"{base}; and cityweaver.quality.validate reports no {which}"
 
 
-def replace_dir(tmp: Path, out: Path) -> None:
+def _replace_dir(tmp: Path, out: Path) -> None:
     """Move the finished build into place; an old dataset there is removed after."""
     if out.exists():
         old = out.with_name(f".{out.name}.old-{os.getpid()}")

@@ -23,8 +23,6 @@ dataset's rule (:func:`cityweaver.data.splits.assign_splits`).
 from __future__ import annotations
 
 import json
-import shutil
-import tempfile
 import time
 import zlib
 from collections import Counter
@@ -36,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from cityweaver import log
-from cityweaver.data.build import replace_dir
+from cityweaver.data.build import build_in_place
 from cityweaver.data.roof_inputs import MARGIN, SIZE, roof_input, window_of
 from cityweaver.data.shards import manifest_kind, read_any_manifest, read_shard
 from cityweaver.data.splits import assign_splits
@@ -250,30 +248,24 @@ def build_roof_dataset(inputs: Sequence[str | Path], out_dir: str | Path,
     if opts.styles < 1 or (opts.images is None and opts.styles < 1):
         raise InputError(f"--styles must be at least 1, not {opts.styles}")
     files = expand_inputs(inputs)
-    out = Path(out_dir)
-    if out.exists() and any(out.iterdir()) and not (out / "manifest.json").is_file():
-        raise InputError("exists and is not a cityweaver dataset; choose another -o", str(out))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".part", dir=out.parent))
-    try:
-        t0 = time.perf_counter()
-        b = _Build(files, tmp, opts)
-        for i, (path, result) in enumerate(zip(files, _results(b, files), strict=True), 1):
-            b.add(path, *result)
-            if opts.progress:
-                done = sum(sum(c.values()) for c in b.counts.values())
-                log.info(f"\rdataset: {i}/{len(files)} files, {done} samples", end="")
+    return build_in_place(out_dir, lambda tmp: _build_into(files, tmp, opts))
+
+
+def _build_into(files: list[str], tmp: Path, opts: RoofBuildOptions) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    b = _Build(files, tmp, opts)
+    for i, (path, result) in enumerate(zip(files, _results(b, files), strict=True), 1):
+        b.add(path, *result)
         if opts.progress:
-            log.info("")
-        for s in b.shards.values():
-            s.flush()
-        manifest = _manifest(b, time.perf_counter() - t0)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, ensure_ascii=False)
-                                           + "\n", encoding="utf-8")
-        replace_dir(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+            done = sum(sum(c.values()) for c in b.counts.values())
+            log.info(f"\rdataset: {i}/{len(files)} files, {done} samples", end="")
+    if opts.progress:
+        log.info("")
+    for s in b.shards.values():
+        s.flush()
+    manifest = _manifest(b, time.perf_counter() - t0)
+    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, ensure_ascii=False)
+                                       + "\n", encoding="utf-8")
     return manifest
 
 
