@@ -14,7 +14,7 @@ from shapely.geometry import Polygon
 from cityweaver.data.roof_inputs import window_of
 from cityweaver.geometry import SURFACE_GROUND
 from cityweaver.geometry.raster import surface_heights
-from cityweaver.geometry.roof_fit import fit_rise, fit_roofs, otsu, outline_rect
+from cityweaver.geometry.roof_fit import fit_rise, fit_rises, fit_roofs, otsu, outline_rect
 from cityweaver.geometry.roof_primitives import Primitive, Rect, roof_function
 from cityweaver.geometry.roof_types import is_pitched
 
@@ -113,3 +113,73 @@ def test_oracle_on_real_nrw_ground_truth(corpus):
     assert len(rmse) > 50
     assert np.median(rmse) < 0.1
     assert np.mean(agree) > 0.9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.sampled_from([None, 12.5]))
+def test_all_shapes_at_once_match_one_least_squares_each(seed, top):
+    """fit_rises (the closed-form normal equations, every shape in one pass) gives what a
+    least-squares solve per shape gives: the same eave, ridge and error, inf where r < e."""
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(5, 300))
+    phi = np.clip(rng.random((4, n)) * rng.uniform(0.2, 2) - rng.uniform(0, 0.5), 0, 1)
+    phi[0] = 1.0  # a flat shape: constant phi
+    z = rng.normal(10, 3, n)
+    es, rs, errs = fit_rises(phi, z, top)
+    for k in range(4):
+        if np.ptp(phi[k]) < 1e-9:
+            level = float(np.mean(z)) if top is None else top
+            assert es[k] == pytest.approx(level) and rs[k] == pytest.approx(level)
+            continue
+        if top is None:
+            e, r = np.linalg.lstsq(np.stack([1 - phi[k], phi[k]], 1), z, rcond=None)[0]
+        else:
+            w = 1 - phi[k]
+            e, r = float(np.sum(w * (z - top * phi[k])) / np.sum(w * w)), top
+        if r < e:
+            assert errs[k] == math.inf
+            continue
+        resid = z - e * (1 - phi[k]) - r * phi[k]
+        assert es[k] == pytest.approx(e, abs=1e-8) and rs[k] == pytest.approx(r, abs=1e-8)
+        assert errs[k] == pytest.approx(float(np.sqrt(np.mean(resid**2))), abs=1e-8)
+
+
+def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus):
+    """The generator fits a two-level shape only where its likelihood term can still reach the
+    candidates (ranked_fits): on real NRW ground-truth height maps, under many random model
+    predictions, its best candidates and their order are those of fitting every structure."""
+    from cityweaver.generate.roofs import rank, ranked_fits
+    from cityweaver.geometry.footprint import footprint
+    from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
+    from cityweaver.geometry.roof_primitives import KINDS
+    from cityweaver.io.inputs import open_buildings
+
+    rng = np.random.default_rng(7)
+    path = corpus / "citygml-de" / "nrw" / "LoD2_32_280_5657_1_NW.gml"
+    checked = pruned = 0
+    for feature in open_buildings([path]):
+        for obj in feature.city_objects.values():
+            gi = pick_geometry(obj, 2)
+            if gi is None or checked >= 40:
+                continue
+            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
+            fp = footprint(mesh)
+            if fp.is_empty or fp.area < 10:
+                continue
+            win = window_of(fp)
+            tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
+            z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
+                                win.side / 48, 48)
+            xy, mask = _grid(fp, 48)
+            for _ in range(3):
+                pred = {"kind": rng.dirichlet(np.full(len(KINDS), 0.3)),
+                        "axis": rng.dirichlet([0.5, 0.5]), "levels": rng.dirichlet([0.5, 0.5])}
+                every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred))
+                some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4),
+                              key=lambda f: rank(f, pred))
+                assert [f.name for f in some[:4]] == [f.name for f in every[:4]]
+                assert [f.rmse for f in some[:4]] == pytest.approx([f.rmse for f in every[:4]])
+                pruned += len(every) - len(some)
+            checked += 1
+    assert checked == 40
+    assert pruned > 0  # the bound does cut work on real roofs

@@ -37,7 +37,7 @@ from cityweaver.generate.runner import open_images
 from cityweaver.generate.scoring import Outcome, safe_score
 from cityweaver.geometry.extrude import prism
 from cityweaver.geometry.footprint import FootprintError, clean_footprint
-from cityweaver.geometry.roof_fit import RoofFit, fit_roofs
+from cityweaver.geometry.roof_fit import RoofFit, RoofFitter
 from cityweaver.geometry.roof_primitives import KINDS, roof_cells
 from cityweaver.geometry.roof_solid import PartitionError, solid_from_cells
 from cityweaver.geometry.shell import Shell
@@ -155,7 +155,7 @@ class RoofMethod(Method):
         _, ground, height = b.usable()
         z = pred["height"] * height + ground
         top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
-        fits = fit_roofs(fp, inp.grid(), inp.mask, z, top=top)
+        fits = ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates)
         ranked = sorted(fits, key=lambda f: rank(f, pred))
         best: Outcome | None = None
         for k, fit in enumerate(ranked[:self.options.candidates], start=1):
@@ -193,11 +193,41 @@ class RoofMethod(Method):
 def rank(fit: RoofFit, pred: dict[str, Any]) -> float:
     """A fit's rank: RMSE to the predicted heights plus the weighted -log probability of its
     kind, ridge axis (ridged kinds only) and levels under the model."""
-    nll = -math.log(float(pred["kind"][KINDS.index(fit.kind)]) + 1e-6)
-    nll -= math.log(float(pred["levels"][int(fit.two_level)]) + 1e-6)
-    if fit.kind in ("gable", "hip", "halfhip"):
-        nll -= math.log(float(pred["axis"][int(fit.across)]) + 1e-6)
-    return fit.rmse + LIKELIHOOD_WEIGHT * nll
+    return fit.rmse + LIKELIHOOD_WEIGHT * nll(fit.kind, fit.two_level, fit.across, pred)
+
+
+def nll(kind: str, two_level: bool, across: bool, pred: dict[str, Any]) -> float:
+    """-log p(kind, levels, ridge axis) of a roof structure under the model's prediction."""
+    out = -math.log(float(pred["kind"][KINDS.index(kind)]) + 1e-6)
+    out -= math.log(float(pred["levels"][int(two_level)]) + 1e-6)
+    if kind in ("gable", "hip", "halfhip"):
+        out -= math.log(float(pred["axis"][int(across)]) + 1e-6)
+    return out
+
+
+def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: float | None,
+                pred: dict[str, Any], candidates: int) -> list[RoofFit]:
+    """The fits of :func:`fit_roofs` that can reach the best ``candidates`` by :func:`rank`,
+    in :func:`fit_roofs` order.
+
+    A fit's rank is at least its likelihood term (its RMSE is not negative), so once the
+    one-level fits are known, a two-level shape whose likelihood term alone exceeds the
+    ``candidates``-th best rank cannot be among the candidates and is not fitted: the same
+    candidates in the same order as fitting everything, at a fraction of the cost where the
+    model calls the roof one-level (most buildings).
+    """
+    fitter = RoofFitter(fp, xy, mask, z, top=top)
+    one = fitter.one_level()
+    ranks = sorted(rank(f, pred) for f in one)
+    cutoff = ranks[candidates - 1] if len(ranks) >= candidates else math.inf
+
+    def keep(name: str) -> bool:
+        kind, _, rest = name.partition("-")
+        bound = LIKELIHOOD_WEIGHT * nll(kind, True, rest.startswith("short"), pred)
+        return bound <= cutoff
+
+    two = fitter.two_levels(keep)
+    return sorted(one + two, key=RoofFit.score)
 
 
 def build_roof(footprint: Any, ground: float, fit: RoofFit) -> Shell | None:
@@ -210,4 +240,4 @@ def build_roof(footprint: Any, ground: float, fit: RoofFit) -> Shell | None:
         return None
 
 
-__all__ = ["RoofMethod", "build_roof", "rank"]
+__all__ = ["RoofMethod", "build_roof", "nll", "rank", "ranked_fits"]

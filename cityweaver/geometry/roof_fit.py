@@ -16,6 +16,7 @@ ridge r are a linear least-squares fit; every fit reports its RMSE over the foot
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -23,7 +24,7 @@ import shapely
 from scipy.ndimage import label
 from shapely.geometry import MultiPolygon, Polygon
 
-from cityweaver.geometry.roof_primitives import Primitive, Rect, roof_function
+from cityweaver.geometry.roof_primitives import Primitive, Rect
 
 MIN_RISE = 0.5        # metres: a pitched fit with less rise than this is not kept
 HIP_DEPTHS = (0.6, 1.0, 1.6)  # end-plane runs of hip roofs, in half widths
@@ -113,33 +114,156 @@ def fit_rise(phi: np.ndarray, z: np.ndarray, top: float | None = None
     ``top``: the roof's highest point is known (the roof model predicts it): r is fixed there
     and only e is fitted (a flat roof lies at the top).
     """
-    if np.ptp(phi) < 1e-9:
-        r = float(np.mean(z)) if top is None else float(top)
-        return r, r, float(np.sqrt(np.mean((z - r) ** 2)))
-    if top is not None:
-        w = 1.0 - phi
-        e = float(np.sum(w * (z - top * phi)) / max(float(np.sum(w * w)), 1e-12))
-        if top < e:
-            return e, float(top), float("inf")
-        return e, float(top), float(np.sqrt(np.mean((z - e * w - top * phi) ** 2)))
-    A = np.stack([1 - phi, phi], axis=1)
-    sol = np.linalg.lstsq(A, z, rcond=None)[0]
-    e, r = float(sol[0]), float(sol[1])
-    if r < e:
-        return e, r, float("inf")
-    return e, r, float(np.sqrt(np.mean((z - A @ sol) ** 2)))
+    e, r, err = fit_rises(phi[None, :], z, top)
+    return float(e[0]), float(r[0]), float(err[0])
 
 
-def _fits_on(rect: Rect, pts: np.ndarray, z: np.ndarray, min_rise: float,
-             top: float | None = None) -> list[tuple[float, str, Primitive]]:
+def fit_rises(phi: np.ndarray, z: np.ndarray, top: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`fit_rise` for every row of ``phi`` (S, n) at once: (e, r, rmse), each (S,).
+
+    The two-parameter least squares is solved in closed form (its 2 x 2 normal equations), all
+    shapes in one pass: per building the fits were the generator's largest cost when each
+    shape went through its own ``lstsq``. A shape whose phi is constant over the pixels (a
+    flat roof) is fitted at the mean height (or the top); one whose normal equations are
+    singular (no pixel in its rectangle) gets an infinite error.
+    """
+    phi = np.asarray(phi, dtype=np.float64)
+    z = np.asarray(z, dtype=np.float64)
+    w = 1.0 - phi
+    const = np.ptp(phi, axis=1) < 1e-9
+    a11, a12 = np.einsum("sn,sn->s", w, w), np.einsum("sn,sn->s", w, phi)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if top is None:
+            a22 = np.einsum("sn,sn->s", phi, phi)
+            b1, b2 = w @ z, phi @ z
+            det = a11 * a22 - a12 * a12
+            singular = det <= 1e-12 * np.maximum(a11 * a22, 1e-300)
+            e = (a22 * b1 - a12 * b2) / det
+            r = (a11 * b2 - a12 * b1) / det
+        else:
+            singular = a11 <= 1e-12
+            e = (w @ z - top * a12) / np.maximum(a11, 1e-12)
+            r = np.full(len(phi), float(top))
+    level = float(np.mean(z)) if top is None else float(top)
+    e, r = np.where(const, level, e), np.where(const, level, r)
+    res = z[None, :] - e[:, None] * w - r[:, None] * phi
+    res[const] = z[None, :] - level
+    err = np.sqrt(np.mean(res * res, axis=1))
+    bad = ~const & (singular | (r < e) | ~np.isfinite(e) | ~np.isfinite(r))
+    return e, r, np.where(bad, np.inf, err)
+
+
+def _phis(rect: Rect, pts: np.ndarray, keep: Callable[[str], bool] | None = None
+          ) -> tuple[list[tuple[str, Primitive]], np.ndarray]:
+    """The :func:`shapes` over ``rect`` that ``keep`` admits and their phi at ``pts`` (S, k),
+    -inf outside the rectangle."""
+    named = [(n, p) for n, p in shapes(rect) if keep is None or keep(n)]
+    if not named:
+        return [], np.zeros((0, len(pts)))
+    return named, np.stack([p.height(pts) for _, p in named])
+
+
+def _fit_named(named: list[tuple[str, Primitive]], phi: np.ndarray, z: np.ndarray,
+               min_rise: float, top: float | None = None
+               ) -> list[tuple[float, str, Primitive, int]]:
+    """(rmse, name, fitted primitive, row of phi) of each shape that fits: pitched ones need
+    ``min_rise``. Outside its rectangle a shape's phi counts as 0 (its eave)."""
+    if not named:
+        return []
+    es, rs, errs = fit_rises(np.nan_to_num(phi, neginf=0.0), z, top)
     out = []
-    for name, prim in shapes(rect):
-        phi = np.nan_to_num(prim.height(pts), neginf=0.0)
-        e, r, err = fit_rise(phi, z, top)
+    for k, ((name, prim), e, r, err) in enumerate(zip(named, es.tolist(), rs.tolist(),
+                                                      errs.tolist(), strict=True)):
         if prim.kind != "flat" and (r - e < min_rise or not np.isfinite(err)):
             continue
-        out.append((err, name, replace(prim, e=e, r=r)))
+        out.append((err, name, replace(prim, e=e, r=r), k))
     return out
+
+
+def _lift(prim: Primitive, phi: np.ndarray) -> np.ndarray:
+    """A fitted primitive's z from its phi at e = 0, r = 1 (heights are linear in e and r)."""
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(phi), prim.e + (prim.r - prim.e) * phi, -np.inf)
+
+
+class RoofFitter:
+    """The fits of one height map: one-level and two-level structures, sharing the shapes'
+    height functions over the footprint's pixels (computed once, not once per structure)."""
+
+    def __init__(self, footprint: Polygon | MultiPolygon, xy: np.ndarray, mask: np.ndarray,
+                 z: np.ndarray, min_rise: float = MIN_RISE, top: float | None = None) -> None:
+        self.sel = mask & np.isfinite(z)
+        self.xy, self.z = xy, z
+        self.pts, self.zz = xy[self.sel], z[self.sel]
+        self.min_rise, self.top = min_rise, top
+        self.usable = int(self.sel.sum()) >= 4
+        self.rect0 = outline_rect(largest_polygon(footprint)) if self.usable else None
+        self._outline: tuple[list[tuple[str, Primitive]], np.ndarray] | None = None
+
+    def outline_shapes(self) -> tuple[list[tuple[str, Primitive]], np.ndarray]:
+        """Every shape over the outline rectangle and its phi at the footprint's pixels."""
+        if self._outline is None:
+            assert self.rect0 is not None
+            self._outline = _phis(self.rect0, self.pts)
+        return self._outline
+
+    def one_level(self) -> list[RoofFit]:
+        """The single-primitive structures, in :func:`shapes` order."""
+        if not self.usable:
+            return []
+        named, phi = self.outline_shapes()
+        return [RoofFit(err, name, (p,))
+                for err, name, p, _ in _fit_named(named, phi, self.zz, self.min_rise, self.top)]
+
+    def two_levels(self, keep: Callable[[str], bool] | None = None) -> list[RoofFit]:
+        """The two-level structures: a main body over the high part, a base under the rest
+        (see the module docstring).
+
+        ``keep(name)``: whether to fit the main shape ``name`` (a :func:`shapes` name) at all;
+        the generator passes the shapes its ranking could still put among its candidates, so
+        that a building the model calls one-level costs few two-level fits.
+        """
+        if not self.usable:
+            return []
+        thr = otsu(self.zz)
+        if thr is None:
+            return []
+        high = np.zeros_like(self.sel)
+        high[self.sel] = self.zz > thr
+        high = largest_component(high)
+        if high.sum() < 6 or (self.sel & ~high).sum() < 6:
+            return []
+        hi = high[self.sel]  # the high pixels among the footprint's
+        assert self.rect0 is not None
+        r1 = aligned_rect(self.xy[high], np.array([self.rect0.ux, self.rect0.uy]))
+        named, phi = _phis(r1, self.pts, keep)
+        mains = _fit_named(named, phi[:, hi], self.zz[hi], self.min_rise, self.top)
+        if not mains:
+            return []
+        base, base_z = self._best_base(~hi)
+        out = []
+        for _err, name, main, k in mains:
+            zt = np.maximum(base_z, _lift(main, phi[k]))
+            out.append(RoofFit(float(np.sqrt(np.mean((zt - self.zz) ** 2))), "2lvl-" + name,
+                               (base, main)))
+        return out
+
+    def _best_base(self, low: np.ndarray) -> tuple[Primitive, np.ndarray]:
+        """The base under the ``low`` pixels and its z at every footprint pixel: flat at the
+        median, unless a shed or gable over the outline fits BASE_GAIN better."""
+        assert self.rect0 is not None
+        z = self.zz[low]
+        h = float(np.median(z))
+        best_err, best = float(np.sqrt(np.mean((z - h) ** 2))), Primitive("flat", self.rect0, h, h)
+        best_z = np.where(self.rect0.contains(self.pts), h, -np.inf)
+        named, phi = self.outline_shapes()
+        rows = [k for k, (_, p) in enumerate(named) if p.kind in ("shed", "gable")]
+        for err, _name, prim, k in _fit_named([named[k] for k in rows], phi[rows][:, low], z,
+                                              self.min_rise):
+            if err < best_err - BASE_GAIN:
+                best_err, best, best_z = err, prim, _lift(prim, phi[rows[k]])
+        return best, best_z
 
 
 def fit_roofs(footprint: Polygon | MultiPolygon, xy: np.ndarray, mask: np.ndarray,
@@ -150,49 +274,8 @@ def fit_roofs(footprint: Polygon | MultiPolygon, xy: np.ndarray, mask: np.ndarra
 
     ``top``: the roof's known highest point: the (main) roof's ridge is fixed there.
     """
-    poly = largest_polygon(footprint)
-    rect0 = outline_rect(poly)
-    sel = mask & np.isfinite(z)
-    if sel.sum() < 4:
-        return []
-    pts, zz = xy[sel], z[sel]
-    out = [RoofFit(err, name, (p,))
-           for err, name, p in _fits_on(rect0, pts, zz, min_rise, top)]
-    out += _two_level(rect0, xy, sel, z, min_rise, top)
-    return sorted(out, key=RoofFit.score)
-
-
-def _two_level(rect0: Rect, xy: np.ndarray, sel: np.ndarray, z: np.ndarray,
-               min_rise: float, top: float | None = None) -> list[RoofFit]:
-    """Main body over the high part, base under the rest (see the module docstring)."""
-    pts, zz = xy[sel], z[sel]
-    thr = otsu(zz)
-    if thr is None:
-        return []
-    high = np.zeros_like(sel)
-    high[sel] = zz > thr
-    high = largest_component(high)
-    low = sel & ~high
-    if high.sum() < 6 or low.sum() < 6:
-        return []
-    base = _best_base(rect0, xy[low], z[low], min_rise)
-    r1 = aligned_rect(xy[high], np.array([rect0.ux, rect0.uy]))
-    out = []
-    for _err, name, main in _fits_on(r1, xy[high], z[high], min_rise, top):
-        prims = (base, main)
-        zt, _ = roof_function(list(prims), pts)
-        out.append(RoofFit(float(np.sqrt(np.mean((zt - zz) ** 2))), "2lvl-" + name, prims))
-    return out
-
-
-def _best_base(rect0: Rect, pts: np.ndarray, z: np.ndarray, min_rise: float) -> Primitive:
-    """Flat at the median, unless a shed or gable over the outline fits BASE_GAIN better."""
-    h = float(np.median(z))
-    best_err, best = float(np.sqrt(np.mean((z - h) ** 2))), Primitive("flat", rect0, h, h)
-    for err, _name, prim in _fits_on(rect0, pts, z, min_rise):
-        if prim.kind in ("shed", "gable") and err < best_err - BASE_GAIN:
-            best_err, best = err, prim
-    return best
+    fitter = RoofFitter(footprint, xy, mask, z, min_rise, top)
+    return sorted(fitter.one_level() + fitter.two_levels(), key=RoofFit.score)
 
 
 def otsu(z: np.ndarray, bins: int = 32) -> float | None:
@@ -233,4 +316,5 @@ def aligned_rect(pts: np.ndarray, u: np.ndarray) -> Rect:
     return Rect(float(c[0]), float(c[1]), float(v[0]), float(v[1]), b, a)
 
 
-__all__ = ["RoofFit", "fit_rise", "fit_roofs", "outline_rect", "shapes"]
+__all__ = ["RoofFit", "RoofFitter", "fit_rise", "fit_rises", "fit_roofs", "outline_rect",
+           "shapes"]

@@ -103,7 +103,8 @@ class Primitive:
 
     def height(self, xy: np.ndarray) -> np.ndarray:
         """The roof's z at points (..., 2); -inf outside the rectangle."""
-        z = np.min([a * xy[..., 0] + b * xy[..., 1] + c for a, b, c in self.planes()], axis=0)
+        P = np.asarray(self.planes())
+        z = (xy[..., 0, None] * P[:, 0] + xy[..., 1, None] * P[:, 1] + P[:, 2]).min(axis=-1)
         return np.where(self.rect.contains(xy), z, -np.inf)
 
 
@@ -169,14 +170,18 @@ def _clip(poly: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
     """Convex polygon (k, 2) clipped to the half-plane a·x + b·y + c <= 0."""
     if not len(poly):
         return poly
-    s = poly[:, 0] * a + poly[:, 1] * b + c
+    # plain floats: the polygons have a handful of corners, where numpy's per-call cost rules
+    pts = poly.tolist()
+    s = [x * a + y * b + c for x, y in pts]
     out = []
-    for p, sp, q, sq in zip(poly, s, np.roll(poly, -1, axis=0), np.roll(s, -1), strict=True):
+    for k, (p, sp) in enumerate(zip(pts, s, strict=True)):
+        q, sq = pts[k + 1 - len(pts)], s[k + 1 - len(pts)]
         if sp <= 0:
             out.append(p)
         if (sp < 0 < sq) or (sq < 0 < sp):
-            out.append(p + (q - p) * (sp / (sp - sq)))
-    return np.asarray(out).reshape(-1, 2)
+            t = sp / (sp - sq)
+            out.append([p[0] + (q[0] - p[0]) * t, p[1] + (q[1] - p[1]) * t])
+    return np.asarray(out, dtype=np.float64).reshape(-1, 2)
 
 
 def _clip_convex(a: np.ndarray, b: np.ndarray) -> np.ndarray:

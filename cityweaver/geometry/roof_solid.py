@@ -155,7 +155,9 @@ def _ring_xy(ring: shapely.LinearRing) -> np.ndarray:
 
 
 def _signed_area(xy: np.ndarray) -> float:
-    return 0.5 * float(np.sum(xy[:, 0] * np.roll(xy[:, 1], -1) - np.roll(xy[:, 0], -1) * xy[:, 1]))
+    x, y = xy[:, 0], xy[:, 1]
+    x1, y1 = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
+    return 0.5 * float(np.sum(x * y1 - x1 * y))
 
 
 def _clean(ring: list[int]) -> list[int]:
