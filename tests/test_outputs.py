@@ -38,13 +38,48 @@ def _no_part_files(folder: Path) -> None:
     assert not [p.name for p in folder.rglob("*.part")]
 
 
-def test_output_onto_a_fifo_is_refused_and_left_alone(samples, tmp_path):
-    """Renaming a temp file over a device or FIFO would delete it (-o /dev/full as root)."""
+def test_output_into_a_fifo_is_written_through_and_the_fifo_kept(samples, tmp_path):
+    """Renaming a temp file over a FIFO would replace the node: it is written in place."""
+    import threading
+
     fifo = tmp_path / "pipe"
     os.mkfifo(fifo)
-    res = _cli("import", str(samples / GML), "-o", str(fifo))
-    assert "not a regular file" in _one_error_line(res, str(fifo))
+    got: list[bytes] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_bytes()), daemon=True)
+    reader.start()
+    res = _cli("import", str(samples / GML), "-o", str(fifo), "-q")
+    reader.join(30)
+    assert res.returncode == 0, res.stderr
     assert stat.S_ISFIFO(fifo.stat().st_mode)
+    out = tmp_path / "out.city.json"
+    out.write_bytes(got[0])
+    assert validate_file(out) == []
+    _no_part_files(tmp_path)
+
+
+@pytest.mark.parametrize("command", ["import", "validate", "generate"])
+def test_output_to_dev_null_works_and_dev_full_fails_in_one_line(samples, command):
+    """Character devices are written directly: -o /dev/null is the usual way to run for the
+    summary alone, and /dev/full (as root) stays a device after its ENOSPC."""
+    src = samples / (GML if command == "import" else CITYJSON)
+    extra = ["--method", "lod1"] if command == "generate" else []
+    res = _cli(command, str(src), *extra, "-o", "/dev/null", "-q")
+    assert res.returncode == 0, res.stderr
+    res = _cli(command, str(src), *extra, "-o", "/dev/full", "-q")
+    assert "No space left on device" in _one_error_line(res, "/dev/full")
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+    assert stat.S_ISCHR(os.stat("/dev/null").st_mode)
+
+
+def test_output_onto_a_socket_is_refused_and_left_alone(samples, tmp_path):
+    import socket
+
+    path = tmp_path / "sock"
+    with socket.socket(socket.AF_UNIX) as sock:
+        sock.bind(str(path))
+        res = _cli("import", str(samples / GML), "-o", str(path))
+    assert "block device or a socket" in _one_error_line(res, str(path))
+    assert stat.S_ISSOCK(path.stat().st_mode)
     _no_part_files(tmp_path)
 
 

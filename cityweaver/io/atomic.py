@@ -1,9 +1,11 @@
 """Write-then-rename output files, so a failed run never leaves a truncated file behind.
 
-The rename is only safe onto a regular file: a device, a FIFO or a directory at the target is
-refused (renaming over ``/dev/full`` would delete the device node), and a symlink is written
-through (the file it points to is replaced, the link stays). A run killed with SIGKILL can
-leave a hidden ``.NAME.XXXXXXXX.part`` file beside the target; such files may be deleted.
+The rename is only safe onto a regular file (renaming over ``/dev/full`` would delete the
+device node). A character device or a FIFO at the target (``-o /dev/null``, a named pipe) is
+written directly, like stdout, with no temp file and nothing to roll back; a directory, a block
+device or a socket is refused; a symlink is written through (the file it points to is
+replaced, the link stays). A run killed with SIGKILL can leave a hidden
+``.NAME.XXXXXXXX.part`` file beside the target; such files may be deleted.
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ def _umask() -> int:
 
 
 def output_path(target: str | os.PathLike) -> Path:
-    """The regular file ``target`` names (through a symlink), or an InputError naming
-    ``target`` where it is a directory, a device or another special file."""
+    """The file ``target`` names (through a symlink): a regular file, a new one, a character
+    device or a FIFO; an InputError naming ``target`` where it is a directory, a block device
+    or a socket."""
     path = Path(os.path.realpath(target))
     try:
         mode = path.stat().st_mode
@@ -42,10 +45,36 @@ def output_path(target: str | os.PathLike) -> Path:
         raise InputError(f"cannot write the output ({e.strerror})", str(target)) from None
     if stat.S_ISDIR(mode):
         raise InputError("the output is a directory, not a file", str(target))
-    if not stat.S_ISREG(mode):
-        raise InputError("the output is not a regular file (a device, FIFO or socket); "
-                         "write to a file, or to stdout with -o -", str(target))
+    if not (stat.S_ISREG(mode) or _is_stream(mode)):
+        raise InputError("the output is a block device or a socket; write to a file, or to "
+                         "stdout with -o -", str(target))
     return path
+
+
+def _is_stream(mode: int) -> bool:
+    """A character device or FIFO: written in place, as stdout is (a rename would replace
+    the node itself)."""
+    return stat.S_ISCHR(mode) or stat.S_ISFIFO(mode)
+
+
+@contextlib.contextmanager
+def _stream_output(path: Path, target: str, mode: str) -> Iterator[IO]:
+    """Write straight into a device or FIFO; an error of the write names ``target``."""
+    encoding = None if "b" in mode else "utf-8"
+    try:
+        fh = open(path, mode, encoding=encoding)  # noqa: SIM115 - closed below
+    except OSError as e:
+        raise InputError(f"cannot write the output ({e.strerror})", target) from None
+    try:
+        yield fh
+        fh.flush()
+    except OSError as e:
+        if e.filename is not None or e.errno not in STDOUT_ERRORS:
+            raise
+        raise InputError(f"cannot write the output ({e.strerror})", target) from None
+    finally:
+        with contextlib.suppress(OSError):
+            fh.close()
 
 
 def refuse_input_as_output(inputs: Iterable[str | os.PathLike | None],
@@ -81,6 +110,10 @@ def atomic_output(target: str | os.PathLike | None, mode: str = "w") -> Iterator
             raise InputError(f"cannot write the output ({e.strerror})", "stdout") from None
         return
     path = output_path(target)
+    if path.exists() and _is_stream(path.stat().st_mode):
+        with _stream_output(path, str(target), mode) as fh:
+            yield fh
+        return
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
