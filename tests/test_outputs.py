@@ -349,6 +349,29 @@ def test_a_zip_member_with_a_bad_crc_is_a_one_line_error(samples, tmp_path):
     _no_part_files(tmp_path)
 
 
+def test_a_zip_member_inflating_to_a_huge_text_node_stops_in_one_line(samples, tmp_path):
+    """Issue 18: a member that inflates to gigabytes of one text node was read whole (2.3 GB
+    peak RSS for 2 GiB). libxml2's 10 MB text limit stays on: a 12 MB posList (12 kB zipped)
+    stops there, with the member and line named, and peak memory stays near a normal run's."""
+    import zipfile
+
+    gml = (samples / GML).read_text(encoding="utf-8")
+    at = gml.index("<gml:posList>") + len("<gml:posList>")
+    bomb = tmp_path / "bomb.zip"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zf:
+        zf.writestr("udx/bldg/" + GML, gml[:at] + "1 " * (6 << 20) + gml[at:])
+    assert bomb.stat().st_size < 100_000
+    out = tmp_path / "out.city.json"
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    res = _cli("import", str(bomb), "-o", str(out))
+    line = _one_error_line(res, "bomb.zip!udx/bldg/" + GML)
+    assert "10 MB limit" in line
+    peak_mb = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    assert peak_mb < 400
+    assert not out.exists()
+    _no_part_files(tmp_path)
+
+
 def test_a_doctype_behind_a_long_comment_is_refused(samples, tmp_path):
     """Issue 18: the DOCTYPE check looked at the first 64 KiB only; behind a 70 kB comment a
     DOCTYPE was accepted and its entities silently became ''."""

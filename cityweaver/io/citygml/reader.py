@@ -93,6 +93,16 @@ def sniff(source: GMLSource) -> str:
                      source.name)
 
 
+def _xml_message(e: etree.XMLSyntaxError) -> str:
+    """libxml2's complaint in our words. Its size limits stay on (no ``huge_tree``): a zip
+    member that inflates to gigabytes of one text node stops at 10 MB instead of filling
+    memory, and no real coordinate list or attribute comes near that."""
+    if "too long" in (e.msg or "") or "Resource limit" in (e.msg or ""):
+        return ("malformed XML: a text node or attribute longer than libxml2's 10 MB limit "
+                "(no CityGML coordinate list is that long)")
+    return f"malformed XML: {e.msg}"
+
+
 MAX_PROLOG = 64 << 20  # bytes of comments and PIs before the root element that we read through
 
 
@@ -208,13 +218,13 @@ class CityGMLStream:
         with source.open() as fh:
             context = etree.iterparse(
                 fh, events=("end",), tag=ITER_TAGS, resolve_entities=False, no_network=True,
-                load_dtd=False, huge_tree=True, remove_comments=True, remove_pis=True,
+                load_dtd=False, huge_tree=False, remove_comments=True, remove_pis=True,
                 remove_blank_text=True)  # no whitespace nodes: less to build, walk, free
             try:
                 yield from self._events((el for _, el in context), source, walk, attrs,
                                         counter)
             except etree.XMLSyntaxError as e:
-                raise InputError(f"malformed XML: {e.msg}", source.name, e.lineno) from None
+                raise InputError(_xml_message(e), source.name, e.lineno) from None
 
     def _split_members(self, source: GMLSource, walk: _Walk, attrs: AttributeReader,
                        counter: list[int]) -> Generator[Feature, None, int | None]:

@@ -34,7 +34,7 @@ class Runs:
         # the options of _iterparse; one parser per document (lxml parsers are not shared
         # between threads)
         self.parser = etree.XMLParser(resolve_entities=False, no_network=True, load_dtd=False,
-                                      huge_tree=True, remove_comments=True, remove_pis=True,
+                                      huge_tree=False, remove_comments=True, remove_pis=True,
                                       remove_blank_text=True)
 
     def _more(self) -> bool:
