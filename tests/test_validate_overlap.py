@@ -141,7 +141,7 @@ def test_generated_parts_overlap_no_more_than_their_input(corpus, tmp_path, tile
 def test_parts_whose_footprints_overlap_get_disjoint_solids(tmp_path, method):
     """Two BuildingParts whose LoD0 footprints overlap by 2 mm (as footprints taken from LoD2
     ground surfaces or digitised by hand do): the later part loses the overlap plus a
-    millimetre (geometry.targets.disjoint_parts), so the generated solids share no volume."""
+    5 mm (geometry.targets.disjoint_parts), so the generated solids share no volume."""
     scale = 0.001
     a = [(0, 0), (10000, 0), (10000, 8000), (0, 8000)]
     b = [(9998, 1000), (16000, 1000), (16000, 7000), (9998, 7000)]  # 2 mm into a
@@ -167,3 +167,28 @@ def test_parts_whose_footprints_overlap_get_disjoint_solids(tmp_path, method):
     rep = _validate(out, tmp_path)
     assert [p["object"] for f in rep["features"] for p in f["primitives"]] == ["p1", "p2"]
     assert all(f["errors"] == [] for f in rep["features"]), rep["features"]
+
+
+def test_parts_sharing_a_wall_get_disjoint_solids_on_a_real_tile(corpus, tmp_path):
+    """Three buildings of the held-out NRW tile 333_5728 (12 parts along shared walls, the
+    LoD2 stripped as the experiment strips it): their parts touch without overlapping, so
+    they were not cut apart, and the roof model's solids came out sharing up to 0.05 m³
+    (601) through the output's millimetre rounding and the kernel's node merging. Parts
+    that touch are now kept 5 mm apart (geometry.targets.disjoint_parts)."""
+    from cityweaver.geometry.strip import strip_lod2
+    from cityweaver.io.cityjson import write_stream
+    from cityweaver.io.features import ListStream
+    from cityweaver.io.inputs import open_buildings
+
+    keep = {"DENW34AL00008nde", "DENW34AL0000hF0i", "DENW34AL00008ncZ"}
+    stream = open_buildings([corpus / "citygml-de/nrw/LoD2_32_333_5728_1_NW.gml"])
+    feats = [strip_lod2(f) for f in stream if keep & set(f.city_objects)]
+    assert len(feats) == 3 and all(f is not None for f in feats)
+    src, out = tmp_path / "in.city.json", tmp_path / "gen.city.json"
+    write_stream(ListStream(feats, epsg=stream.epsg), str(src))
+    subprocess.run([sys.executable, "-m", "cityweaver", "generate", str(src), "-o", str(out),
+                    "-q"], check=True)
+    rep = _validate(out, tmp_path)
+    parts = [p for f in rep["features"] for p in f["primitives"] if p["lod"] == "2.0"]
+    assert len(parts) == 12
+    assert [e for f in rep["features"] for e in f["errors"]] == []

@@ -233,15 +233,22 @@ def building_input(feature: Feature, oid: str) -> BuildingInput:
                          dict(obj.get("attributes") or {}), lod1)
 
 
-OVERLAP_AREA = 1e-10  # m²: parts sharing more than this are cut apart (601 is 1e-8 m³)
-PART_GAP = 1e-3  # metres between parts that were cut apart
+OVERLAP_AREA = 1e-10  # m²: a cut leaving no more than this of a part drops the part
+PART_GAP = 5e-3  # metres kept between parts that touch or overlap
+OUTPUT_GRID = 1e-3  # metres: the writer's grid, which the cut parts' corners are put on
 
 
 def disjoint_parts(inputs: list[BuildingInput]) -> list[BuildingInput]:
-    """The parts of one building with footprints that do not overlap: each loses what the
-    parts before it cover. Input footprints of neighbouring parts often overlap by
-    millimetres (a footprint taken from LoD2 ground surfaces, digitising), and their solids
-    would then share volume (601 BUILDINGPARTS_OVERLAP) although every one is valid."""
+    """The parts of one building with footprints at least PART_GAP apart: each loses what
+    lies within PART_GAP of the parts before it.
+
+    Neighbouring parts often touch along a shared wall or overlap by millimetres (footprints
+    taken from LoD2 ground surfaces, digitising). Each generated solid stays on its footprint
+    only to within the output's millimetre rounding and the roof kernel's node merging (up to
+    1 mm outwards, :func:`cityweaver.geometry.roof_solid._inside`), so two parts that touch
+    would come out sharing volume (601 BUILDINGPARTS_OVERLAP, flagged from 1e-8 m³) although
+    each is valid. 5 mm covers both sides' rounding and merging with room to spare, and is far
+    below what LoD2 is accurate to."""
     out: list[BuildingInput] = []
     taken: list[Any] = []
     for b in inputs:
@@ -249,14 +256,12 @@ def disjoint_parts(inputs: list[BuildingInput]) -> list[BuildingInput]:
         if b.problem or fp is None:
             out.append(b)
             continue
-        near = [t for t in taken if t.intersects(fp) and t.intersection(fp).area > OVERLAP_AREA]
+        near = [t for t in taken if t.distance(fp) < PART_GAP]
         if near:
-            # a millimetre's gap: output coordinates are rounded to 1 mm, which would let the
-            # cut edge (its new corners rounded on their own) cross the neighbour's again
             cut = fp.difference(shapely.union_all(near).buffer(PART_GAP, join_style="mitre"))
-            # on the output's grid: corners the cut made closer than 1 mm would round onto
-            # one point (102); the 1 mm gap leaves the parts touching at most
-            cut = shapely.set_precision(cut, PART_GAP)
+            # on the output's grid: corners the cut made closer than 1 mm would otherwise
+            # round onto one point (102)
+            cut = shapely.set_precision(cut, OUTPUT_GRID)
             if cut.is_empty or cut.area <= OVERLAP_AREA:
                 b = replace(b, problem="its footprint lies inside the building's other parts")
             else:
