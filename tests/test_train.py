@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from safetensors.numpy import load_file
 
 from cityweaver.cli import main
 from cityweaver.data.tokenizer import MeshTokenizer
+from cityweaver.model.checkpoint import CONFIGS_DIR
 from cityweaver.train.batches import axis_to_unified, load_split
 
 SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
@@ -235,3 +237,42 @@ def test_init_starts_from_a_trained_models_weights(dataset, tmp_path):
                                       *[a if a != "tiny" else "small" for a in args],
                                       "--init", str(first)])
     assert other.exit_code == 2 and "another architecture" in other.output
+
+
+@pytest.mark.parametrize(("change", "words"), [
+    ({"bins": 0}, "bins must be a positive integer"),
+    ({"d_model": 197}, "must split into 4 heads"),
+    ({"tokenizer_mode": "axes"}, "tokenizer_mode must be one of"),
+    ({"dropout": 1.5}, "dropout must be in"),
+])
+def test_a_damaged_model_config_is_one_line_naming_it(dataset, tmp_path, change, words):
+    """Issue 18 item 12: tokenizer bins 0 was a ValueError traceback, a d_model the heads do not
+    divide another one deep in torch."""
+    cfg = json.loads((CONFIGS_DIR / "tiny.json").read_text()) | change
+    path = tmp_path / "damaged.json"
+    path.write_text(json.dumps(cfg))
+    res = subprocess.run([sys.executable, "-m", "cityweaver", "train", str(dataset), "-o",
+                          str(tmp_path / "run"), "--config", str(path), "--steps", "1"],
+                         capture_output=True, text=True, check=False)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert str(path) in lines[0] and words in lines[0]
+    assert not (tmp_path / "run" / "model.safetensors").exists()
+
+
+def test_weights_of_another_d_model_are_one_line(full_run, tmp_path):
+    """Issue 18 item 12: config.json edited to another d_model printed torch's 87-line list of
+    shape mismatches; now the first one, in one line naming the weights file."""
+    bad = tmp_path / "model"
+    shutil.copytree(full_run, bad)
+    meta = json.loads((bad / "config.json").read_text())
+    meta["model"]["d_model"] = 256
+    (bad / "config.json").write_text(json.dumps(meta))
+    res = subprocess.run([sys.executable, "-m", "cityweaver", "generate",
+                          str(SAMPLES / "osaka_51357382.city.json"), "--method", "mesh",
+                          "--model", str(bad), "-o", str(tmp_path / "out.city.json")],
+                         capture_output=True, text=True, check=False)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert "model.safetensors" in lines[0] and "do not match config.json" in lines[0]
+    assert not (tmp_path / "out.city.json").exists()

@@ -34,7 +34,45 @@ def config_by_name(name: str) -> ModelConfig:
     if not path.is_file():
         choices = ", ".join(sorted(p.stem for p in CONFIGS_DIR.glob("*.json")))
         raise InputError(f"unknown model config {name!r} (choose {choices} or a JSON file)")
-    return ModelConfig.from_dict(json.loads(path.read_text()))
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise InputError(f"model config is not valid JSON: {e.msg}", str(path), e.lineno) from e
+    return checked_config(d, path)
+
+
+_POSITIVE = ("bins", "d_model", "n_layers", "n_heads", "d_ff", "max_len", "contrastive_dim")
+_CHOICES = {"tokenizer_mode": ("axis", "unified"), "positions": ("learned", "rope")}
+
+
+def checked_config(d: Any, path: str | Path) -> ModelConfig:
+    """The ModelConfig of a config dict, or one InputError naming ``path`` and the first wrong
+    value: a config with 0 bins or a d_model the heads do not divide would otherwise fail deep
+    in torch with a traceback, or only once the weights are loaded."""
+    if not isinstance(d, dict):
+        raise InputError("model config is not a JSON object", str(path))
+    cfg = ModelConfig.from_dict(d)
+    for key in _POSITIVE:
+        v = getattr(cfg, key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise InputError(f"model config: {key} must be a positive integer, not {v!r}",
+                             str(path))
+    for key, allowed in _CHOICES.items():
+        if getattr(cfg, key) not in allowed:
+            raise InputError(f"model config: {key} must be one of {', '.join(allowed)}, not "
+                             f"{getattr(cfg, key)!r}", str(path))
+    if cfg.bins < 2:
+        raise InputError(f"model config: bins must be at least 2, not {cfg.bins}", str(path))
+    if cfg.d_model % cfg.n_heads or (cfg.positions == "rope"
+                                     and (cfg.d_model // cfg.n_heads) % 2):
+        raise InputError(f"model config: d_model {cfg.d_model} must split into {cfg.n_heads} "
+                         "heads (of even size with rope positions)", str(path))
+    if not isinstance(cfg.dropout, (int, float)) or not 0 <= cfg.dropout < 1:
+        raise InputError(f"model config: dropout must be in [0, 1), not {cfg.dropout!r}",
+                         str(path))
+    if not isinstance(cfg.image_encoder, dict):
+        raise InputError("model config: image_encoder must be a JSON object", str(path))
+    return cfg
 
 
 def atomic_write_bytes(path: Path, writer) -> None:
@@ -114,18 +152,31 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> MeshGene
     directory = path if path.is_dir() else path.parent
     meta = read_config(directory)
     weights = directory / "model.safetensors"
-    model = MeshGenerator(ModelConfig.from_dict(meta["model"]))
+    model = MeshGenerator(checked_config(meta["model"], directory / "config.json"))
     try:
         tensors = load_file(str(weights))
     except (FileNotFoundError, SafetensorError, OSError) as e:
         raise InputError(f"cannot read model weights: {e}", path=str(weights)) from e
-    missing, unexpected = model.load_state_dict(tensors, strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(tensors, strict=False)
+    except RuntimeError:  # shapes differ: torch lists every tensor, dozens of lines
+        raise InputError(f"weights do not match config.json: {_first_mismatch(model, tensors)}",
+                         path=str(weights)) from None
     missing = [k for k in missing if k != "decoder.head.weight"]
     if missing or unexpected:
         raise InputError(f"weights do not match config: missing {missing[:3]}, "
                          f"unexpected {unexpected[:3]}", path=str(weights))
     model.meta = meta
     return model.to(device).eval()
+
+
+def _first_mismatch(model: torch.nn.Module, tensors: dict[str, torch.Tensor]) -> str:
+    """The first weight whose shape differs between the model and the file, in one phrase."""
+    for name, t in model.state_dict().items():
+        if name in tensors and tuple(tensors[name].shape) != tuple(t.shape):
+            return (f"{name} is {tuple(tensors[name].shape)} in the file, "
+                    f"{tuple(t.shape)} by the config")
+    return "tensor shapes differ"
 
 
 def save_optimizer(opt: torch.optim.Optimizer, names: list[str], path: Path,
