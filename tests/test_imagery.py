@@ -53,7 +53,8 @@ def test_meshcode_named_tile(tmp_path, capsys) -> None:
     assert tile.bounds == pytest.approx((b.west, b.south, b.east, b.north))
 
 
-def test_geotiff_tags_without_rasterio(tmp_path) -> None:
+def test_geotiff_tags_written_by_pillow_read_through_rasterio(tmp_path) -> None:
+    """A GeoTIFF whose tags another program wrote (Pillow, by hand) is placed by rasterio."""
     from PIL import TiffImagePlugin
 
     info = TiffImagePlugin.ImageFileDirectory_v2()

@@ -27,6 +27,8 @@ COMMANDS = {
                  "Validate the LoD2 buildings of INPUT (val3dity checks, LoD2.0 findings, BMQI)."),
     "render-ortho": ("render_ortho_cmd:render_ortho",
                      "Render the buildings of INPUT into stand-in orthophoto tiles."),
+    "tiles-to-xyz": ("tiles_to_xyz_cmd:tiles_to_xyz",
+                     "Cut georeferenced tiles into a {z}/{x}/{y} Web Mercator pyramid."),
     "dataset": ("dataset_cmd:dataset", "Build a training dataset from every LoD2 building."),
     "train": ("train_cmd:train",
               "Train a generator (the roof model, or the triangle-token model) on a dataset."),

@@ -21,8 +21,11 @@ from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
               help="roof: samples of the roof model (--method model); mesh: of the "
                    "triangle-token model (--method mesh).")
 @click.option("--images", default=None, metavar="TILES_DIR",
-              help="Folder of image tiles (world files, GeoTIFF or mesh-code names). roof: "
-                   "one crop each from them instead of rendered stand-in crops.")
+              help="Folder of image tiles (world files, GeoTIFF, mesh-code names, or an XYZ "
+                   "web-map folder {z}/{x}/{y}.jpg|png). roof: one crop each from them "
+                   "instead of rendered stand-in crops.")
+@click.option("--zoom", default=None, type=click.IntRange(0, 30),
+              help="XYZ --images: the zoom level to read (default: the highest present).")
 @click.option("--images-crs", default=None, metavar="EPSG:N",
               help="CRS of world-file tiles that have no .prj.")
 @click.option("--max-faces", default=None, type=click.IntRange(min=1),
@@ -60,6 +63,7 @@ from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
 @quiet_option("No progress, warnings or summary on stderr.")
 @handle_errors
 def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None,
+            zoom: int | None,
             images_crs: str | None, max_faces: int | None, max_len: int, split: float | None,
             styles: int, height: str, seed: int, jobs: int, bins: int, mode: str,
             image_size: int, margin: float,
@@ -79,10 +83,10 @@ def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None
     if kind == "roof":
         share = 0.8 if split is None else split
         _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=share, seed=seed,
-                                                images=images, height=height, jobs=jobs,
+                                                images=images, zoom=zoom, height=height, jobs=jobs,
                                                 progress=not quiet), quiet)
         return
-    opts = BuildOptions(images=images, images_crs=images_crs, max_faces=max_faces,
+    opts = BuildOptions(images=images, images_crs=images_crs, zoom=zoom, max_faces=max_faces,
                         max_len=max_len, split=0.9 if split is None else split, bins=bins,
                         mode=mode,
                         image_size=image_size, margin=margin, mask_outside=mask_outside,

@@ -31,7 +31,10 @@ from cityweaver.model.kinds import method_of_model
 @click.command("generate")
 @click.argument("inputs", nargs=-1, required=True)
 @click.option("--images", type=click.Path(), default=None,
-              help="Folder of aerial tiles (world files / GeoTIFF / mesh-code names).")
+              help="Folder of aerial tiles: world files / GeoTIFF / mesh-code names, or an "
+                   "XYZ web-map folder {z}/{x}/{y}.jpg|png (EPSG:3857).")
+@click.option("--zoom", type=click.IntRange(0, 30), default=None,
+              help="XYZ --images: the zoom level to read (default: the highest present).")
 @click.option("--model", "model_path", type=click.Path(), default=None,
               help="Model folder (default: the method's shipped one, cityweaver/models/roof/ "
                    "for model, cityweaver/models/mesh/ for mesh).")
@@ -82,7 +85,7 @@ from cityweaver.model.kinds import method_of_model
                    "cores.")
 @quiet_option("No progress lines or per-building warnings.")
 @handle_errors
-def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, simplify,
+def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, patience, simplify,
              candidates, bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device,
              seed, threads, max_faces, precision, jobs, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
@@ -92,6 +95,7 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
       cityweaver generate city.city.json --images tiles/ -o city_lod2.city.json
       cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
       cityweaver generate city.city.json --images tiles/ --jobs 4 -o city_lod2.city.json
+      cityweaver generate city.city.json --images gsi_xyz/ --zoom 18 -o city_lod2.city.json
       cityweaver generate city.city.json --images tiles/ --method mesh -o paper.city.json
 
     Without --method, the model is used when one is available; otherwise the procedural
@@ -100,7 +104,8 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
     Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
     (procedural used instead), 2 bad input or an unusable --model.
     """
-    options = GenerateOptions(max_rounds=max_rounds, patience=patience, simplify=simplify,
+    options = GenerateOptions(zoom=zoom, max_rounds=max_rounds, patience=patience,
+                              simplify=simplify,
                               candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods,

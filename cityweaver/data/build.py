@@ -45,7 +45,8 @@ from cityweaver.geo.areas import area_of, source_label
 from cityweaver.geometry import mesh_from_feature
 from cityweaver.geometry.repair import T_JUNCTION_TOL, repair_feature
 from cityweaver.imagery.crop import MIN_COVERAGE, building_crop
-from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.imagery.sources import open_tiles
+from cityweaver.imagery.tiles import parse_crs
 from cityweaver.io.features import Feature
 from cityweaver.io.files import expand_inputs
 from cityweaver.io.inputs import open_buildings
@@ -72,6 +73,7 @@ REPAIR_RULE = (
 class BuildOptions:
     images: str | None = None
     images_crs: str | None = None
+    zoom: int | None = None  # XYZ folders: the zoom level read (default: the highest)
     max_faces: int | None = None  # None: as many as fit the model's context (face_cap)
     max_len: int = MAX_LEN  # the context of the model to train (4096 for the base config)
     split: float = 0.9
@@ -92,7 +94,8 @@ class _Build:
         self.opts = opts
         self.tok = MeshTokenizer(opts.bins, opts.mode)
         self.splits = assign_splits(files, opts.split)
-        self.index = TileIndex(Path(opts.images), crs=opts.images_crs) if opts.images else None
+        self.index = (open_tiles(Path(opts.images), crs=opts.images_crs, zoom=opts.zoom)
+                      if opts.images else None)
         self.writers = {s: ShardWriter(tmp / s, opts.image_size, opts.shard_size)
                         for s in ("train", "val")}
         self.counts: dict[str, Counter] = {"train": Counter(), "val": Counter()}

@@ -51,8 +51,9 @@ from cityweaver.geometry.strip import strip_lod2
 from cityweaver.geometry.targets import building_input, generation_targets
 from cityweaver.imagery.crop import CropWindow, crop
 from cityweaver.imagery.render import collect_scenes
+from cityweaver.imagery.sources import open_tiles
 from cityweaver.imagery.style import random_style
-from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.imagery.tiles import parse_crs
 from cityweaver.imagery.window import SceneIndex, render_window
 from cityweaver.io.features import Feature
 from cityweaver.io.files import expand_inputs
@@ -73,6 +74,7 @@ class RoofBuildOptions:
     split: float = 0.8
     seed: int = 0
     images: str | None = None  # real tiles: one crop each from them instead of renders
+    zoom: int | None = None    # XYZ folders: the zoom level read (default: the highest)
     height: str = "attribute"  # what height the generator is given (geometry.strip)
     jobs: int = 1              # worker processes, one file at a time each
     progress: bool = True
@@ -124,7 +126,8 @@ class _Build:
         self.total_skipped: Counter[str] = Counter()
         self.files: list[dict[str, Any]] = []
         self.failed: list[str] = []
-        self.tiles = TileIndex(Path(opts.images), warn=False) if opts.images else None
+        self.tiles = (open_tiles(Path(opts.images), zoom=opts.zoom, warn=False)
+                      if opts.images else None)
 
     def file_rows(self, path: str) -> tuple[list[dict[str, Any]], Counter[str], str | None]:
         """One file's samples (what a worker process computes), skip counts, failure."""

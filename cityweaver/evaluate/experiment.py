@@ -223,8 +223,8 @@ def generate_cmd(piece: Piece, settings: dict[str, Any], target: Path) -> list[s
         cmd += ["--model", str(settings["model"])]
     if settings.get("images"):
         cmd += ["--images", str(settings["images"])]
-    for key in ("max_rounds", "candidates"):
-        if key in settings:
+    for key in ("zoom", "max_rounds", "candidates"):
+        if settings.get(key) is not None:
             cmd += [f"--{key.replace('_', '-')}", str(settings[key])]
     return cmd
 

@@ -46,7 +46,7 @@ class MeshMethod(Method):
         super().__init__(options)
         self.runner = runner or ModelRunner(options.model_path,
                                             Path(options.images) if options.images else None,
-                                            options.device, options.threads)
+                                            options.device, options.threads, options.zoom)
         self.fallback = ProceduralMethod(options)
 
     # --- what the stream asks -----------------------------------------------------------

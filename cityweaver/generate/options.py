@@ -48,6 +48,7 @@ class GenerateOptions:
     method: str = "model"
     model: str | None = None          # checkpoint folder; None = the method's shipped one
     images: str | None = None         # folder of aerial tiles (the model's image input)
+    zoom: int | None = None           # XYZ tile folders: the zoom read (None: the highest)
     max_rounds: int = 10
     patience: int = 1                 # rounds in a row without a closed candidate; 0 = off
     simplify: float = 1.0             # footprint corners within this many bins of a line: dropped

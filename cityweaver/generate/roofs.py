@@ -43,7 +43,7 @@ from cityweaver.geometry.roof_solid import PartitionError, solid_from_cells
 from cityweaver.geometry.shell import Shell
 from cityweaver.geometry.targets import BuildingInput
 from cityweaver.imagery.crop import MIN_COVERAGE, crop
-from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.imagery.tiles import TileSource, parse_crs
 from cityweaver.model.roofnet import load_roofnet, model_identity
 
 LIKELIHOOD_WEIGHT = 0.1  # metres of height-map RMSE per nat of the model's roof probabilities
@@ -68,10 +68,10 @@ class RoofMethod(Method):
         except Exception as e:
             raise ModelUnavailable(f"not a cityweaver roof model: {e}") from e
         self.identity = model_identity(path)
-        self.images: TileIndex | None = None
+        self.images: TileSource | None = None
         if options.images:
             try:
-                self.images = open_images(Path(options.images))
+                self.images = open_images(Path(options.images), options.zoom)
             except Exception as e:  # noqa: BLE001 - one unreadable folder must not stop the city
                 log.warn(f"{e}; generating without images")
         self.without_image = 0

@@ -24,7 +24,8 @@ from cityweaver.generate.options import GenerateOptions
 from cityweaver.geometry.footprint import clean_footprint
 from cityweaver.geometry.targets import BuildingInput
 from cityweaver.imagery.crop import building_crop
-from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.imagery.sources import open_tiles
+from cityweaver.imagery.tiles import TileSource, parse_crs
 from cityweaver.model.checkpoint import load_model
 from cityweaver.model.device import resolve_device
 from cityweaver.model.sample import sample
@@ -49,7 +50,7 @@ class ModelRunner:
     """Loads our checkpoint, tokenizer and sampler; turns prompts into candidate triangles."""
 
     def __init__(self, model_path: Path, images: Path | None = None, device: str = "cpu",
-                 threads: int | None = 1):
+                 threads: int | None = 1, zoom: int | None = None):
         model_path = Path(model_path)
         if not model_path.exists():
             raise ModelUnavailable(f"no model at {model_path} (train one with `cityweaver "
@@ -73,10 +74,10 @@ class ModelRunner:
         self.identity = {**model_identity(model_path),
                          "parameters": int(self.meta.get("parameters", 0))}
         self.image_size = int(self.meta.get("image_size", 64))
-        self.images: TileIndex | None = None
+        self.images: TileSource | None = None
         if images:
             try:
-                self.images = open_images(images)
+                self.images = open_images(images, zoom)
             except InputError as e:  # one unreadable tile must not stop the city
                 log.warn(f"{e}; generating without images")
         self.rounds_run = 0
@@ -131,15 +132,15 @@ class ModelRunner:
         return out
 
 
-def open_images(path: Path) -> TileIndex:
-    """The tile index over ``path``; a missing or empty folder is a clear input error, each
-    unreadable image a warning of its own."""
-    index = TileIndex(Path(path), warn=False)
+def open_images(path: Path, zoom: int | None = None) -> TileSource:
+    """The tile source over ``path`` (an XYZ folder read at ``zoom``, default its highest);
+    a missing or empty folder is a clear input error, each unreadable image a warning."""
+    index = open_tiles(Path(path), zoom=zoom, warn=False)
     for msg in index.unreadable:
         log.warn(f"{msg}; that image is ignored")
     if not len(index):
-        raise InputError("no placed image tiles (world file, GeoTIFF or mesh-code name)",
-                         str(path))
+        raise InputError("no placed image tiles (world file, GeoTIFF, mesh-code name or "
+                         "{z}/{x}/{y})", str(path))
     return index
 
 

@@ -4,7 +4,9 @@ The square is centred on the footprint's bounding box, its side the longer bbox 
 ``margin`` on each side, so the building keeps its aspect ratio in the image. A regular grid of
 sample points is laid over it in the *buildings'* CRS and each point is reprojected into the CRS
 of every tile that may hold it (pyproj), so tiles in another CRS, and crops that span several
-tiles, come out seamless: each point takes its colour from whichever tile covers it. Sampling is
+tiles, come out seamless: each point takes its colour from whichever tile covers it. The tiles
+come from any tile source (:class:`cityweaver.imagery.tiles.TileSource`): world-file, GeoTIFF
+and mesh-code tiles, or an XYZ web-map folder in EPSG:3857. Sampling is
 bilinear on a supersampled grid averaged down, so a large building seen through a 64-pixel crop
 does not alias.
 """
@@ -16,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from cityweaver.imagery.tiles import TileIndex
+from cityweaver.imagery.tiles import TileSource
 
 DEFAULT_SIZE = 64
 DEFAULT_MARGIN = 0.1  # of the longer footprint side, on each side
@@ -60,7 +62,7 @@ def _bilinear(img: np.ndarray, col: np.ndarray, row: np.ndarray) -> np.ndarray:
     return top * (1 - fr) + bot * fr
 
 
-def _supersampling(index: TileIndex, window: CropWindow, size: int, src_crs: Any) -> int:
+def _supersampling(index: TileSource, window: CropWindow, size: int, src_crs: Any) -> int:
     """How many samples per crop pixel (1–4) so that samples are about one tile pixel apart."""
     step = window.side / size
     x = np.array([window.cx, window.cx + step, window.cx])
@@ -73,12 +75,11 @@ def _supersampling(index: TileIndex, window: CropWindow, size: int, src_crs: Any
     return 1
 
 
-def crop(index: TileIndex, window: CropWindow, src_crs: Any = None,
-         size: int = DEFAULT_SIZE) -> tuple[np.ndarray, float]:
-    """The crop (size, size, 3) uint8 and the share of it that some tile covered."""
-    k = _supersampling(index, window, size, src_crs)
-    x, y = window.grid(size * k)
-    xf, yf = x.ravel(), y.ravel()
+def sample_points(index: TileSource, x: np.ndarray, y: np.ndarray, src_crs: Any = None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinear colours (k, 3) float at the points (x, y) given in ``src_crs``, and which
+    points (k,) bool some tile covered with data (the first tile that holds a point wins)."""
+    xf, yf = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
     out = np.zeros((xf.size, 3))
     got = np.zeros(xf.size, dtype=bool)
     for tile, tx, ty in index.candidates(xf, yf, src_crs):
@@ -87,8 +88,24 @@ def crop(index: TileIndex, window: CropWindow, src_crs: Any = None,
                   & (col <= tile.width - 0.5) & (row >= -0.5) & (row <= tile.height - 0.5))
         if not inside.any():
             continue
+        mask = index.valid(tile)
+        if mask is not None:  # nearest pixel says whether there is data (alpha, nodata)
+            ci = np.clip(np.rint(col[inside]), 0, tile.width - 1).astype(np.int64)
+            ri = np.clip(np.rint(row[inside]), 0, tile.height - 1).astype(np.int64)
+            inside[inside] = mask[ri, ci]
+            if not inside.any():
+                continue
         out[inside] = _bilinear(index.pixels(tile), col[inside], row[inside])
         got |= inside
+    return out, got
+
+
+def crop(index: TileSource, window: CropWindow, src_crs: Any = None,
+         size: int = DEFAULT_SIZE) -> tuple[np.ndarray, float]:
+    """The crop (size, size, 3) uint8 and the share of it that some tile covered."""
+    k = _supersampling(index, window, size, src_crs)
+    x, y = window.grid(size * k)
+    out, got = sample_points(index, x, y, src_crs)
     coverage = float(got.mean())
     if 0 < coverage < 1:
         out[~got] = out[got].mean(axis=0)
@@ -104,7 +121,7 @@ def footprint_mask(footprint: Any, window: CropWindow, size: int = DEFAULT_SIZE)
     return shapely.contains_xy(footprint, x, y)
 
 
-def building_crop(index: TileIndex, footprint: Any, src_crs: Any = None,
+def building_crop(index: TileSource, footprint: Any, src_crs: Any = None,
                   size: int = DEFAULT_SIZE, margin: float = DEFAULT_MARGIN,
                   mask_outside: bool = False) -> tuple[np.ndarray, bool]:
     """The image crop of one building (shapely footprint in ``src_crs``) and whether it has one.
@@ -129,4 +146,5 @@ __all__ = [
     "building_crop",
     "crop",
     "footprint_mask",
+    "sample_points",
 ]

@@ -4,22 +4,26 @@ Three ways an image is placed, tried in this order:
 
 1. a world file beside it (``x.pgw`` / ``x.jgw`` / ``x.tfw`` / ``x.wld``, or ``x.png.wld``), with
    the CRS from a ``.prj`` beside it, else the ``crs`` option of the index;
-2. GeoTIFF tags (through rasterio when installed, else a small reader of the standard
-   ModelPixelScale / ModelTiepoint / ModelTransformation tags and the EPSG GeoKeys);
+2. GeoTIFF georeferencing, read with rasterio (GDAL): any transform and CRS GDAL knows;
 3. a JIS X 0410 mesh-code name (``53394525.png``): the image spans the code's cell in
    JGD2011 geographic coordinates (EPSG:6668), north up.
 
 Every tile is described by a pixel-centre affine ``x = a*col + b*row + c, y = d*col + e*row + f``
 (the world-file convention: ``c, f`` is the centre of the upper-left pixel).
+
+A *tile source* (:class:`TileSource`) is what crops read: :class:`TileIndex` here, and
+:class:`cityweaver.imagery.xyz.XYZTiles` for ``{z}/{x}/{y}`` web-map folders;
+:func:`cityweaver.imagery.sources.open_tiles` picks one for a folder.
 """
 
 from __future__ import annotations
 
 import collections
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -109,7 +113,7 @@ def _find_world_file(img: Path) -> Path | None:
     return None
 
 
-def _image_size(path: Path) -> tuple[int, int]:
+def image_size(path: Path) -> tuple[int, int]:
     from PIL import Image
 
     try:
@@ -126,53 +130,78 @@ def _mesh_affine(code: str, width: int, height: int) -> np.ndarray:
     return np.array([[a, 0.0, b.west + a / 2], [0.0, e, b.north + e / 2]])
 
 
-def _geotiff_pillow(path: Path) -> tuple[np.ndarray, int | None] | None:
-    """(affine, EPSG) from GeoTIFF tags read with Pillow; None when the file has none."""
+def _geotiff(path: Path) -> tuple[np.ndarray, Any, int, int] | None:
+    """(affine, CRS, width, height) of a GeoTIFF read with rasterio (GDAL); None when the
+    file carries no georeference."""
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
+                t, crs, w, h = ds.transform, ds.crs, ds.width, ds.height
+    except RasterioIOError as e:
+        raise InputError(f"cannot read GeoTIFF: {e}", str(path)) from None
+    if t.is_identity and crs is None:
+        return None
+    affine = np.array([[t.a, t.b, t.c + (t.a + t.b) / 2], [t.d, t.e, t.f + (t.d + t.e) / 2]])
+    return affine, (parse_crs(crs.to_wkt()) if crs else None), w, h
+
+
+def _to_uint8(bands: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """(h, w, k) of any dtype → uint8: 8-bit as it is, wider integers and floats stretched
+    from the minimum to the maximum of the pixels that hold data (``mask``)."""
+    if bands.dtype == np.uint8:
+        return bands
+    arr = bands.astype(np.float64)
+    use = np.isfinite(arr) & (True if mask is None else mask[..., None])
+    if not use.any():
+        return np.zeros(bands.shape, np.uint8)
+    lo, hi = float(arr[use].min()), float(arr[use].max())
+    scaled = (np.where(use, arr, lo) - lo) * (255.0 / (hi - lo) if hi > lo else 0.0)
+    return np.clip(np.rint(scaled), 0, 255).astype(np.uint8)
+
+
+def _read_geotiff_pixels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", NotGeoreferencedWarning)
+            with rasterio.open(path) as ds:
+                colour = ds.colorinterp
+                alpha = [i + 1 for i, c in enumerate(colour) if c.name == "alpha"]
+                bands = [i + 1 for i in range(ds.count) if i + 1 not in alpha][:3]
+                data = np.moveaxis(ds.read(bands), 0, -1)
+                mask = ds.dataset_mask() > 0
+    except RasterioIOError as e:
+        raise InputError(f"cannot read image: {e}", str(path)) from None
+    rgb = _to_uint8(data, mask)
+    if rgb.shape[2] < 3:
+        rgb = np.repeat(rgb[..., :1], 3, axis=2)
+    return np.ascontiguousarray(rgb), (None if mask.all() else mask)
+
+
+def read_pixels(tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
+    """A tile's RGB pixels (h, w, 3) uint8 and which hold data ((h, w) bool: alpha > 0 or
+    not GDAL nodata), the mask None where every pixel does. GeoTIFFs are read with rasterio,
+    other images with Pillow."""
+    if tile.path.suffix.lower() in (".tif", ".tiff"):
+        return _read_geotiff_pixels(tile.path)
     from PIL import Image
 
-    with Image.open(path) as im:
-        tags = dict(im.tag_v2) if hasattr(im, "tag_v2") else {}
-    scale, tie, matrix = tags.get(33550), tags.get(33922), tags.get(34264)
-    keys = tags.get(34735)
-    geo = {}
-    if keys:
-        k = list(keys)
-        for i in range(4, 4 + 4 * int(k[3]), 4):
-            if k[i + 1] == 0:  # value stored inline
-                geo[k[i]] = k[i + 3]
-    point = geo.get(1025) == 2  # RasterPixelIsPoint: tiepoints at pixel centres
-    half = 0.0 if point else 0.5
-    if matrix and len(matrix) >= 8:
-        m = [float(v) for v in matrix]
-        a, b, c, d, e, f = m[0], m[1], m[3], m[4], m[5], m[7]
-        affine = np.array([[a, b, c + half * (a + b)], [d, e, f + half * (d + e)]])
-    elif scale and tie and len(tie) >= 6:
-        sx, sy = float(scale[0]), float(scale[1])
-        ti, tj, x, y = (float(v) for v in (tie[0], tie[1], tie[3], tie[4]))
-        affine = np.array([[sx, 0.0, x + (half - ti) * sx], [0.0, -sy, y - (half - tj) * sy]])
-    else:
-        return None
-    epsg = geo.get(3072) or geo.get(2048)
-    return affine, (int(epsg) if epsg and int(epsg) not in (0, 32767) else None)
-
-
-def _geotiff(path: Path) -> tuple[np.ndarray, Any, int, int] | None:
     try:
-        import rasterio
-    except ImportError:
-        rasterio = None
-    if rasterio is not None:
-        with rasterio.open(path) as ds:
-            t = ds.transform
-            affine = np.array([[t.a, t.b, t.c + (t.a + t.b) / 2],
-                               [t.d, t.e, t.f + (t.d + t.e) / 2]])
-            crs = parse_crs(ds.crs.to_wkt()) if ds.crs else None
-            return affine, crs, ds.width, ds.height
-    got = _geotiff_pillow(path)
-    if got is None:
-        return None
-    w, h = _image_size(path)
-    return got[0], parse_crs(got[1]), w, h
+        with Image.open(tile.path) as im:
+            has_alpha = im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info
+            arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"))
+    except (OSError, SyntaxError) as e:
+        raise InputError(f"cannot read image: {e}", str(tile.path)) from None
+    if not has_alpha:
+        return arr, None
+    mask = arr[..., 3] > 0
+    return np.ascontiguousarray(arr[..., :3]), (None if mask.all() else mask)
 
 
 def open_tile(path: str | Path, crs: Any = None) -> Tile | None:
@@ -180,7 +209,7 @@ def open_tile(path: str | Path, crs: Any = None) -> Tile | None:
     p = Path(path)
     wf = _find_world_file(p)
     if wf is not None:
-        w, h = _image_size(p)
+        w, h = image_size(p)
         prj = p.with_suffix(".prj")
         tile_crs = parse_crs(prj.read_text(encoding="utf-8", errors="replace")) \
             if prj.is_file() else crs
@@ -192,7 +221,7 @@ def open_tile(path: str | Path, crs: Any = None) -> Tile | None:
             return Tile(p, w, h, affine, tile_crs if tile_crs is not None else crs, "geotiff")
     code = meshcode.code_from_name(p.name)
     if code is not None:
-        w, h = _image_size(p)
+        w, h = image_size(p)
         return Tile(p, w, h, _mesh_affine(code, w, h), parse_crs(MESH_CRS), "meshcode")
     return None
 
@@ -210,6 +239,48 @@ def _bbox_hits(bounds: np.ndarray, x: Any, y: Any) -> np.ndarray:
     lo_x, hi_x, lo_y, hi_y = x[ok].min(), x[ok].max(), y[ok].min(), y[ok].max()
     return ((bounds[:, 0] <= hi_x) & (bounds[:, 2] >= lo_x) & (bounds[:, 1] <= hi_y)
             & (bounds[:, 3] >= lo_y))
+
+
+_TRANSFORMERS: dict[tuple[str, str], Any] = {}
+
+
+def cached_transformer(src: Any, dst: Any) -> Any:
+    """A pyproj transformer src → dst (x/y order), cached per process; None when either CRS
+    is unknown or both are the same."""
+    if src is None or dst is None:
+        return None
+    key = (_crs_key(src), _crs_key(dst))
+    if key[0] == key[1]:
+        return None
+    if key not in _TRANSFORMERS:
+        import pyproj
+
+        _TRANSFORMERS[key] = pyproj.Transformer.from_crs(src, dst, always_xy=True)
+    return _TRANSFORMERS[key]
+
+
+class TileSource(Protocol):
+    """What a crop reads: the tiles under some points, and their pixels."""
+
+    unreadable: list[str]
+
+    def __len__(self) -> int: ...
+
+    def __iter__(self) -> Iterator[Tile]: ...
+
+    def candidates(self, x: np.ndarray, y: np.ndarray, src_crs: Any
+                   ) -> Iterator[tuple[Tile, np.ndarray, np.ndarray]]:
+        """Tiles that may hold the points (x, y) given in ``src_crs``, each with the points
+        in the tile's CRS."""
+        ...
+
+    def pixels(self, tile: Tile) -> np.ndarray:
+        """The tile's RGB pixels (h, w, 3) uint8."""
+        ...
+
+    def valid(self, tile: Tile) -> np.ndarray | None:
+        """(h, w) bool of pixels that hold data; None where all do."""
+        ...
 
 
 @dataclass
@@ -255,8 +326,8 @@ class TileIndex:
         self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {
             key: (crs, idx, np.array([self.tiles[i].bounds for i in idx]).reshape(-1, 4))
             for key, (crs, idx) in members.items()}
-        self._pixels: collections.OrderedDict[Path, np.ndarray] = collections.OrderedDict()
-        self._transformers: dict[tuple[str, str], Any] = {}
+        self._pixels: collections.OrderedDict[Path, tuple[np.ndarray, np.ndarray | None]] = \
+            collections.OrderedDict()
 
     def __len__(self) -> int:
         return len(self.tiles)
@@ -266,16 +337,7 @@ class TileIndex:
 
     def transformer(self, src: Any, dst: Any) -> Any:
         """A cached pyproj transformer src → dst (x/y order), None when no reprojection."""
-        if src is None or dst is None:
-            return None
-        key = (_crs_key(src), _crs_key(dst))
-        if key[0] == key[1]:
-            return None
-        if key not in self._transformers:
-            import pyproj
-
-            self._transformers[key] = pyproj.Transformer.from_crs(src, dst, always_xy=True)
-        return self._transformers[key]
+        return cached_transformer(src, dst)
 
     def candidates(self, x: np.ndarray, y: np.ndarray, src_crs: Any
                    ) -> Iterator[tuple[Tile, np.ndarray, np.ndarray]]:
@@ -307,20 +369,21 @@ class TileIndex:
 
     def pixels(self, tile: Tile) -> np.ndarray:
         """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
+        return self._read(tile)[0]
+
+    def valid(self, tile: Tile) -> np.ndarray | None:
+        """(h, w) bool: pixels that hold data (alpha > 0, not nodata); None where all do."""
+        return self._read(tile)[1]
+
+    def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
         if tile.path in self._pixels:
             self._pixels.move_to_end(tile.path)
             return self._pixels[tile.path]
-        from PIL import Image
-
-        try:
-            with Image.open(tile.path) as im:
-                arr = np.asarray(im.convert("RGB"))
-        except (OSError, SyntaxError) as e:
-            raise InputError(f"cannot read image: {e}", str(tile.path)) from None
-        self._pixels[tile.path] = arr
+        got = read_pixels(tile)
+        self._pixels[tile.path] = got
         while len(self._pixels) > self.cache_size:
             self._pixels.popitem(last=False)
-        return arr
+        return got
 
 
 __all__ = [
@@ -328,8 +391,12 @@ __all__ = [
     "MESH_CRS",
     "Tile",
     "TileIndex",
+    "TileSource",
+    "cached_transformer",
+    "image_size",
     "open_tile",
     "parse_crs",
+    "read_pixels",
     "read_world_file",
     "world_file_text",
 ]
