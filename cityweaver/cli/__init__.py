@@ -36,6 +36,8 @@ COMMANDS = {
                  "Generate a LoD2.0 solid per building (model, procedural or lod1)."),
     "evaluate": ("evaluate_cmd:evaluate",
                  "Compare GENERATED buildings with GROUND_TRUTH (RMSE, Chamfer, BMQI)."),
+    "export": ("export_cmd:export",
+               "Export footprints (GeoPackage, GeoJSON) or meshes (glTF binary, OBJ) for GIS."),
 }
 
 # Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which

@@ -96,3 +96,37 @@ def atomic_output(target: str | os.PathLike | None, mode: str = "w") -> Iterator
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
+
+
+@contextlib.contextmanager
+def atomic_path(target: str | os.PathLike | None, suffix: str = "") -> Iterator[Path]:
+    """Yield a fresh temporary path (ending in ``suffix``) for a library that writes files by
+    name (GDAL, …); on success it replaces ``target``, on any exception it vanishes.
+
+    ``target`` of ``None`` or ``"-"``: the finished file is copied to stdout's buffer.
+    """
+    to_stdout = target is None or str(target) == "-"
+    path = None if to_stdout else output_path(target)  # type: ignore[arg-type]
+    folder = Path(tempfile.gettempdir()) if path is None else path.parent
+    name = "stdout" if path is None else path.name
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp_dir = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".part", dir=folder))
+    except OSError as e:
+        raise InputError(f"cannot write the output ({e.strerror or e})", str(target)) from None
+    tmp = tmp_dir / f"{name if path is None else path.stem}{suffix}"
+    try:
+        yield tmp
+        if path is None:
+            with open(tmp, "rb") as fh, atomic_output(None, "wb") as out:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    out.write(block)
+        else:
+            os.chmod(tmp, 0o666 & ~_umask())
+            os.replace(tmp, path)
+    finally:
+        for leftover in tmp_dir.iterdir() if tmp_dir.exists() else ():
+            with contextlib.suppress(OSError):
+                leftover.unlink()
+        with contextlib.suppress(OSError):
+            tmp_dir.rmdir()
