@@ -243,3 +243,37 @@ def test_tiles_to_xyz_command(samples, tmp_path) -> None:
     bad = CliRunner().invoke(main, ["tiles-to-xyz", str(tmp_path / "none"), "-o",
                                     str(tmp_path / "o2")])
     assert bad.exit_code == 2 and "none" in bad.output and not (tmp_path / "o2").exists()
+
+
+def test_512_pixel_tiles_and_a_broken_tile(tmp_path, capsys) -> None:
+    """Tiles of any size are placed by their zoom, x and y (here 512-pixel 'retina' tiles);
+    an unreadable tile is warned about once and skipped, its neighbour still read."""
+    z, y = 18, 103840
+    for x, colour in ((224620, (10, 200, 10)), (224621, None)):
+        folder = tmp_path / str(z) / str(x)
+        folder.mkdir(parents=True)
+        if colour is None:
+            (folder / f"{y}.jpg").write_bytes(b"not a jpeg")
+        else:
+            Image.new("RGB", (512, 512), colour).save(folder / f"{y}.png")
+    src = open_tiles(tmp_path)
+    assert isinstance(src, XYZTiles) and len(src) == 2
+    merc = parse_crs(3857)
+    xmin, ymin, xmax, ymax = tile_bounds(z, 224620, y)
+    span = xmax - xmin
+    window = CropWindow(xmax, (ymin + ymax) / 2, span)  # half on each tile
+    img, cov = crop(src, window, merc, 32)
+    assert cov == pytest.approx(0.5, abs=0.04)
+    assert (img[:, :14, 1] == 200).all()
+    assert src.tile(224620, y).width == 512
+    err = capsys.readouterr().err
+    assert err.count("that tile is ignored") == 1 and "224621" in err
+    crop(src, window, merc, 32)
+    assert "ignored" not in capsys.readouterr().err  # said once
+
+
+def test_zoom_needs_images(samples) -> None:
+    for cmd in (["generate", str(samples / SAMPLE), "--method", "lod1"],
+                ["dataset", str(samples / SAMPLE), "-o", "unused"]):
+        res = CliRunner().invoke(main, [*cmd, "--zoom", "18"])
+        assert res.exit_code == 2 and "--zoom is for an XYZ --images folder" in res.output

@@ -80,6 +80,8 @@ def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None
       cityweaver dataset data/samples --kind mesh --images tiles -o ds_mesh --max-faces 150
     """
     _refuse_options_of_the_other_kind(kind)
+    if zoom is not None and not images:
+        raise click.UsageError("--zoom is for an XYZ --images folder; give --images")
     if kind == "roof":
         share = 0.8 if split is None else split
         _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=share, seed=seed,

@@ -113,6 +113,8 @@ def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, 
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
+    if zoom is not None and not images:
+        raise click.UsageError("--zoom is for an XYZ --images folder; give --images")
     refuse_input_as_output(inputs, [output])
     chosen = method or (method_of_model(model_path) if model_path else "model")
     try:

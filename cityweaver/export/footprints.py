@@ -19,6 +19,7 @@ EPSG:6674), or reprojected to ``crs`` (e.g. EPSG:4326 for RFC 7946 GeoJSON).
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,10 +168,11 @@ def write_footprints(features: Iterable[Feature], epsg: Any, target: str | Path 
     options: dict[str, Any] = {}
     if fmt == "geojson":
         options["layer_options"] = {"RFC7946": "YES"} if dst == 4326 else {}
-    with atomic_path(target, suffix) as tmp:
+    with atomic_path(target, suffix) as tmp, warnings.catch_warnings():
+        warnings.filterwarnings("ignore", "'crs' was not provided")  # warned above
         ogr_write(str(tmp), wkb, data, names, field_mask=masks, layer=LAYER, driver=driver,
-                      geometry_type="MultiPolygon", crs=f"EPSG:{dst}" if dst else None,
-                      **options)
+                  geometry_type="MultiPolygon", crs=f"EPSG:{dst}" if dst else None,
+                  **options)
     return table
 
 

@@ -39,6 +39,7 @@ from cityweaver.io.features import Feature
 
 COLOURS = {SURFACE_GROUND: (90, 90, 90, 255), SURFACE_WALL: (225, 225, 220, 255),
            SURFACE_ROOF: (200, 70, 55, 255), SURFACE_OTHER: (70, 110, 200, 255)}
+PALETTE = np.array([COLOURS[k] for k in sorted(COLOURS)], np.uint8)  # indexed by code
 AXES = "x = easting - ox, y = height - oz, z = -(northing - oy)  (glTF: y up, metres)"
 
 
@@ -103,8 +104,8 @@ def write_glb(meshes: MeshSet, epsg: int | None, target: str | Path | None) -> n
     for bid, mesh, attrs in zip(meshes.ids, meshes.meshes, meshes.attributes, strict=True):
         v = mesh.vertices - origin
         gl = np.column_stack([v[:, 0], v[:, 2], -v[:, 1]])
-        colours = np.array([COLOURS.get(int(t), COLOURS[SURFACE_OTHER]) for t in mesh.face_type],
-                           np.uint8)
+        codes = np.where(np.isin(mesh.face_type, list(COLOURS)), mesh.face_type, SURFACE_OTHER)
+        colours = PALETTE[codes.astype(np.int64)]
         tm = trimesh.Trimesh(gl, mesh.faces, face_colors=colours, process=False,
                              metadata={"id": bid, **attrs})
         scene.add_geometry(tm, geom_name=bid, node_name=bid)

@@ -129,7 +129,9 @@ class XYZTiles:
     """The tiles of one zoom level of an XYZ folder, as a tile source (see the module text).
 
     ``zoom``: the level to read (default: the highest present). ``cache_size`` tiles' pixels
-    are kept (a 64-pixel crop of a large building at zoom 19 meets a dozen tiles).
+    are kept (a 64-pixel crop of a large building at zoom 19 meets a dozen tiles). Tiles are
+    opened when a crop first needs them, so an unreadable one is warned about then (``warn``
+    is kept for the interface of :class:`cityweaver.imagery.tiles.TileIndex`).
     """
 
     root: Path
@@ -182,9 +184,8 @@ class XYZTiles:
                     w, h = image_size(path)
                     tile = Tile(path, w, h, tile_affine(self.level, x, y, w, h), self.crs, "xyz")
                 except InputError as e:  # one broken tile must not hide the others
-                    self.unreadable.append(str(e))
-                    if self.warn:
-                        log.warn(f"{e}; that tile is ignored")
+                    self.unreadable.append(str(e))  # found late: always said, once
+                    log.warn(f"{e}; that tile is ignored")
             self._tiles[key] = tile
         return self._tiles[key]
 
