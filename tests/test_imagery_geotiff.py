@@ -82,3 +82,26 @@ def test_the_real_kaga_orthophotos(corpus) -> None:
         side = (b.right - b.left) / 4  # the tiles are in JGD2011 lon/lat (EPSG:6668)
         img, cov = crop(index, CropWindow(cx, cy, side), tile.crs, size=32)
         assert cov == 1.0 and img.std() > 5  # a real photo, not a blank
+
+
+@pytest.mark.parametrize("dtype", ["uint8", "uint16"])
+def test_window_reads_equal_whole_reads(tmp_path, dtype) -> None:
+    """A large GeoTIFF is read window by window (here every GeoTIFF, whole_read_pixels=0):
+    crops, coverage and the 16-bit stretch are exactly those of reading it whole."""
+    rng = np.random.default_rng(3)
+    h, w = 300, 500
+    yy, xx = np.mgrid[0:h, 0:w]
+    scale = 255 if dtype == "uint8" else 4000
+    base = (xx / w * 0.6 + yy / h * 0.3) * scale + rng.integers(0, scale // 10, (h, w))
+    bands = np.stack([base, base[::-1], base[:, ::-1]]).astype(dtype)
+    bands[:, :40, :60] = 0  # a nodata corner
+    _write(tmp_path / "big.tif", bands, 6677, Affine(0.2, 0, 1000.0, 0, -0.2, 2000.0),
+           tiled=True, blockxsize=128, blockysize=128, nodata=0)
+    whole, windowed = TileIndex(tmp_path), TileIndex(tmp_path, whole_read_pixels=0)
+    crs = whole.tiles[0].crs
+    for cx, cy, side in ((1050.0, 1970.0, 20.0), (1005.0, 1996.0, 12.0), (1099.0, 1941.0, 3.0),
+                         (1050.0, 1970.0, 100.0)):
+        a, cov_a = crop(whole, CropWindow(cx, cy, side), crs, 48)
+        b, cov_b = crop(windowed, CropWindow(cx, cy, side), crs, 48)
+        assert cov_a == cov_b and np.array_equal(a, b), (cx, cy, side)
+    assert crop(whole, CropWindow(1005.0, 1996.0, 12.0), crs, 48)[1] < 1.0  # the corner

@@ -88,14 +88,22 @@ def sample_points(index: TileSource, x: np.ndarray, y: np.ndarray, src_crs: Any 
                   & (col <= tile.width - 0.5) & (row >= -0.5) & (row <= tile.height - 0.5))
         if not inside.any():
             continue
-        mask = index.valid(tile)
+        col = np.clip(col, 0, tile.width - 1)
+        row = np.clip(row, 0, tile.height - 1)
+        c0, r0 = int(np.floor(col[inside].min())), int(np.floor(row[inside].min()))
+        c1 = min(int(np.floor(col[inside].max())) + 1, tile.width - 1)
+        r1 = min(int(np.floor(row[inside].max())) + 1, tile.height - 1)
+        rgb, mask, oc, orow = index.region(tile, c0, r0, c1, r1)
+        lc, lr = col[inside] - oc, row[inside] - orow  # in the region's pixels
         if mask is not None:  # nearest pixel says whether there is data (alpha, nodata)
-            ci = np.clip(np.rint(col[inside]), 0, tile.width - 1).astype(np.int64)
-            ri = np.clip(np.rint(row[inside]), 0, tile.height - 1).astype(np.int64)
-            inside[inside] = mask[ri, ci]
+            ci = np.clip(np.rint(lc), 0, mask.shape[1] - 1).astype(np.int64)
+            ri = np.clip(np.rint(lr), 0, mask.shape[0] - 1).astype(np.int64)
+            keep = mask[ri, ci]
+            inside[inside] = keep
+            lc, lr = lc[keep], lr[keep]
             if not inside.any():
                 continue
-        out[inside] = _bilinear(index.pixels(tile), col[inside], row[inside])
+        out[inside] = _bilinear(rgb, lc, lr)
         got |= inside
     return out, got
 

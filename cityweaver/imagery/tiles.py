@@ -19,6 +19,7 @@ A *tile source* (:class:`TileSource`) is what crops read: :class:`TileIndex` her
 from __future__ import annotations
 
 import collections
+import functools
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -149,46 +150,84 @@ def _geotiff(path: Path) -> tuple[np.ndarray, Any, int, int] | None:
     return affine, (parse_crs(crs.to_wkt()) if crs else None), w, h
 
 
-def _to_uint8(bands: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-    """(h, w, k) of any dtype → uint8: 8-bit as it is, wider integers and floats stretched
-    from the minimum to the maximum of the pixels that hold data (``mask``)."""
-    if bands.dtype == np.uint8:
-        return bands
-    arr = bands.astype(np.float64)
-    use = np.isfinite(arr) & (True if mask is None else mask[..., None])
-    if not use.any():
-        return np.zeros(bands.shape, np.uint8)
-    lo, hi = float(arr[use].min()), float(arr[use].max())
-    scaled = (np.where(use, arr, lo) - lo) * (255.0 / (hi - lo) if hi > lo else 0.0)
-    return np.clip(np.rint(scaled), 0, 255).astype(np.uint8)
+WHOLE_READ_PIXELS = 4096 * 4096  # larger GeoTIFFs are read window by window, not whole
+STRETCH_SIDE = 1024  # the decimated read that finds a wide band's range
 
 
-def _read_geotiff_pixels(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+def _open_geotiff(path: Path) -> Any:
     import rasterio
+
+    return rasterio.open(path)
+
+
+@functools.lru_cache(maxsize=64)
+def _geotiff_layout(path: str) -> tuple[tuple[int, ...], float | None, float | None]:
+    """(the colour bands to read, the low and high of a wide band's data) of a GeoTIFF; the
+    range from a read decimated to at most STRETCH_SIDE pixels a side (exact when smaller),
+    so windows of one file are stretched alike."""
+    with _open_geotiff(Path(path)) as ds:
+        alpha = [i + 1 for i, c in enumerate(ds.colorinterp) if c.name == "alpha"]
+        bands = tuple(i + 1 for i in range(ds.count) if i + 1 not in alpha)[:3]
+        if ds.dtypes[bands[0] - 1] == "uint8":
+            return bands, None, None
+        shape = (len(bands), min(ds.height, STRETCH_SIDE), min(ds.width, STRETCH_SIDE))
+        data = ds.read(bands, out_shape=shape).astype(np.float64)
+        mask = ds.dataset_mask(out_shape=shape[1:]) > 0
+    use = np.isfinite(data) & mask[None]
+    if not use.any():
+        return bands, 0.0, 0.0
+    return bands, float(data[use].min()), float(data[use].max())
+
+
+def _read_geotiff_pixels(path: Path, window: tuple[int, int, int, int] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray | None]:
+    """RGB (h, w, 3) uint8 and the data mask of a GeoTIFF, whole or the window (col0, row0,
+    col1, row1), both ends inclusive."""
     from rasterio.errors import NotGeoreferencedWarning, RasterioIOError
+    from rasterio.windows import Window
 
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", NotGeoreferencedWarning)
-            with rasterio.open(path) as ds:
-                colour = ds.colorinterp
-                alpha = [i + 1 for i, c in enumerate(colour) if c.name == "alpha"]
-                bands = [i + 1 for i in range(ds.count) if i + 1 not in alpha][:3]
-                data = np.moveaxis(ds.read(bands), 0, -1)
-                mask = ds.dataset_mask() > 0
+            bands, lo, hi = _geotiff_layout(str(path))
+            win = None if window is None else Window(
+                window[0], window[1], window[2] - window[0] + 1, window[3] - window[1] + 1)
+            with _open_geotiff(path) as ds:
+                data = np.moveaxis(ds.read(list(bands), window=win), 0, -1)
+                mask = ds.dataset_mask(window=win) > 0
     except RasterioIOError as e:
         raise InputError(f"cannot read image: {e}", str(path)) from None
-    rgb = _to_uint8(data, mask)
+    if lo is None or hi is None:
+        rgb = data
+    else:
+        arr = np.where(np.isfinite(data), data.astype(np.float64), lo)
+        scale = 255.0 / (hi - lo) if hi > lo else 0.0
+        rgb = np.clip(np.rint((arr - lo) * scale), 0, 255).astype(np.uint8)
     if rgb.shape[2] < 3:
         rgb = np.repeat(rgb[..., :1], 3, axis=2)
     return np.ascontiguousarray(rgb), (None if mask.all() else mask)
+
+
+def is_geotiff(tile: Tile) -> bool:
+    return tile.path.suffix.lower() in (".tif", ".tiff")
+
+
+def read_region(tile: Tile, c0: int, r0: int, c1: int, r1: int
+                ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Pixels (and data mask) of the tile's columns c0..c1 and rows r0..r1 (inclusive, within
+    the tile), read window-wise from a GeoTIFF, else cut from the whole image."""
+    if is_geotiff(tile):
+        return _read_geotiff_pixels(tile.path, (c0, r0, c1, r1))
+    rgb, mask = read_pixels(tile)
+    return (rgb[r0:r1 + 1, c0:c1 + 1],
+            None if mask is None else mask[r0:r1 + 1, c0:c1 + 1])
 
 
 def read_pixels(tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
     """A tile's RGB pixels (h, w, 3) uint8 and which hold data ((h, w) bool: alpha > 0 or
     not GDAL nodata), the mask None where every pixel does. GeoTIFFs are read with rasterio,
     other images with Pillow."""
-    if tile.path.suffix.lower() in (".tif", ".tiff"):
+    if is_geotiff(tile):
         return _read_geotiff_pixels(tile.path)
     from PIL import Image
 
@@ -274,12 +313,11 @@ class TileSource(Protocol):
         in the tile's CRS."""
         ...
 
-    def pixels(self, tile: Tile) -> np.ndarray:
-        """The tile's RGB pixels (h, w, 3) uint8."""
-        ...
-
-    def valid(self, tile: Tile) -> np.ndarray | None:
-        """(h, w) bool of pixels that hold data; None where all do."""
+    def region(self, tile: Tile, c0: int, r0: int, c1: int, r1: int
+               ) -> tuple[np.ndarray, np.ndarray | None, int, int]:
+        """RGB pixels (h, w, 3) uint8 holding at least the tile's columns c0..c1 and rows
+        r0..r1 (inclusive), which of them hold data ((h, w) bool, None: all), and the column
+        and row of their first pixel in the tile."""
         ...
 
 
@@ -296,6 +334,7 @@ class TileIndex:
     crs: Any = None
     cache_size: int = 4
     warn: bool = True
+    whole_read_pixels: int = WHOLE_READ_PIXELS  # larger GeoTIFFs: read window by window
     tiles: list[Tile] = field(default_factory=list)
     unplaced: list[Path] = field(default_factory=list)
     unreadable: list[str] = field(default_factory=list)  # one message per broken image
@@ -371,9 +410,15 @@ class TileIndex:
         """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
         return self._read(tile)[0]
 
-    def valid(self, tile: Tile) -> np.ndarray | None:
-        """(h, w) bool: pixels that hold data (alpha > 0, not nodata); None where all do."""
-        return self._read(tile)[1]
+    def region(self, tile: Tile, c0: int, r0: int, c1: int, r1: int
+               ) -> tuple[np.ndarray, np.ndarray | None, int, int]:
+        """Pixels holding columns c0..c1, rows r0..r1 (see :class:`TileSource`): a window of
+        a GeoTIFF larger than ``whole_read_pixels``, else the whole image (cached)."""
+        if is_geotiff(tile) and tile.width * tile.height > self.whole_read_pixels:
+            rgb, mask = read_region(tile, c0, r0, c1, r1)
+            return rgb, mask, c0, r0
+        rgb, mask = self._read(tile)
+        return rgb, mask, 0, 0
 
     def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
         if tile.path in self._pixels:
@@ -397,6 +442,7 @@ __all__ = [
     "open_tile",
     "parse_crs",
     "read_pixels",
+    "read_region",
     "read_world_file",
     "world_file_text",
 ]

@@ -214,9 +214,11 @@ class XYZTiles:
         """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
         return self._read(tile)[0]
 
-    def valid(self, tile: Tile) -> np.ndarray | None:
-        """(h, w) bool: pixels that hold data (alpha > 0), None where every pixel does."""
-        return self._read(tile)[1]
+    def region(self, tile: Tile, c0: int, r0: int, c1: int, r1: int
+               ) -> tuple[np.ndarray, np.ndarray | None, int, int]:
+        """The whole tile (cached): its pixels, which hold data (alpha > 0), offset 0, 0."""
+        rgb, mask = self._read(tile)
+        return rgb, mask, 0, 0
 
     def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
         if tile.path in self._pixels:
