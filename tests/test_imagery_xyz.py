@@ -277,3 +277,34 @@ def test_zoom_needs_images(samples) -> None:
                 ["dataset", str(samples / SAMPLE), "-o", "unused"]):
         res = CliRunner().invoke(main, [*cmd, "--zoom", "18"])
         assert res.exit_code == 2 and "--zoom is for an XYZ --images folder" in res.output
+
+
+def test_real_kaga_photos_through_a_pyramid(corpus, tmp_path) -> None:
+    """The corpus's real Kaga orthophotos (GeoTIFF, JGD2011 lon/lat) cut into XYZ tiles:
+    the crops of their predicted footprints (given in EPSG:3857) from the pyramid match the
+    crops from the GeoTIFFs within one pixel."""
+    from pyogrio.raw import read as ogr_read
+
+    folder = corpus / "imagery" / "kaga"
+    if not folder.is_dir():
+        pytest.skip("no corpus imagery")
+    tifs = TileIndex(folder)
+    s = write_pyramid(tifs, tmp_path / "xyz")
+    assert s.zoom == 19  # 0.45 m Web Mercator pixels: z19's 0.30 m is the first as fine
+    xyz = open_tiles(tmp_path / "xyz")
+    merc = parse_crs(3857)
+    import shapely
+
+    checked = 0
+    for gj in sorted(folder.glob("*.geojson")):
+        meta, _, wkb, _ = ogr_read(str(gj))
+        assert pyproj.CRS(meta["crs"]).to_epsg() == 3857
+        for fp in [shapely.from_wkb(g) for g in wkb][:10]:
+            a, ok_a = building_crop(tifs, fp, merc)
+            b, ok_b = building_crop(xyz, fp, merc)
+            if not (ok_a and ok_b):
+                continue
+            dx, dy, err = _best_shift(a, b, reach=2)
+            assert abs(dx) <= 1 and abs(dy) <= 1 and err < 6, (gj.name, dx, dy, err)
+            checked += 1
+    assert checked >= 10
