@@ -205,8 +205,9 @@ class XYZTiles:
         if not ok.any():
             return
         tx, ty = tile_of(mx[ok], my[ok], self.level)
-        for kx, ky in sorted(set(zip(tx.tolist(), ty.tolist(), strict=True))):
-            tile = self.tile(kx, ky)
+        n = 1 << self.level
+        for key in np.unique(tx * n + ty).tolist():  # each tile once, west to east
+            tile = self.tile(key // n, key % n)
             if tile is not None:
                 yield tile, mx, my
 
