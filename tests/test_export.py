@@ -157,3 +157,38 @@ def test_bad_input_and_usage_exit_2_and_write_nothing(samples, tmp_path) -> None
     res = _run(["export", str(samples / SAMPLE), "-o", str(tmp_path / "x.gpkg"), "--crs",
                 "EPSG:99999999"])
     assert res.exit_code == 2 and "unknown CRS" in res.output
+
+
+def test_outputs_are_safe_targets(samples, tmp_path) -> None:
+    """-o onto a directory or onto the input is refused (exit 2, one line naming it); a
+    symlink is written through; no temp folder is left behind."""
+    src = tmp_path / SAMPLE
+    src.write_bytes((samples / SAMPLE).read_bytes())
+    res = _run(["export", str(src), "-o", str(tmp_path), "--format", "gpkg"])
+    assert res.exit_code == 2 and "is a directory" in res.output and str(tmp_path) in res.output
+    res = _run(["export", str(src), "-o", str(src), "--format", "geojson"])
+    assert res.exit_code == 2 and "is the input file" in res.output
+    assert src.read_bytes() == (samples / SAMPLE).read_bytes()
+    real, link = tmp_path / "real.gpkg", tmp_path / "link.gpkg"
+    real.write_text("old")
+    link.symlink_to(real)
+    assert _run(["export", str(src), "-o", str(link), "-q"]).exit_code == 0
+    assert link.is_symlink() and len(_table(real)[2]) == 4
+    assert not list(tmp_path.rglob("*.part"))
+
+
+def test_a_failed_write_by_name_leaves_nothing(tmp_path) -> None:
+    """atomic_path (what GDAL writes into): a failure after the library wrote its file
+    leaves neither the target nor the hidden temp folder; success renames it into place."""
+    from cityweaver.io.atomic import atomic_path
+
+    target = tmp_path / "out.gpkg"
+    with pytest.raises(RuntimeError), atomic_path(target, ".gpkg") as tmp:
+        tmp.write_bytes(b"half a GeoPackage")
+        (tmp.parent / "out.gpkg-journal").write_bytes(b"x")  # what SQLite leaves beside it
+        raise RuntimeError("GDAL failed")
+    assert list(tmp_path.iterdir()) == []
+    with atomic_path(target, ".gpkg") as tmp:
+        assert tmp.suffix == ".gpkg" and not tmp.exists()
+        tmp.write_bytes(b"whole")
+    assert target.read_bytes() == b"whole" and list(tmp_path.iterdir()) == [target]
