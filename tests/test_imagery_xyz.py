@@ -140,6 +140,11 @@ def test_open_tiles_picks_the_highest_zoom_or_the_one_asked(pyramid, samples) ->
     with pytest.raises(InputError, match="--zoom is for"):
         open_tiles(samples / "tiles", zoom=18)
     assert isinstance(open_tiles(samples / "tiles"), TileIndex)
+    level = open_tiles(pyramid / "18")  # a zoom level's own folder
+    assert isinstance(level, XYZTiles) and level.zoom == 18 and len(level) == len(
+        open_tiles(pyramid, zoom=18))
+    with pytest.raises(InputError, match="another level"):
+        open_tiles(pyramid / "18", zoom=19)
     tile = next(iter(top))
     x, y = int(tile.path.parent.name), int(tile.path.stem)
     assert tile.bounds == pytest.approx(tile_bounds(19, x, y))

@@ -2,8 +2,9 @@
 
 A folder with ``{z}/{x}/{y}.{png,jpg}`` zoom-level sub-folders is an XYZ web-map pyramid
 (:class:`cityweaver.imagery.xyz.XYZTiles`, EPSG:3857, one zoom level: ``zoom`` or the highest
-present); any other folder is indexed image by image (:class:`cityweaver.imagery.tiles.
-TileIndex`: world files, GeoTIFF, mesh-code names). Crops read either through the same
+present), and so is one zoom level's own folder (``xyz/18``: zoom 18); any other folder is
+indexed image by image (:class:`cityweaver.imagery.tiles.TileIndex`: world files, GeoTIFF,
+mesh-code names). Crops read either through the same
 :class:`cityweaver.imagery.tiles.TileSource` interface.
 """
 
@@ -27,6 +28,12 @@ def open_tiles(folder: str | Path, crs: Any = None, zoom: int | None = None,
         raise InputError("not a folder of image tiles", str(root))
     if is_xyz_folder(root):
         return XYZTiles(root, zoom=zoom, warn=warn)
+    level = root.resolve().name
+    if level.isdigit() and is_xyz_folder(root.resolve().parent):  # a zoom level's folder
+        if zoom is not None and zoom != int(level):
+            raise InputError(f"--zoom {zoom} names another level than the folder given "
+                             f"(zoom {level})", str(root))
+        return XYZTiles(root.resolve().parent, zoom=int(level), warn=warn)
     if zoom is not None:
         raise InputError("--zoom is for {z}/{x}/{y} tile folders, and this folder holds none",
                          str(root))
