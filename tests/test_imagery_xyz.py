@@ -131,6 +131,28 @@ def test_pyramid_tiles_lie_at_their_web_mercator_place(samples, pyramid) -> None
     assert len(diffs) >= 3 and max(diffs) < 6, diffs
 
 
+def test_coarser_levels_average_their_children(pyramid) -> None:
+    """Each z18 pixel is the mean of the 2 x 2 z19 pixels under it (where all are opaque)."""
+    checked = 0
+    for path in sorted((pyramid / "18").glob("*/*.png"))[:4]:
+        x, y = int(path.parent.name), int(path.stem)
+        parent = np.asarray(Image.open(path)).astype(float)
+        full = np.zeros((512, 512, 4))
+        for r in range(2):
+            for c in range(2):
+                kid = pyramid / "19" / str(2 * x + c) / f"{2 * y + r}.png"
+                if kid.is_file():
+                    full[r * 256:(r + 1) * 256, c * 256:(c + 1) * 256] = np.asarray(
+                        Image.open(kid))
+        blocks = full.reshape(256, 2, 256, 2, 4)
+        opaque = (blocks[..., 3] == 255).all(axis=(1, 3))
+        mean = blocks[..., :3].mean(axis=(1, 3))
+        assert np.abs(parent[..., :3][opaque] - mean[opaque]).max() <= 0.5 + 1e-9
+        assert (parent[..., 3][~(blocks[..., 3] > 0).any(axis=(1, 3))] == 0).all()
+        checked += int(opaque.sum())
+    assert checked > 10000
+
+
 def test_open_tiles_picks_the_highest_zoom_or_the_one_asked(pyramid, samples) -> None:
     top = open_tiles(pyramid)
     assert isinstance(top, XYZTiles) and top.zoom == 19 and top.levels == [18, 19]
@@ -169,16 +191,17 @@ def test_crops_from_the_pyramid_equal_the_world_file_crops(samples, osaka, pyram
     120 m window that spans several tiles (stitching)."""
     feats, crs = osaka
     wf, xyz = TileIndex(samples / "tiles"), open_tiles(pyramid)
-    for f in feats:
-        fp = building_input(f, generation_targets(f)[0]).footprint
-        a, ok_a = building_crop(wf, fp, crs)
-        b, ok_b = building_crop(xyz, fp, crs)
-        assert ok_a and ok_b
-        dx, dy, _ = _best_shift(a, b)
-        assert abs(dx) <= 1 and abs(dy) <= 1, (f.id, dx, dy)
-        same = np.abs(a.astype(float) - b).mean()
-        off = np.abs(np.roll(a.astype(float), 3, axis=1) - b).mean()
-        assert same < 2.5 and off > 2 * same, (f.id, same, off)
+    for level in (open_tiles(pyramid), open_tiles(pyramid, zoom=18)):  # z18: halved z19
+        for f in feats:
+            fp = building_input(f, generation_targets(f)[0]).footprint
+            a, ok_a = building_crop(wf, fp, crs)
+            b, ok_b = building_crop(level, fp, crs)
+            assert ok_a and ok_b
+            dx, dy, _ = _best_shift(a, b)
+            assert abs(dx) <= 1 and abs(dy) <= 1, (level.zoom, f.id, dx, dy)
+            same = np.abs(a.astype(float) - b).mean()
+            off = np.abs(np.roll(a.astype(float), 3, axis=1) - b).mean()
+            assert same < 2.5 and off > 2 * same, (level.zoom, f.id, same, off)
     xy = np.concatenate([f.vertices[:, :2] for f in feats])
     c = (xy.min(axis=0) + xy.max(axis=0)) / 2
     window = CropWindow(float(c[0]), float(c[1]), 120.0)

@@ -311,6 +311,14 @@ def _save(img: np.ndarray, path: Path, fmt: str) -> None:
         Image.fromarray(np.ascontiguousarray(img[..., :3]), "RGB").save(path, quality=92)
 
 
+def _load(path: Path) -> np.ndarray:
+    """A written tile back as RGBA (a JPEG's pixels all opaque)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGBA"))
+
+
 @dataclass
 class PyramidSummary:
     out_dir: Path
@@ -358,22 +366,23 @@ def write_pyramid(source: TileSource, out_dir: str | Path, zoom: int | None = No
     os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; the pyramid gets the usual mode
     counts: dict[int, int] = {}
     try:
-        level: dict[tuple[int, int], np.ndarray] = {}
+        level: set[tuple[int, int]] = set()  # tiles written; coarser levels read them back
         for ty in range(int(y0), int(y1) + 1):
             for tx in range(int(x0), int(x1) + 1):
                 img = _render_tile(source, zoom, tx, ty, merc)
                 if img is not None:
-                    level[(tx, ty)] = img
+                    level.add((tx, ty))
                     _save(img, tmp / str(zoom) / str(tx) / f"{ty}.{fmt}", fmt)
         counts[zoom] = len(level)
         for z in range(zoom - 1, min_zoom - 1, -1):
-            parents = sorted({(kx // 2, ky // 2) for kx, ky in level})
-            up: dict[tuple[int, int], np.ndarray] = {}
-            for px, py in parents:
-                img = _halve([[level.get((2 * px + c, 2 * py + r)) for c in range(2)]
-                              for r in range(2)])
+            up: set[tuple[int, int]] = set()
+            for px, py in sorted({(kx // 2, ky // 2) for kx, ky in level}):
+                kids = [[_load(tmp / str(z + 1) / str(2 * px + c) / f"{2 * py + r}.{fmt}")
+                         if (2 * px + c, 2 * py + r) in level else None for c in range(2)]
+                        for r in range(2)]
+                img = _halve(kids)
                 if img is not None:
-                    up[(px, py)] = img
+                    up.add((px, py))
                     _save(img, tmp / str(z) / str(px) / f"{py}.{fmt}", fmt)
             counts[z] = len(up)
             level = up
