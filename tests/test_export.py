@@ -192,3 +192,32 @@ def test_a_failed_write_by_name_leaves_nothing(tmp_path) -> None:
         assert tmp.suffix == ".gpkg" and not tmp.exists()
         tmp.write_bytes(b"whole")
     assert target.read_bytes() == b"whole" and list(tmp_path.iterdir()) == [target]
+
+
+def test_attribute_columns_get_one_type_each(samples, tmp_path) -> None:
+    """A column whose values mix kinds is text; booleans and integers keep their type with
+    nulls where a building lacks the attribute; objects and lists are JSON text."""
+    doc = json.loads((samples / SAMPLE).read_text())
+    ids = list(doc["CityObjects"])
+    values = {"mixed": [3, "x"], "flag": [True, None], "count": [7, None],
+              "nested": [{"a": 1}, [1, 2]]}
+    for k, oid in enumerate(ids[:2]):
+        attrs = doc["CityObjects"][oid]["attributes"]
+        for name, vals in values.items():
+            if vals[k] is not None:
+                attrs[name] = vals[k]
+    src = tmp_path / "mixed.city.json"
+    src.write_text(json.dumps(doc))
+    out = tmp_path / "mixed.gpkg"
+    assert _run(["export", str(src), "-o", str(out), "-q"]).exit_code == 0
+    meta, _, rows = _table(out)
+    types = dict(zip(meta["fields"], meta["dtypes"], strict=True))
+    assert types["mixed"] == "object" and types["flag"] == "bool" and types["count"] == "int64"
+    by_id = {r["id"]: r for r in rows}
+    first, second, third = (by_id[i] for i in ids[:3])
+    assert (first["mixed"], second["mixed"]) == ("3", "x")
+    assert first["flag"] is True or first["flag"] == 1
+    # pyogrio reads a null of a bool / int field as NaN (the field's type is in meta above)
+    assert all(v is None or np.isnan(v) for v in (second["flag"], third["count"]))
+    assert first["count"] == 7
+    assert json.loads(first["nested"]) == {"a": 1} and json.loads(second["nested"]) == [1, 2]
