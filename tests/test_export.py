@@ -149,6 +149,13 @@ def test_bad_input_and_usage_exit_2_and_write_nothing(samples, tmp_path) -> None
         assert len(lines) == 1 and "broken.city.json" in lines[0], res.output
         assert not out.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    keep = tmp_path / "lonlat.city.json"  # imported with --crs keep: EPSG:6697 degrees
+    assert _run(["import", str(samples / "52397519_bldg_6697_op.gml"), "--crs", "keep", "-o",
+                 str(keep), "-q"]).exit_code == 0
+    for fmt in ("gpkg", "glb"):
+        res = _run(["export", str(keep), "-o", str(tmp_path / f"ll.{fmt}")])
+        assert res.exit_code == 2 and "geographic" in res.output and "lonlat" in res.output
+        assert not (tmp_path / f"ll.{fmt}").exists()
     res = _run(["export", str(samples / SAMPLE), "-o", str(tmp_path / "x.shp")])
     assert res.exit_code == 2 and "--format" in res.output
     res = _run(["export", str(samples / SAMPLE), "-o", str(tmp_path / "x.glb"), "--crs",

@@ -9,6 +9,7 @@ import click
 from cityweaver import log
 from cityweaver.cli.common import handle_errors, quiet_option
 from cityweaver.errors import InputError
+from cityweaver.export.common import metric_features
 from cityweaver.export.footprints import write_footprints
 from cityweaver.export.meshes import mesh_set, write_glb, write_obj
 from cityweaver.geo.crs import parse_epsg_option
@@ -75,10 +76,11 @@ def export(inputs: tuple[str, ...], fmt: str | None, output: str | None, crs: st
     refuse_input_as_output(inputs, [output])
     stream = open_buildings(list(inputs))
     if fmt in ("gpkg", "geojson"):
-        table = write_footprints(stream, lambda: stream.epsg, output, fmt, crs=dst)
+        table = write_footprints(metric_features(stream, inputs[0]), lambda: stream.epsg,
+                                 output, fmt, crs=dst)
         written, skipped, what = len(table.rows), table.skipped, "footprints"
     else:
-        meshes = mesh_set(stream, lod)
+        meshes = mesh_set(metric_features(stream, inputs[0]), lod)
         if not meshes.meshes:
             raise InputError("no building has LoD1/LoD2 surfaces to export", inputs[0])
         (write_glb if fmt == "glb" else write_obj)(meshes, stream.epsg, output)
