@@ -57,12 +57,13 @@ def test_output_into_a_fifo_is_written_through_and_the_fifo_kept(samples, tmp_pa
     _no_part_files(tmp_path)
 
 
-@pytest.mark.parametrize("command", ["import", "validate", "generate"])
+@pytest.mark.parametrize("command", ["import", "validate", "generate", "export"])
 def test_output_to_dev_null_works_and_dev_full_fails_in_one_line(samples, command):
     """Character devices are written directly: -o /dev/null is the usual way to run for the
-    summary alone, and /dev/full (as root) stays a device after its ENOSPC."""
+    summary alone, and /dev/full (as root) stays a device after its ENOSPC (export: GDAL
+    writes a temp file by name, which is then copied into the device, not renamed over it)."""
     src = samples / (GML if command == "import" else CITYJSON)
-    extra = ["--method", "lod1"] if command == "generate" else []
+    extra = {"generate": ["--method", "lod1"], "export": ["--format", "gpkg"]}.get(command, [])
     res = _cli(command, str(src), *extra, "-o", "/dev/null", "-q")
     assert res.returncode == 0, res.stderr
     res = _cli(command, str(src), *extra, "-o", "/dev/full", "-q")

@@ -136,10 +136,13 @@ def atomic_path(target: str | os.PathLike | None, suffix: str = "") -> Iterator[
     """Yield a fresh temporary path (ending in ``suffix``) for a library that writes files by
     name (GDAL, …); on success it replaces ``target``, on any exception it vanishes.
 
-    ``target`` of ``None`` or ``"-"``: the finished file is copied to stdout's buffer.
+    ``target`` of ``None`` or ``"-"``: the finished file is copied to stdout's buffer; a
+    character device or FIFO at ``target`` gets it copied in the same way (a rename would
+    replace the node).
     """
     to_stdout = target is None or str(target) == "-"
     path = None if to_stdout else output_path(target)  # type: ignore[arg-type]
+    streamed = path is not None and path.exists() and _is_stream(path.stat().st_mode)
     folder = Path(tempfile.gettempdir()) if path is None else path.parent
     name = "stdout" if path is None else path.name
     try:
@@ -150,8 +153,8 @@ def atomic_path(target: str | os.PathLike | None, suffix: str = "") -> Iterator[
     tmp = tmp_dir / f"{name if path is None else path.stem}{suffix}"
     try:
         yield tmp
-        if path is None:
-            with open(tmp, "rb") as fh, atomic_output(None, "wb") as out:
+        if path is None or streamed:
+            with open(tmp, "rb") as fh, atomic_output(target, "wb") as out:
                 for block in iter(lambda: fh.read(1 << 20), b""):
                     out.write(block)
         else:
