@@ -34,6 +34,8 @@ COMMANDS = {
                  "Generate a LoD2.0 solid per building (model, procedural or lod1)."),
     "evaluate": ("evaluate_cmd:evaluate",
                  "Compare GENERATED buildings with GROUND_TRUTH (RMSE, Chamfer, BMQI)."),
+    "view": ("view_cmd:view",
+             "Write one self-contained HTML page showing the buildings in 3D."),
 }
 
 # Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which

@@ -1,0 +1,150 @@
+"""Buildings as a few large triangle meshes: what the page uploads to the GPU.
+
+One draw call per building would make 10,000 buildings stutter, so buildings are merged into
+chunks of at most 65,535 vertices (16-bit indices), the buildings of a chunk spatially near
+each other so that a click's ray tests only the chunks whose bounds it meets. Each building's
+vertices and triangles are contiguous in its chunk: the page colours a building by filling its
+vertex range, and maps a picked triangle back to its building by a binary search over the
+buildings' first vertices.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cityweaver.geometry.mesh import mesh_from_feature
+from cityweaver.io.features import Feature
+
+CHUNK_VERTICES = 65535
+SPATIAL_CELL = 200.0  # metres: buildings are ordered cell by cell before they are chunked
+
+
+@dataclass
+class BuildingGeometry:
+    """One building's triangles in real coordinates and a point on its roof."""
+
+    id: str
+    vertices: np.ndarray  # (n, 3) float64
+    faces: np.ndarray     # (m, 3) int64
+    anchor: np.ndarray    # (3,) a point on its most upward-facing large triangle
+
+
+@dataclass
+class Chunk:
+    """Buildings ``b0:b1`` of the layer (in layer order) merged into one mesh."""
+
+    b0: int
+    b1: int
+    positions: np.ndarray  # (v, 3) float32, relative to the scene origin
+    indices: np.ndarray    # (t * 3,) uint16 or uint32, into this chunk's positions
+    first_vertex: np.ndarray  # (b1 - b0,) uint32: each building's first vertex in the chunk
+    first_index: np.ndarray   # (b1 - b0 + 1,) uint32: each building's first index entry
+
+
+@dataclass
+class Layer:
+    """The buildings of one input set (generated, or the ground truth), ready to pack."""
+
+    name: str
+    buildings: list[BuildingGeometry]
+    chunks: list[Chunk] = field(default_factory=list)
+
+    @property
+    def n_triangles(self) -> int:
+        return sum(len(b.faces) for b in self.buildings)
+
+
+def roof_anchor(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The centroid of the triangle with the largest upward-projected area (a roof face seen
+    from above); what a scripted click aims at. The bbox centre where nothing faces up."""
+    tri = vertices[faces]
+    up = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2]
+    if len(up) == 0 or np.abs(up).max() <= 0:
+        return (vertices.min(axis=0) + vertices.max(axis=0)) / 2
+    best = int(np.argmax(np.abs(up)))
+    return tri[best].mean(axis=0)
+
+
+def building_geometry(feature: Feature, min_lod: float = 1) -> BuildingGeometry | None:
+    """The building's highest-LoD (≥ ``min_lod``) surfaces as triangles, parts included;
+    None when it has no surface geometry to show (a LoD0 footprint only)."""
+    mesh = mesh_from_feature(feature, min_lod=min_lod)
+    if mesh is None or len(mesh.faces) == 0:
+        return None
+    used, faces = np.unique(mesh.faces, return_inverse=True)
+    vertices = mesh.vertices[used]
+    faces = faces.reshape(-1, 3)
+    return BuildingGeometry(feature.id, vertices, faces, roof_anchor(vertices, faces))
+
+
+def spatial_order(buildings: list[BuildingGeometry]) -> list[int]:
+    """Building indices cell by cell (rows of :data:`SPATIAL_CELL` squares, alternating
+    direction), so consecutive buildings, and therefore chunks, are near each other."""
+    if not buildings:
+        return []
+    c = np.array([b.anchor[:2] for b in buildings])
+    cell = np.floor((c - c.min(axis=0)) / SPATIAL_CELL).astype(np.int64)
+    col = np.where(cell[:, 1] % 2 == 0, cell[:, 0], -cell[:, 0])  # boustrophedon
+    return np.lexsort((c[:, 0], col, cell[:, 1])).tolist()
+
+
+def make_chunks(buildings: list[BuildingGeometry], origin: np.ndarray) -> list[Chunk]:
+    """Consecutive buildings merged into chunks of at most :data:`CHUNK_VERTICES` vertices
+    (a larger building is a chunk of its own with 32-bit indices)."""
+    chunks: list[Chunk] = []
+    start = 0
+    while start < len(buildings):
+        end, n = start, 0
+        while end < len(buildings) and (end == start or n + len(buildings[end].vertices)
+                                        <= CHUNK_VERTICES):
+            n += len(buildings[end].vertices)
+            end += 1
+        chunks.append(_chunk(buildings, start, end, origin))
+        start = end
+    return chunks
+
+
+def _chunk(buildings: list[BuildingGeometry], b0: int, b1: int, origin: np.ndarray) -> Chunk:
+    part = buildings[b0:b1]
+    sizes = np.array([len(b.vertices) for b in part], np.int64)
+    first_vertex = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    positions = np.concatenate([b.vertices for b in part]) - origin
+    indices = np.concatenate([b.faces.ravel() + off for b, off in zip(part, first_vertex,
+                                                                       strict=True)])
+    n_index = np.array([b.faces.size for b in part], np.int64)
+    first_index = np.concatenate([[0], np.cumsum(n_index)])
+    dtype = np.uint16 if len(positions) <= CHUNK_VERTICES else np.uint32
+    return Chunk(b0, b1, positions.astype(np.float32), indices.astype(dtype),
+                 first_vertex.astype(np.uint32), first_index.astype(np.uint32))
+
+
+def build_layer(name: str, features: Iterable[Feature], min_lod: float = 1
+                ) -> tuple[Layer, list[Feature], int]:
+    """The layer of every feature that has surfaces (spatially ordered), those features in
+    the same order, and how many had nothing to show."""
+    kept: list[tuple[BuildingGeometry, Feature]] = []
+    skipped = 0
+    for f in features:
+        g = building_geometry(f, min_lod)
+        if g is None:
+            skipped += 1
+        else:
+            kept.append((g, f))
+    order = spatial_order([g for g, _ in kept])
+    kept = [kept[i] for i in order]
+    return Layer(name, [g for g, _ in kept]), [f for _, f in kept], skipped
+
+
+def scene_origin(layers: list[Layer]) -> np.ndarray:
+    """The bbox centre of every building at ground level: float32 positions relative to it
+    keep millimetres over tens of kilometres."""
+    pts = np.concatenate([b.vertices for layer in layers for b in layer.buildings])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    return np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, lo[2]])
+
+
+__all__ = ["CHUNK_VERTICES", "BuildingGeometry", "Chunk", "Layer", "build_layer",
+           "building_geometry", "make_chunks", "roof_anchor", "scene_origin", "spatial_order"]

@@ -1,0 +1,206 @@
+"""``cityweaver view``: the page is built from the samples and checked in a real headless
+Chromium (Debian's package; the browser tests skip only where no chromium is installed):
+no console error, a canvas that is not blank, the legend's colours among its pixels, and a
+click on a known building showing that building's id."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+from PIL import Image
+
+from cityweaver.cli import main
+from cityweaver.view import payload
+from cityweaver.view.browser import Browser, find_chromium
+
+SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
+OSAKA = SAMPLES / "osaka_51357382.city.json"
+needs_chromium = pytest.mark.skipif(find_chromium() is None, reason="no chromium installed")
+
+
+def run(*args: str) -> tuple[int, str]:
+    r = CliRunner().invoke(main, [str(a) for a in args])
+    return r.exit_code, r.output  # stdout and stderr, as a terminal shows them
+
+
+@pytest.fixture(scope="module")
+def checked(tmp_path_factory) -> Path:
+    """The Osaka sample validated (cw_bmqi, cw_errors) and its report."""
+    d = tmp_path_factory.mktemp("view")
+    code, out = run("validate", OSAKA, "-o", d / "osaka.checked.city.json", "--report",
+                    d / "report.json", "--fail-on", "never", "-q")
+    assert code == 0, out
+    return d / "osaka.checked.city.json"
+
+
+@pytest.fixture(scope="module")
+def spread(checked: Path) -> Path:
+    """The validated sample with its four BMQI values moved into four legend classes, so that
+    four colours must show."""
+    doc = json.loads(checked.read_text(encoding="utf-8"))
+    for obj, v in zip(doc["CityObjects"].values(), (0.3, 0.75, 0.93, 0.99), strict=True):
+        obj["attributes"]["cw_bmqi"] = v
+    out = checked.with_name("osaka.spread.city.json")
+    out.write_text(json.dumps(doc), encoding="utf-8")
+    return out
+
+
+@pytest.fixture(scope="module")
+def browser():
+    if find_chromium() is None:
+        pytest.skip("no chromium installed")
+    with Browser(900, 640, timeout=60) as b:
+        yield b
+
+
+def page_data(html: Path) -> tuple[dict, bytes]:
+    text = html.read_text(encoding="utf-8")
+    m = re.search(r'<script type="application/octet-stream" id="cw-data">([^<]*)</script>', text)
+    assert m is not None
+    return payload.decode(m.group(1))
+
+
+def canvas_pixels(b: Browser) -> np.ndarray:
+    """The WebGL canvas alone (no legend or panel over it), (h, w, 3) uint8."""
+    url = b.evaluate("document.getElementById('cw-canvas').toDataURL('image/png')")
+    img = Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB")
+    return np.asarray(img)
+
+
+def has_colour(pixels: np.ndarray, hex_colour: str, tol: int = 8) -> int:
+    """How many pixels are within ``tol`` (per channel) of the colour."""
+    c = np.array([int(hex_colour[i:i + 2], 16) for i in (1, 3, 5)])
+    return int((np.abs(pixels.astype(int) - c).max(axis=2) <= tol).sum())
+
+
+def open_page(b: Browser, html: Path) -> None:
+    b.errors.clear()
+    b.open(html)
+    assert b.evaluate("window.cwView.error") is None
+    b.evaluate("new Promise(r => requestAnimationFrame(() => r(1)))")
+
+
+# --- the page's data, without a browser -----------------------------------------------------
+def test_page_is_self_contained_and_holds_every_triangle(checked: Path, tmp_path: Path) -> None:
+    out = tmp_path / "view.html"
+    code, text = run("view", checked, "-o", out)
+    assert code == 0, text
+    assert "4 buildings" in text and "written to" in text
+    html = out.read_text(encoding="utf-8")
+    assert not re.search(r"""(src|href)=["']?(https?:|//)""", html)  # nothing from a network
+    assert "three.js authors" in html.lower() or "@license" in html  # the vendored licence kept
+    header, block = page_data(out)
+    (layer,) = header["layers"]
+    assert [b["id"] for b in layer["buildings"]] and len(layer["buildings"]) == 4
+    tris = sum(payload.array(block, c["indices"]).size // 3 for c in layer["chunks"])
+    doc = json.loads(checked.read_text(encoding="utf-8"))
+    assert tris == int(text.split("(")[1].split(" triangles")[0])
+    assert {b["id"] for b in layer["buildings"]} == set(doc["CityObjects"])
+    for b in layer["buildings"]:
+        assert b["findings"] == []  # every sample building is valid
+        assert b["attributes"]["cw_bmqi"] == doc["CityObjects"][b["id"]]["attributes"]["cw_bmqi"]
+    assert layer["schemes"]["cw_bmqi"]["legend"][5]["count"] == 4  # all four ≥ 0.95
+
+
+def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.city.json"
+    bad.write_text("{not json", encoding="utf-8")
+    out = tmp_path / "view.html"
+    code, text = run("view", bad, "-o", out)
+    assert code == 2 and "bad.city.json" in text and len(text.strip().splitlines()) == 1
+    assert not out.exists() and not list(tmp_path.glob(".view.html.*"))
+    code, text = run("view", OSAKA, "--report", bad, "-o", out)
+    assert code == 2 and "bad.city.json" in text and not out.exists()
+
+
+def test_help_has_examples() -> None:
+    code, text = run("view", "--help")
+    assert code == 0 and "Examples:" in text and "--compare" in text
+
+
+# --- in Chromium --------------------------------------------------------------------------
+@needs_chromium
+def test_page_in_chromium(browser: Browser, spread: Path, tmp_path: Path) -> None:
+    out = tmp_path / "view.html"
+    assert run("view", spread, "-o", out, "-q")[0] == 0
+    open_page(browser, out)
+    png = browser.screenshot()
+    assert png.startswith(b"\x89PNG")
+    assert browser.errors == []
+    pixels = canvas_pixels(browser)
+    background = np.array([0xF4, 0xF4, 0xF0])
+    assert (np.abs(pixels.astype(int) - background).max(axis=2) > 10).mean() > 0.2
+    assert len(np.unique(pixels.reshape(-1, 3), axis=0)) > 50  # shaded, not one flat fill
+    legend = browser.evaluate("window.cwView.legendColors()")
+    assert len(legend) == 4  # the four classes the buildings fall in
+    for colour in legend:
+        assert has_colour(pixels, colour) >= 3, colour
+    # a scripted click on a known building shows its id
+    for bid in browser.evaluate("window.cwView.ids()"):
+        pos = browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(bid)})")
+        assert pos is not None
+        if browser.evaluate(f"window.cwView.pickAt({pos['x']}, {pos['y']})") != bid:
+            continue  # hidden behind another building from this view
+        browser.click(pos["x"], pos["y"])
+        shown = browser.evaluate("document.getElementById('cw-panel').innerText")
+        assert bid in shown and "valid: no findings" in shown
+        break
+    else:
+        pytest.fail("no building could be clicked")
+    browser.click(5, 320)  # the empty ground: the panel closes
+    assert browser.evaluate("window.cwView.selectedId()") is None
+    assert browser.errors == []
+
+
+@needs_chromium
+def test_compare_toggles_and_side_by_side(browser: Browser, checked: Path, tmp_path: Path
+                                          ) -> None:
+    out = tmp_path / "compare.html"
+    report = checked.with_name("report.json")
+    assert run("view", checked, "--compare", OSAKA, "--report", report, "-o", out,
+               "--color-by", "errors", "-q")[0] == 0
+    open_page(browser, out)
+    modes = browser.evaluate("[...document.querySelectorAll('#cw-modes button')]"
+                             ".map(b => b.textContent)")
+    assert modes == ["generated", "ground truth", "side by side"]
+    gt = browser.evaluate("window.cwView.ids('ground truth')")
+    assert sorted(gt) == sorted(browser.evaluate("window.cwView.ids('generated')"))
+    assert browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(gt[0])}, "
+                            "'ground truth')") is None  # hidden until asked for
+    browser.evaluate("window.cwView.setMode('side by side'); window.cwView.renderNow(); 1")
+    # the generated layer is coloured "valid"; the ground truth was never validated
+    pixels = canvas_pixels(browser)
+    assert has_colour(pixels, "#1a9850") >= 3 and has_colour(pixels, "#b4b4b4") >= 3
+    clicked = None
+    for bid in gt:
+        pos = browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(bid)}, "
+                               "'ground truth')")
+        if pos and browser.evaluate(f"window.cwView.pickAt({pos['x']}, {pos['y']})") == bid:
+            browser.click(pos["x"], pos["y"])
+            clicked = bid
+            break
+    assert clicked is not None
+    panel = browser.evaluate("document.getElementById('cw-panel').innerText")
+    assert clicked in panel and "ground truth" in panel and "not validated" in panel
+    assert browser.errors == []
+
+
+@needs_chromium
+def test_ground_image_from_tiles(browser: Browser, checked: Path, tmp_path: Path) -> None:
+    out = tmp_path / "ortho.html"
+    code, text = run("view", checked, "--images", SAMPLES / "tiles", "-o", out)
+    assert code == 0 and "ground image 100% covered" in text, text
+    assert page_data(out)[0]["ground"]["side"] > 0
+    open_page(browser, out)
+    pixels = canvas_pixels(browser)
+    plain = np.array([0xDC, 0xDC, 0xD2])
+    # the stand-in ortho is shaded roofs on a green-grey ground, not the plain ground colour
+    assert (np.abs(pixels.astype(int) - plain).max(axis=2) <= 2).mean() < 0.05
+    assert browser.errors == []
