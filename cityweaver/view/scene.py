@@ -15,7 +15,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cityweaver.geometry.mesh import mesh_from_feature
+from cityweaver.evaluate.matching import prefer_generated
+from cityweaver.geometry.mesh import feature_geometries
+from cityweaver.geometry.surfaces import flatten_geometries
+from cityweaver.geometry.triangulate import triangulate_rings
 from cityweaver.io.features import Feature
 
 CHUNK_VERTICES = 65535
@@ -29,7 +32,7 @@ class BuildingGeometry:
     id: str
     vertices: np.ndarray  # (n, 3) float64
     faces: np.ndarray     # (m, 3) int64
-    anchor: np.ndarray    # (3,) a point on its most upward-facing large triangle
+    anchor: np.ndarray    # (3,) the centroid of its most upward-facing (largest in plan) triangle
 
 
 @dataclass
@@ -57,27 +60,55 @@ class Layer:
         return sum(len(b.faces) for b in self.buildings)
 
 
-def roof_anchor(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """The centroid of the triangle with the largest upward-projected area (a roof face seen
-    from above); what a scripted click aims at. The bbox centre where nothing faces up."""
-    tri = vertices[faces]
-    up = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])[:, 2]
-    if len(up) == 0 or np.abs(up).max() <= 0:
-        return (vertices.min(axis=0) + vertices.max(axis=0)) / 2
-    best = int(np.argmax(np.abs(up)))
-    return tri[best].mean(axis=0)
-
-
 def building_geometry(feature: Feature, min_lod: float = 1) -> BuildingGeometry | None:
-    """The building's highest-LoD (≥ ``min_lod``) surfaces as triangles, parts included;
-    None when it has no surface geometry to show (a LoD0 footprint only)."""
-    mesh = mesh_from_feature(feature, min_lod=min_lod)
-    if mesh is None or len(mesh.faces) == 0:
-        return None
-    used, faces = np.unique(mesh.faces, return_inverse=True)
-    vertices = mesh.vertices[used]
-    faces = faces.reshape(-1, 3)
-    return BuildingGeometry(feature.id, vertices, faces, roof_anchor(vertices, faces))
+    """One building's triangles (:func:`triangulate_features` of one)."""
+    return triangulate_features([feature], min_lod)[0]
+
+
+def triangulate_features(features: list[Feature], min_lod: float = 1
+                         ) -> list[BuildingGeometry | None]:
+    """Each building's generated ``lod "2.0"`` solid where it has one (``generate`` keeps
+    the input's LoD2 "2" beside it, numerically the same LoD), else its highest-LoD (≥
+    ``min_lod``) surfaces, as triangles, parts included; None for a building with no surface
+    geometry to show (a LoD0 footprint only).
+
+    All buildings' polygons are triangulated in one batch (one call per building costs five
+    times as much on a city), without the validator's snapping: what is drawn is the
+    geometry as it is, zero-area triangles dropped.
+    """
+    geoms: list[dict] = []
+    owner: list[int] = []
+    for i, f in enumerate(features):
+        g = prefer_generated(f)
+        for oid, gi in feature_geometries(g, min_lod):
+            geoms.append(g.city_objects[oid]["geometry"][gi])
+            owner.append(i)
+    out: list[BuildingGeometry | None] = [None] * len(features)
+    if not geoms:
+        return out
+    ss = flatten_geometries(geoms)
+    voff = np.cumsum([0, *(len(f.vertices) for f in features)])
+    points = np.concatenate([np.asarray(f.vertices, np.float64).reshape(-1, 3)
+                             for f in features])
+    poly_owner = np.asarray(owner, np.int64)[ss.poly_geom]
+    ring_off = voff[poly_owner[ss.ring_poly]]
+    ring_verts = ss.ring_verts + np.repeat(ring_off, ss.ring_len)
+    faces, fpoly = triangulate_rings(points, ring_verts, ss.ring_len, ss.ring_poly, ss.n_polys)
+    tri = points[faces]
+    normal2 = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    keep = np.linalg.norm(normal2, axis=1) > 1e-12
+    faces, face_owner, up = faces[keep], poly_owner[fpoly[keep]], np.abs(normal2[keep, 2])
+    # by building, and within it the most upward-facing (largest projected) triangle first:
+    # its centroid is the building's anchor, the point a scripted click aims at
+    order = np.lexsort((-up, face_owner))
+    faces, face_owner = faces[order], face_owner[order]
+    bounds = np.searchsorted(face_owner, np.arange(len(features) + 1))
+    for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        if b > a:
+            used, local = np.unique(faces[a:b], return_inverse=True)
+            out[i] = BuildingGeometry(features[i].id, points[used], local.reshape(-1, 3),
+                                      points[faces[a]].mean(axis=0))
+    return out
 
 
 def spatial_order(buildings: list[BuildingGeometry]) -> list[int]:
@@ -121,21 +152,35 @@ def _chunk(buildings: list[BuildingGeometry], b0: int, b1: int, origin: np.ndarr
                  first_vertex.astype(np.uint32), first_index.astype(np.uint32))
 
 
+BATCH = 1024  # buildings triangulated at once
+
+
 def build_layer(name: str, features: Iterable[Feature], min_lod: float = 1
                 ) -> tuple[Layer, list[Feature], int]:
     """The layer of every feature that has surfaces (spatially ordered), those features in
     the same order, and how many had nothing to show."""
     kept: list[tuple[BuildingGeometry, Feature]] = []
     skipped = 0
-    for f in features:
-        g = building_geometry(f, min_lod)
-        if g is None:
-            skipped += 1
-        else:
-            kept.append((g, f))
+    for batch in _batches(features, BATCH):
+        for g, f in zip(triangulate_features(batch, min_lod), batch, strict=True):
+            if g is None:
+                skipped += 1
+            else:
+                kept.append((g, f))
     order = spatial_order([g for g, _ in kept])
     kept = [kept[i] for i in order]
     return Layer(name, [g for g, _ in kept]), [f for _, f in kept], skipped
+
+
+def _batches(items: Iterable[Feature], n: int) -> Iterable[list[Feature]]:
+    batch: list[Feature] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == n:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
 
 
 def scene_origin(layers: list[Layer]) -> np.ndarray:
@@ -147,4 +192,5 @@ def scene_origin(layers: list[Layer]) -> np.ndarray:
 
 
 __all__ = ["CHUNK_VERTICES", "BuildingGeometry", "Chunk", "Layer", "build_layer",
-           "building_geometry", "make_chunks", "roof_anchor", "scene_origin", "spatial_order"]
+           "building_geometry", "make_chunks", "scene_origin", "spatial_order",
+           "triangulate_features"]
