@@ -181,6 +181,7 @@
       '</table>' : '';
     const parts = b.parts && b.parts.length ? `<div>parts: ${b.parts.map(esc).join(', ')}</div>` : '';
     return '<button id="cw-close" title="close">×</button>' +
+      '<button id="cw-focus" title="zoom to this building">zoom to</button>' +
       `<h2 id="cw-selected-id">${esc(b.id)}</h2><div>${esc(b.type || '')} · ${esc(layer.spec.name)}` +
       `</div>${parts}<h3>validator findings</h3>${findings}${ev}<h3>attributes</h3>` +
       `<table>${rows.join('')}</table>`;
@@ -317,6 +318,25 @@
       panel.innerHTML = panelHtml(layer, layer.spec.buildings[k]);
       panel.style.display = 'block';
       $('cw-close').addEventListener('click', () => selectBuilding(null, 0));
+      $('cw-focus').addEventListener('click', () => focusBuilding(layer, k));
+      requestRender();
+    };
+    // look at one building from the current direction, close enough to fill a third of the view
+    const focusBuilding = (layer, k, scale) => {
+      const [c, v0, v1] = vertexRange(layer, k);
+      if (!c) return;
+      const p = c.mesh.geometry.attributes.position.array;
+      const a = [Infinity, Infinity, Infinity], b = [-Infinity, -Infinity, -Infinity];
+      for (let v = v0; v < v1; v++) for (let i = 0; i < 3; i++) {
+        a[i] = Math.min(a[i], p[3 * v + i]); b[i] = Math.max(b[i], p[3 * v + i]);
+      }
+      const centre = new T.Vector3((a[0] + b[0]) / 2 + layer.group.position.x,
+                                   (a[1] + b[1]) / 2, (a[2] + b[2]) / 2);
+      const size = Math.max(b[0] - a[0], b[1] - a[1], b[2] - a[2], 5);
+      const dir = camera.position.clone().sub(controls.target).normalize();
+      controls.target.copy(centre);
+      camera.position.copy(centre).add(dir.multiplyScalar(size * (scale || 3.2)));
+      controls.update();
       requestRender();
     };
     let down = null;
@@ -334,9 +354,32 @@
     view.setMode = setMode;
     view.home = () => { home(mode === 'side by side'); requestRender(); };
     view.renderNow = render;
+    // mean ms per frame of n frames orbiting 1° each, each drawn to the end (a one-pixel
+    // readPixels waits for it, where finish() may not): the bench's figure
+    view.orbitFrames = (n) => {
+      const gl = renderer.getContext();
+      const px = new Uint8Array(4);
+      const start = performance.now();
+      for (let i = 0; i < n; i++) {
+        const off = camera.position.clone().sub(controls.target);
+        off.applyAxisAngle(new T.Vector3(0, 0, 1), Math.PI / 180);
+        camera.position.copy(controls.target).add(off);
+        camera.lookAt(controls.target);
+        render();
+        gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, px);
+      }
+      const ms = (performance.now() - start) / n;
+      controls.update();
+      return ms;
+    };
     view.select = (id, name) => {
       const l = layerNamed(name); const k = l ? l.byId.get(id) : undefined;
       selectBuilding(k === undefined ? null : l, k || 0);
+      return k !== undefined;
+    };
+    view.focus = (id, name, scale) => {
+      const l = layerNamed(name); const k = l ? l.byId.get(id) : undefined;
+      if (k !== undefined) focusBuilding(l, k, scale);
       return k !== undefined;
     };
     view.selectedId = () => (view.selected ? view.selected.id : null);
