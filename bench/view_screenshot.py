@@ -29,7 +29,8 @@ def main() -> None:
     ap.add_argument("--select", default=None, help="building id to click")
     ap.add_argument("--zoom", type=float, default=None, help="look at --select from this close")
     ap.add_argument("--size", default="960x600")
-    ap.add_argument("--colors", type=int, default=256, help="palette size of the PNG")
+    ap.add_argument("--colors", type=int, default=256,
+                    help="palette size of the PNG (0: full colour)")
     args = ap.parse_args()
     w, h = (int(v) for v in args.size.split("x"))
     with Browser(w, h, timeout=120) as b:
@@ -48,7 +49,9 @@ def main() -> None:
         if b.errors:
             raise SystemExit(f"errors in the page: {b.errors}")
         img = Image.open(io.BytesIO(b.screenshot())).convert("RGB")
-    img.quantize(args.colors, method=Image.Quantize.MEDIANCUT).save(args.png, optimize=True)
+    if args.colors:  # octree keeps the few legend colours that median cut merges away
+        img = img.quantize(args.colors, method=Image.Quantize.FASTOCTREE)
+    img.save(args.png, optimize=True)
     print(f"{args.png}: {Path(args.png).stat().st_size / 1e3:.0f} kB")
 
 

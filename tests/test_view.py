@@ -204,3 +204,64 @@ def test_ground_image_from_tiles(browser: Browser, checked: Path, tmp_path: Path
     # the stand-in ortho is shaded roofs on a green-grey ground, not the plain ground colour
     assert (np.abs(pixels.astype(int) - plain).max(axis=2) <= 2).mean() < 0.05
     assert browser.errors == []
+
+
+def test_rmse_from_an_evaluate_report_colours_both_layers(tmp_path: Path) -> None:
+    gen, ev, out = tmp_path / "lod1.city.json", tmp_path / "eval.json", tmp_path / "v.html"
+    assert run("generate", OSAKA, "--method", "lod1", "-o", gen, "-q")[0] == 0
+    assert run("evaluate", gen, OSAKA, "--json", ev)[0] == 0
+    code, text = run("view", gen, "--compare", OSAKA, "--report", ev, "--color-by", "rmse",
+                     "-o", out)
+    assert code == 0 and "4 generated buildings" in text and "4 ground truth buildings" in text
+    header, _ = page_data(out)
+    assert header["colorBy"] == "rmse"
+    rows = {r["id"]: r["rmse"] for r in json.loads(ev.read_text())["buildings"]}
+    for layer in header["layers"]:
+        scheme = layer["schemes"]["rmse"]
+        for b, cls in zip(layer["buildings"], scheme["classes"], strict=True):
+            assert b["evaluation"]["rmse"] == rows[b["id"]]
+            # the class is the one whose bounds hold the value
+            label = scheme["legend"][cls]["label"]
+            assert label == "< 0.25" if rows[b["id"]] < 0.25 else label != "no value"
+
+
+def _raised_roof_corner(checked: Path, out: Path) -> str:
+    """The validated sample with the highest vertex of its first building raised 0.5 m: its
+    roof and walls are no longer planar (a real finding for the validator)."""
+    doc = json.loads(checked.read_text(encoding="utf-8"))
+    bid = next(iter(doc["CityObjects"]))
+    geom = doc["CityObjects"][bid]["geometry"][0]
+    used = {v for shell in geom["boundaries"] for surface in shell for ring in surface
+            for v in ring} if geom["type"] == "Solid" else set()
+    top = max(used, key=lambda v: doc["vertices"][v][2])
+    doc["vertices"][top][2] += round(0.5 / doc["transform"]["scale"][2])
+    out.write_text(json.dumps(doc), encoding="utf-8")
+    return bid
+
+
+@needs_chromium
+def test_findings_of_an_invalid_building_in_the_panel(browser: Browser, checked: Path,
+                                                      tmp_path: Path) -> None:
+    broken, report, out = (tmp_path / "broken.city.json", tmp_path / "r.json",
+                           tmp_path / "findings.html")
+    bid = _raised_roof_corner(checked, broken)
+    assert run("validate", broken, "--report", report, "-q")[0] == 1
+    codes = sorted({e["code"] for f in json.loads(report.read_text())["features"]
+                    if f["id"] == bid for e in f["errors"]})
+    assert codes
+    assert run("view", broken, "--report", report, "--color-by", "errors", "-o", out,
+               "-q")[0] == 0
+    open_page(browser, out)
+    assert browser.evaluate(f"window.cwView.focus({json.dumps(bid)}, null, 4)")
+    browser.evaluate("window.cwView.renderNow(); 1")
+    pos = browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(bid)})")
+    assert browser.evaluate(f"window.cwView.pickAt({pos['x']}, {pos['y']})") == bid
+    browser.click(pos["x"], pos["y"])
+    panel = browser.evaluate("document.getElementById('cw-panel').innerText")
+    assert bid in panel
+    for code in codes:
+        assert str(code) in panel
+    legend = browser.evaluate("[...document.querySelectorAll('#cw-legend .cw-row')]"
+                              ".map(r => r.innerText)")
+    assert any(" ".join(map(str, codes)) in row for row in legend)
+    assert browser.errors == []

@@ -127,7 +127,7 @@
   }
 
   function highlight(rgb) {
-    return rgb.map((x) => Math.round(x + (255 - x) * 0.55));
+    return rgb.map((x) => Math.round(x + (255 - x) * 0.4));
   }
 
   function legendHtml(layers, scheme) {
@@ -163,7 +163,11 @@
   }
 
   function panelHtml(layer, b) {
-    const rows = flatRows(b.attributes, '', []);
+    // cityweaver's own attributes (cw_bmqi, cw_method, ...) first: what the page is about
+    const attrs = Object.entries(b.attributes || {});
+    const ordered = Object.fromEntries([...attrs.filter(([k]) => k.startsWith('cw_')),
+                                        ...attrs.filter(([k]) => !k.startsWith('cw_'))]);
+    const rows = flatRows(ordered, '', []);
     let findings;
     if (b.findings === null || b.findings === undefined) {
       findings = '<div>not validated (no cw_errors; run cityweaver validate -o, or give ' +
@@ -171,7 +175,8 @@
     } else if (b.findings.length === 0) {
       findings = '<div class="ok">valid: no findings</div>';
     } else {
-      findings = '<ul>' + b.findings.map((f) => `<li class="bad">${esc(f.code)} ` +
+      findings = '<ul>' + b.findings.map((f) => `<li class="${f.warning ? 'warn' : 'bad'}">` +
+        `${f.warning ? 'warning ' : ''}${esc(f.code)} ` +
         `${esc(f.description || '')}${f.object && f.object !== b.id ? ' in ' + esc(f.object) : ''}` +
         `${f.id !== undefined && f.id !== '' ? ' (' + esc(valueText(f.id)) + ')' : ''}` +
         `${f.info ? ': ' + esc(f.info) : ''}</li>`).join('') + '</ul>';

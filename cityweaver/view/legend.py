@@ -100,16 +100,17 @@ def error_label(codes: Any) -> str | None:
 
 
 def classify(scheme: str, attributes: Sequence[dict[str, Any]],
-             rmse: Sequence[float | None]) -> Classes:
+             rmse: Sequence[float | None], codes: Sequence[list[Any] | None]) -> Classes:
     """The classes of ``scheme`` (one of :data:`SCHEMES`) over the buildings' root
-    attributes; ``rmse`` per building from an evaluate report (None where absent)."""
+    attributes; ``rmse`` per building from an evaluate report (None where absent), ``codes``
+    the validator's finding codes (None: not validated)."""
     if scheme == "cw_bmqi":
         return numeric("BMQI", [a.get("cw_bmqi") for a in attributes], BMQI_BREAKS)
     if scheme == "rmse":
         return numeric("RMSE (m)", rmse, RMSE_BREAKS, low_is_good=True)
     if scheme == "errors":
         return categorical("validator findings",
-                           [error_label(a.get("cw_errors")) for a in attributes],
+                           [error_label(c) for c in codes],
                            {"valid": VALID})
     if scheme in ("cw_method", "cw_roof_type"):
         return categorical(scheme, [a.get(scheme) for a in attributes])

@@ -88,14 +88,17 @@ def layer_json(layer: Layer, features: list[Feature], reports: Reports, origin: 
     layer.chunks = make_chunks(layer.buildings, origin)
     attributes = [f.root.get("attributes") or {} for f in features]
     rmse = [reports.rmse(f.id) for f in features]
+    buildings = [_building_json(f, reports, b.anchor, origin, own_findings)
+                 for f, b in zip(features, layer.buildings, strict=True)]
+    codes = [None if b["findings"] is None else
+             [e.get("code") for e in b["findings"] if not e.get("warning")] for b in buildings]
     lo = np.min([b.vertices.min(axis=0) for b in layer.buildings], axis=0) - origin
     hi = np.max([b.vertices.max(axis=0) for b in layer.buildings], axis=0) - origin
     return {
         "name": layer.name,
         "bbox": [*lo.round(3).tolist(), *hi.round(3).tolist()],
-        "buildings": [_building_json(f, reports, b.anchor, origin, own_findings)
-                      for f, b in zip(features, layer.buildings, strict=True)],
-        "schemes": {s: classify(s, attributes, rmse).to_json() for s in SCHEMES},
+        "buildings": buildings,
+        "schemes": {s: classify(s, attributes, rmse, codes).to_json() for s in SCHEMES},
         "chunks": [{"b0": c.b0, "b1": c.b1, "positions": block.add(c.positions),
                     "indices": block.add(c.indices), "firstVertex": block.add(c.first_vertex),
                     "firstIndex": block.add(c.first_index)} for c in layer.chunks],

@@ -52,8 +52,11 @@ def read_report(path: str | Path) -> Reports:
 
 def _findings(feature: dict[str, Any]) -> list[dict[str, Any]]:
     keep = ("code", "description", "id", "object", "info", "value")
-    items = [*(feature.get("errors") or []), *(feature.get("warnings") or [])]
-    return [{k: e[k] for k in keep if k in e} for e in items if isinstance(e, dict)]
+    errors = [{k: e[k] for k in keep if k in e} for e in feature.get("errors") or []
+              if isinstance(e, dict)]
+    warnings = [{**{k: e[k] for k in keep if k in e}, "warning": True}
+                for e in feature.get("warnings") or [] if isinstance(e, dict)]
+    return errors + warnings
 
 
 def findings_from_attributes(attributes: dict[str, Any]) -> list[dict[str, Any]] | None:
