@@ -265,3 +265,17 @@ def test_findings_of_an_invalid_building_in_the_panel(browser: Browser, checked:
                               ".map(r => r.innerText)")
     assert any(" ".join(map(str, codes)) in row for row in legend)
     assert browser.errors == []
+
+
+def test_geographic_input_is_shown_in_metres(tmp_path: Path) -> None:
+    """PLATEAU kept in EPSG:6697 (x = lon, y = lat in degrees) looks like its projected
+    import: the page's extent in metres agrees within 1 %."""
+    gml = SAMPLES / "51357382_bldg_6697_op.gml"
+    keep, kept_page, page = tmp_path / "keep.city.json", tmp_path / "k.html", tmp_path / "p.html"
+    assert run("import", gml, "--crs", "keep", "-o", keep, "-q")[0] == 0
+    assert run("view", keep, "-o", kept_page, "-q")[0] == 0
+    assert run("view", OSAKA, "-o", page, "-q")[0] == 0
+    geo, proj = (np.array(page_data(p)[0]["layers"][0]["bbox"]) for p in (kept_page, page))
+    assert page_data(kept_page)[0]["epsg"] == 6697
+    size_geo, size_proj = geo[3:] - geo[:3], proj[3:] - proj[:3]
+    assert np.allclose(size_geo, size_proj, rtol=0.01), (size_geo, size_proj)

@@ -16,7 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from cityweaver import log
 from cityweaver.errors import InputError
+from cityweaver.geo.crs import is_geographic
 from cityweaver.io.atomic import atomic_output
 from cityweaver.io.features import Feature
 from cityweaver.io.inputs import open_buildings
@@ -25,7 +27,7 @@ from cityweaver.view import payload
 from cityweaver.view.ground import GroundImage, ground_image
 from cityweaver.view.legend import SCHEMES, classify
 from cityweaver.view.reports import Reports, findings_from_attributes, merge, read_report
-from cityweaver.view.scene import Layer, build_layer, make_chunks, scene_origin
+from cityweaver.view.scene import Layer, build_layer, in_metres, make_chunks, scene_origin
 
 PAGE_FORMAT = 1  # the payload header's "format": bump when app.js reads it differently
 LAYER_NAMES = ("generated", "ground truth")  # with --compare; alone, the input is "buildings"
@@ -108,7 +110,7 @@ def layer_json(layer: Layer, features: list[Feature], reports: Reports, origin: 
 def _read_layer(name: str, inputs: Sequence[str], min_lod: float
                 ) -> tuple[Layer, list[Feature], int, int | None]:
     stream = open_buildings(list(inputs), lod="all")
-    layer, features, skipped = build_layer(name, stream, min_lod)
+    layer, features, skipped = build_layer(name, in_metres(stream), min_lod)
     if not layer.buildings:
         raise InputError(f"no building with LoD ≥ {min_lod:g} surfaces to show",
                          ", ".join(map(str, inputs)))
@@ -140,7 +142,10 @@ def build_page(inputs: Sequence[str], options: ViewOptions) -> tuple[str, PageSu
         summary.skipped[layer.name] = skipped
         summary.chunks += len(layer.chunks)
     ground = None
-    if options.images:
+    if options.images and is_geographic(epsg):
+        log.warn("--images is ignored for buildings in a geographic CRS (degrees); import "
+                 "them into a projected one (cityweaver import --crs auto)")
+    elif options.images:
         lo = np.min([e["bbox"][:2] for e in layer_entries], axis=0) + origin[:2]
         hi = np.max([e["bbox"][3:5] for e in layer_entries], axis=0) + origin[:2]
         summary.ground = ground_image(options.images, (*lo, *hi), epsg)

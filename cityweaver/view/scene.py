@@ -10,12 +10,15 @@ buildings' first vertices.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+import math
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from cityweaver.evaluate.matching import prefer_generated
+from cityweaver.geo.crs import is_geographic
 from cityweaver.geometry.mesh import feature_geometries
 from cityweaver.geometry.surfaces import flatten_geometries
 from cityweaver.geometry.triangulate import triangulate_rings
@@ -153,6 +156,26 @@ def _chunk(buildings: list[BuildingGeometry], b0: int, b1: int, origin: np.ndarr
 
 
 BATCH = 1024  # buildings triangulated at once
+M_PER_DEG_LAT = 110_574.0   # metres per degree of latitude (WGS84/GRS80, mid-latitudes)
+M_PER_DEG_LON = 111_320.0   # metres per degree of longitude at the equator
+
+
+def in_metres(stream: Any) -> Iterator[Feature]:
+    """The stream's features with x/y in metres where its CRS is geographic (x = lon,
+    y = lat, as the readers give them): a local equirectangular frame around the first
+    vertex, exact enough to look at a city (0.1 % over 10 km); projected CRSs pass as they
+    are. A page of degrees beside metres of height would be a needle forest."""
+    ref: tuple[float, float] | None = None
+    for f in stream:
+        if not is_geographic(stream.epsg) or len(f.vertices) == 0:
+            yield f
+            continue
+        if ref is None:
+            ref = (float(f.vertices[0, 0]), float(f.vertices[0, 1]))
+        v = np.array(f.vertices, dtype=np.float64)
+        v[:, 0] = (v[:, 0] - ref[0]) * M_PER_DEG_LON * math.cos(math.radians(ref[1]))
+        v[:, 1] = (v[:, 1] - ref[1]) * M_PER_DEG_LAT
+        yield Feature(f.id, f.city_objects, v)
 
 
 def build_layer(name: str, features: Iterable[Feature], min_lod: float = 1
@@ -193,4 +216,4 @@ def scene_origin(layers: list[Layer]) -> np.ndarray:
 
 __all__ = ["CHUNK_VERTICES", "BuildingGeometry", "Chunk", "Layer", "build_layer",
            "building_geometry", "make_chunks", "scene_origin", "spatial_order",
-           "triangulate_features"]
+           "in_metres", "triangulate_features"]
