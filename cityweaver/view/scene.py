@@ -156,8 +156,14 @@ def _chunk(buildings: list[BuildingGeometry], b0: int, b1: int, origin: np.ndarr
 
 
 BATCH = 1024  # buildings triangulated at once
-M_PER_DEG_LAT = 110_574.0   # metres per degree of latitude (WGS84/GRS80, mid-latitudes)
-M_PER_DEG_LON = 111_320.0   # metres per degree of longitude at the equator
+
+
+def metres_per_degree(lat: float) -> tuple[float, float]:
+    """Metres per degree of longitude and of latitude at ``lat`` on the GRS80 / WGS84
+    ellipsoid (the usual series, good to a centimetre per degree)."""
+    p = math.radians(lat)
+    return (111_412.84 * math.cos(p) - 93.5 * math.cos(3 * p),
+            111_132.92 - 559.82 * math.cos(2 * p) + 1.175 * math.cos(4 * p))
 
 
 def in_metres(stream: Any) -> Iterator[Feature]:
@@ -166,15 +172,17 @@ def in_metres(stream: Any) -> Iterator[Feature]:
     vertex, exact enough to look at a city (0.1 % over 10 km); projected CRSs pass as they
     are. A page of degrees beside metres of height would be a needle forest."""
     ref: tuple[float, float] | None = None
+    scale = (1.0, 1.0)
     for f in stream:
         if not is_geographic(stream.epsg) or len(f.vertices) == 0:
             yield f
             continue
         if ref is None:
             ref = (float(f.vertices[0, 0]), float(f.vertices[0, 1]))
+            scale = metres_per_degree(ref[1])
         v = np.array(f.vertices, dtype=np.float64)
-        v[:, 0] = (v[:, 0] - ref[0]) * M_PER_DEG_LON * math.cos(math.radians(ref[1]))
-        v[:, 1] = (v[:, 1] - ref[1]) * M_PER_DEG_LAT
+        v[:, 0] = (v[:, 0] - ref[0]) * scale[0]
+        v[:, 1] = (v[:, 1] - ref[1]) * scale[1]
         yield Feature(f.id, f.city_objects, v)
 
 
