@@ -156,6 +156,15 @@ def test_page_in_chromium(browser: Browser, spread: Path, tmp_path: Path) -> Non
         pytest.fail("no building could be clicked")
     browser.click(5, 320)  # the empty ground: the panel closes
     assert browser.evaluate("window.cwView.selectedId()") is None
+    # the find box selects a building by id
+    last = browser.evaluate("window.cwView.ids()")[-1]
+    browser.evaluate(f"document.getElementById('cw-find-id').value = {json.dumps(last)};"
+                     "document.getElementById('cw-find').requestSubmit(); 1")
+    assert browser.evaluate("window.cwView.selectedId()") == last
+    assert last in browser.evaluate("document.getElementById('cw-panel').innerText")
+    browser.evaluate("document.getElementById('cw-find-id').value = 'nope';"
+                     "document.getElementById('cw-find').requestSubmit(); 1")
+    assert browser.evaluate("document.getElementById('cw-find-msg').textContent") == "no such id"
     assert browser.errors == []
 
 
@@ -279,3 +288,11 @@ def test_geographic_input_is_shown_in_metres(tmp_path: Path) -> None:
     assert page_data(kept_page)[0]["epsg"] == 6697
     size_geo, size_proj = geo[3:] - geo[:3], proj[3:] - proj[:3]
     assert np.allclose(size_geo, size_proj, rtol=0.01), (size_geo, size_proj)
+
+
+def test_compare_in_another_crs_is_refused(tmp_path: Path) -> None:
+    keep, out = tmp_path / "keep.city.json", tmp_path / "v.html"
+    assert run("import", SAMPLES / "51357382_bldg_6697_op.gml", "--crs", "keep", "-o", keep,
+               "-q")[0] == 0
+    code, text = run("view", OSAKA, "--compare", keep, "-o", out)
+    assert code == 2 and "EPSG:6697" in text and "keep.city.json" in text and not out.exists()

@@ -401,6 +401,22 @@
     view.legendColors = () => [...document.querySelectorAll('#cw-legend .cw-row:not(.empty)')]
       .map((e) => e.dataset.color);
 
+    // find a building by id (a datalist offers the ids; 10,000 options are fine for it)
+    const ids = $('cw-ids');
+    for (const l of layers) for (const b of l.spec.buildings.slice(0, 20000)) {
+      const o = document.createElement('option'); o.value = b.id; ids.appendChild(o);
+    }
+    $('cw-find').addEventListener('submit', (e) => {
+      e.preventDefault();
+      const id = $('cw-find-id').value.trim();
+      let l = layers.find((x) => x.group.visible && x.byId.has(id)) || layers.find((x) => x.byId.has(id));
+      $('cw-find-msg').textContent = l ? '' : 'no such id';
+      if (!l) return;
+      if (!l.group.visible) setMode(l.spec.name);
+      selectBuilding(l, l.byId.get(id));
+      focusBuilding(l, l.byId.get(id));
+    });
+
     colorBy(scheme);
     setMode('generated');
     home();

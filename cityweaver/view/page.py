@@ -131,6 +131,11 @@ def build_page(inputs: Sequence[str], options: ViewOptions) -> tuple[str, PageSu
         raise InputError(f"the ground truth is in EPSG:{read[1][3]}, the input in EPSG:{epsg}"
                          "; import both into one CRS", ", ".join(options.compare))
     layers = [r[0] for r in read]
+    known = {f.id for r in read for f in r[1]}
+    unknown = (set(reports.findings) | set(reports.rows)) - known
+    if unknown:
+        log.warn(f"{len(unknown)} building id(s) of --report are not among the buildings shown,"
+                 f" e.g. {sorted(unknown)[0]}")
     origin = scene_origin(layers)
     block = payload.ArrayBlock()
     summary = PageSummary(epsg=epsg)
