@@ -142,6 +142,14 @@ def test_page_in_chromium(browser: Browser, spread: Path, tmp_path: Path) -> Non
     assert len(legend) == 4  # the four classes the buildings fall in
     for colour in legend:
         assert has_colour(pixels, colour) >= 3, colour
+    # a click on a legend entry fades the other classes away, a second click brings them back
+    row = f"document.querySelector('#cw-legend .cw-row[data-color=\"{legend[0]}\"]')"
+    browser.evaluate(f"{row}.click(); window.cwView.renderNow(); 1")
+    faded = canvas_pixels(browser)
+    assert has_colour(faded, legend[0]) >= 3
+    assert all(has_colour(faded, c) == 0 for c in legend[1:])
+    browser.evaluate(f"{row}.click(); window.cwView.renderNow(); 1")
+    assert all(has_colour(canvas_pixels(browser), c) >= 3 for c in legend)
     # a scripted click on a known building shows its id
     for bid in browser.evaluate("window.cwView.ids()"):
         pos = browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(bid)})")

@@ -108,14 +108,20 @@
     c.colorAttr.needsUpdate = true;
   }
 
+  // a legend entry clicked: the other classes fade towards the background
+  let onlyClass = null;
+  const fade = (rgb) => rgb.map((x, i) => Math.round(x * 0.15 + [244, 244, 240][i] * 0.85));
+  const legendRgb = (s) => s.legend.map((e, i) => (onlyClass === null || i === onlyClass
+    ? hexBytes(e.color) : fade(hexBytes(e.color))));
+
   function classColor(layer, scheme, k) {
     const s = layer.spec.schemes[scheme];
-    return hexBytes(s.legend[s.classes[k]].color);
+    return legendRgb(s)[s.classes[k]];
   }
 
   function paintLayer(layer, scheme) {
     const s = layer.spec.schemes[scheme];
-    const rgb = s.legend.map((e) => hexBytes(e.color));
+    const rgb = legendRgb(s);
     for (const c of layer.chunks) {
       for (let j = 0; j < c.spec.b1 - c.spec.b0; j++) {
         const col = rgb[s.classes[c.spec.b0 + j]];
@@ -135,7 +141,8 @@
     const counts = first.legend.map((e, i) => layers.reduce(
       (n, l) => n + l.spec.schemes[scheme].legend[i].count, 0));
     const rows = first.legend.map((e, i) =>
-      `<div class="cw-row${counts[i] ? '' : ' empty'}" data-color="${e.color}">` +
+      `<div class="cw-row${counts[i] ? '' : ' empty'}" data-color="${e.color}" data-class="${i}"` +
+      ` title="click: show only these; again: all">` +
       `<span class="cw-swatch" style="background:${e.color}"></span>` +
       `<span>${esc(e.label)}</span><span class="cw-count">${counts[i]}</span></div>`);
     return `<h2>${esc(first.title)}</h2>` + rows.join('');
@@ -260,9 +267,15 @@
       o.value = s; o.textContent = layers[0].spec.schemes[s].title; select.appendChild(o);
     }
     const colorBy = (s) => {
+      if (s !== scheme) onlyClass = null;
       scheme = s; select.value = s;
       layers.forEach((l) => paintLayer(l, s));
       $('cw-legend').innerHTML = legendHtml(layers, s);
+      for (const row of $('cw-legend').querySelectorAll('.cw-row')) {
+        const i = Number(row.dataset.class);
+        row.classList.toggle('only', onlyClass === i);
+        row.addEventListener('click', () => { onlyClass = onlyClass === i ? null : i; colorBy(scheme); });
+      }
       if (view.selected) paintBuilding(view.selected.layer, view.selected.k,
                                        highlight(classColor(view.selected.layer, s, view.selected.k)));
       requestRender();
@@ -398,6 +411,7 @@
       if (Math.abs(p.x) > 1 || Math.abs(p.y) > 1 || Math.abs(p.z) > 1) return null;  // off screen
       return { x: r.left + (p.x + 1) / 2 * r.width, y: r.top + (1 - p.y) / 2 * r.height };
     };
+    view.onlyClass = (i) => { onlyClass = i; colorBy(scheme); };
     view.legendColors = () => [...document.querySelectorAll('#cw-legend .cw-row:not(.empty)')]
       .map((e) => e.dataset.color);
 
