@@ -304,3 +304,31 @@ def test_compare_in_another_crs_is_refused(tmp_path: Path) -> None:
                "-q")[0] == 0
     code, text = run("view", OSAKA, "--compare", keep, "-o", out)
     assert code == 2 and "EPSG:6697" in text and "keep.city.json" in text and not out.exists()
+
+
+def test_the_input_is_never_the_output(tmp_path: Path) -> None:
+    src = tmp_path / "osaka.city.json"
+    src.write_bytes(OSAKA.read_bytes())
+    for args in (["view", src, "-o", src], ["view", OSAKA, "--compare", src, "-o", src]):
+        code, text = run(*args)
+        assert code == 2 and "is the input file" in text
+        assert src.read_bytes() == OSAKA.read_bytes()
+
+
+@pytest.mark.parametrize("damage", ["minus_one", "too_big", "too_deep"])
+def test_bad_vertex_indices_are_one_line_errors(tmp_path: Path, damage: str) -> None:
+    doc = json.loads(OSAKA.read_text(encoding="utf-8"))
+    oid = next(iter(doc["CityObjects"]))
+    geom = doc["CityObjects"][oid]["geometry"][-1]
+    ring = geom["boundaries"][0][0][0]
+    if damage == "minus_one":
+        ring[0] = -1
+    elif damage == "too_big":
+        ring[0] = len(doc["vertices"]) + 10**12
+    else:
+        geom["boundaries"] = [geom["boundaries"]]
+    src, out = tmp_path / "bad.city.json", tmp_path / "v.html"
+    src.write_text(json.dumps(doc), encoding="utf-8")
+    code, text = run("view", src, "-o", out)
+    assert code == 2 and "bad.city.json" in text and oid in text, text
+    assert len(text.strip().splitlines()) == 1 and not out.exists()
