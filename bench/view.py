@@ -73,7 +73,9 @@ def measure(browser: Browser, src: Path, out: Path) -> dict[str, float]:
     return {"buildings": summary.buildings["buildings"],
             "triangles": summary.triangles["buildings"], "meshes": summary.chunks,
             "html_mb": size / 1e6, "write_s": write_s, "load_s": load_s,
-            "page_ready_ms": stats["loadMs"], "orbit_frame_ms": frame_ms,
+            "page_ready_ms": stats["loadMs"], "inflate_ms": stats["inflateMs"],
+            "build_ms": stats["buildMs"], "first_frame_ms": stats["firstFrameMs"],
+            "orbit_frame_ms": frame_ms,
             "js_heap_mb": mem["js_heap_used"] / 1e6, "browser_pss_mb": mem["browser_pss"] / 1e6,
             "errors": len(browser.errors)}
 

@@ -201,6 +201,7 @@
 
   async function main() {
     const { header, block } = await readPayload();
+    const tInflated = performance.now();
     view.header = header;
     const canvas = $('cw-canvas');
     const renderer = new T.WebGLRenderer({ canvas, antialias: true,
@@ -415,11 +416,15 @@
     view.legendColors = () => [...document.querySelectorAll('#cw-legend .cw-row:not(.empty)')]
       .map((e) => e.dataset.color);
 
-    // find a building by id (a datalist offers the ids; 10,000 options are fine for it)
-    const ids = $('cw-ids');
-    for (const l of layers) for (const b of l.spec.buildings.slice(0, 20000)) {
-      const o = document.createElement('option'); o.value = b.id; ids.appendChild(o);
-    }
+    // find a building by id; the datalist of ids is filled on first focus, not at load
+    $('cw-find-id').addEventListener('focus', () => {
+      const ids = $('cw-ids');
+      if (ids.childElementCount) return;
+      const seen = new Set(layers.flatMap((l) => l.spec.buildings.map((b) => b.id)));
+      ids.append(...[...seen].slice(0, 20000).map((id) => {
+        const o = document.createElement('option'); o.value = id; return o;
+      }));
+    }, { once: true });
     $('cw-find').addEventListener('submit', (e) => {
       e.preventDefault();
       const id = $('cw-find-id').value.trim();
@@ -431,17 +436,21 @@
       focusBuilding(l, l.byId.get(id));
     });
 
+    const tBuilt = performance.now();
     colorBy(scheme);
     setMode('generated');
     home();
     resize();
     render();
+    renderer.getContext().readPixels(0, 0, 1, 1, renderer.getContext().RGBA,
+                                     renderer.getContext().UNSIGNED_BYTE, new Uint8Array(4));
     $('cw-status').style.display = 'none';
     const triangles = layers.reduce((n, l) => n + l.chunks.reduce(
       (m, c) => m + c.mesh.geometry.index.count / 3, 0), 0);
     view.stats = { buildings: layers.reduce((n, l) => n + l.spec.buildings.length, 0),
                    triangles, meshes: layers.reduce((n, l) => n + l.chunks.length, 0),
-                   loadMs: performance.now() - t0 };
+                   loadMs: performance.now() - t0, inflateMs: tInflated - t0,
+                   buildMs: tBuilt - tInflated, firstFrameMs: performance.now() - tBuilt };
     view.ready = true;
   }
 
