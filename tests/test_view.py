@@ -206,6 +206,10 @@ def test_compare_toggles_and_side_by_side(browser: Browser, checked: Path, tmp_p
     assert clicked is not None
     panel = browser.evaluate("document.getElementById('cw-panel').innerText")
     assert clicked in panel and "ground truth" in panel and "not validated" in panel
+    # the menu recolours: the legend follows
+    browser.evaluate("const s = document.getElementById('cw-color'); s.value = 'cw_bmqi';"
+                     "s.dispatchEvent(new Event('change')); 1")
+    assert browser.evaluate("document.querySelector('#cw-legend h2').textContent") == "BMQI"
     assert browser.errors == []
 
 
@@ -232,6 +236,8 @@ def test_rmse_from_an_evaluate_report_colours_both_layers(tmp_path: Path) -> Non
     assert code == 0 and "4 generated buildings" in text and "4 ground truth buildings" in text
     header, _ = page_data(out)
     assert header["colorBy"] == "rmse"
+    method = header["layers"][0]["schemes"]["cw_method"]["legend"]
+    assert [(e["label"], e["count"]) for e in method] == [("lod1", 4), ("no value", 0)]
     rows = {r["id"]: r["rmse"] for r in json.loads(ev.read_text())["buildings"]}
     for layer in header["layers"]:
         scheme = layer["schemes"]["rmse"]
