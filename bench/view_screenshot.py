@@ -4,7 +4,7 @@
         -o gen.city.json
     cityweaver view gen.city.json --images data/samples/tiles -o osaka.html
     python bench/view_screenshot.py osaka.html docs/view_osaka.png \
-        --select bldg_cd6f15ce-1a74-418a-8df4-d1cfde1fe703 --zoom 7
+        --select bldg_cd6f15ce-1a74-418a-8df4-d1cfde1fe703 --zoom 10 --size 880x560
 
 ``--select`` clicks the building (as a user would: at its position on screen) so the panel
 shows; ``--zoom`` first brings the camera to it (that many times its size away).

@@ -69,7 +69,7 @@ def page_data(html: Path) -> tuple[dict, bytes]:
 
 def canvas_pixels(b: Browser) -> np.ndarray:
     """The WebGL canvas alone (no legend or panel over it), (h, w, 3) uint8."""
-    url = b.evaluate("document.getElementById('cw-canvas').toDataURL('image/png')")
+    url = b.evaluate("window.cwView.canvasPNG()")
     img = Image.open(io.BytesIO(base64.b64decode(url.split(",", 1)[1]))).convert("RGB")
     return np.asarray(img)
 

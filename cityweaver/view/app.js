@@ -204,8 +204,9 @@
     const tInflated = performance.now();
     view.header = header;
     const canvas = $('cw-canvas');
-    const renderer = new T.WebGLRenderer({ canvas, antialias: true,
-                                           preserveDrawingBuffer: true });
+    // no preserveDrawingBuffer (it costs GPUs a copy per frame): who reads the canvas
+    // renders first in the same task (cwView.canvasPNG)
+    const renderer = new T.WebGLRenderer({ canvas, antialias: true });
     renderer.setPixelRatio(Math.min(window.devicePixelRatio || 1, 2));
     renderer.setClearColor(0xf4f4f0, 1);
     const scene = new T.Scene();
@@ -373,6 +374,7 @@
     view.setMode = setMode;
     view.home = () => { home(mode === 'side by side'); requestRender(); };
     view.renderNow = render;
+    view.canvasPNG = () => { render(); return canvas.toDataURL('image/png'); };
     // mean ms per frame of n frames orbiting 1° each, each drawn to the end (a one-pixel
     // readPixels waits for it, where finish() may not): the bench's figure
     view.orbitFrames = (n) => {
