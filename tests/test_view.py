@@ -17,8 +17,11 @@ from click.testing import CliRunner
 from PIL import Image
 
 from cityweaver.cli import main
+from cityweaver.io.inputs import open_buildings
 from cityweaver.view import payload
 from cityweaver.view.browser import Browser, find_chromium
+from cityweaver.view.page import ViewOptions, build_page, write_page
+from cityweaver.view.scene import build_layer, make_chunks, scene_origin
 
 SAMPLES = Path(__file__).resolve().parent.parent / "data" / "samples"
 OSAKA = SAMPLES / "osaka_51357382.city.json"
@@ -338,3 +341,45 @@ def test_bad_vertex_indices_are_one_line_errors(tmp_path: Path, damage: str) -> 
     code, text = run("view", src, "-o", out)
     assert code == 2 and "bad.city.json" in text and oid in text, text
     assert len(text.strip().splitlines()) == 1 and not out.exists()
+
+
+def test_chunks_hold_each_building_once_and_exactly(checked: Path) -> None:
+    """Merged meshes give back every building's own triangles, whatever the chunk size."""
+    layer, _, skipped = build_layer("b", open_buildings([checked]))
+    assert skipped == 0
+    origin = scene_origin([layer])
+    for limit in (65535, 40, 1):
+        chunks = make_chunks(layer.buildings, origin, limit)
+        assert [c.b0 for c in chunks] == sorted({c.b0 for c in chunks})
+        assert chunks[0].b0 == 0 and chunks[-1].b1 == len(layer.buildings)
+        for c in chunks:
+            for j, k in enumerate(range(c.b0, c.b1)):
+                b = layer.buildings[k]
+                tri = c.indices[c.first_index[j]:c.first_index[j + 1]].reshape(-1, 3)
+                got = c.positions[tri.astype(np.int64)]
+                want = (b.vertices[b.faces] - origin).astype(np.float32)
+                assert np.array_equal(got, want)
+        if limit == 1:
+            assert len(chunks) == len(layer.buildings)  # a building is never split
+
+
+@needs_chromium
+def test_picking_across_many_meshes(browser: Browser, checked: Path, tmp_path: Path) -> None:
+    """One mesh per building (chunks of 1 vertex): a click still names the building under
+    the mouse, and every building keeps its colour."""
+    out = tmp_path / "many.html"
+    html, summary = build_page([str(checked)], ViewOptions(color_by="errors", chunk_vertices=1))
+    write_page(html, out)
+    assert summary.chunks == 4
+    open_page(browser, out)
+    assert browser.evaluate("window.cwView.stats.meshes") == 4
+    picked = set()
+    for bid in browser.evaluate("window.cwView.ids()"):
+        assert browser.evaluate(f"window.cwView.focus({json.dumps(bid)}, null, 4)")
+        pos = browser.evaluate(f"window.cwView.screenPositionOf({json.dumps(bid)})")
+        browser.click(pos["x"], pos["y"])
+        if browser.evaluate("window.cwView.selectedId()") == bid:
+            picked.add(bid)
+    assert len(picked) == 4
+    assert has_colour(canvas_pixels(browser), "#1a9850") >= 3
+    assert browser.errors == []

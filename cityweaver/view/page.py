@@ -27,7 +27,14 @@ from cityweaver.view import payload
 from cityweaver.view.ground import GroundImage, ground_image
 from cityweaver.view.legend import SCHEMES, classify
 from cityweaver.view.reports import Reports, findings_from_attributes, merge, read_report
-from cityweaver.view.scene import Layer, build_layer, in_metres, make_chunks, scene_origin
+from cityweaver.view.scene import (
+    CHUNK_VERTICES,
+    Layer,
+    build_layer,
+    in_metres,
+    make_chunks,
+    scene_origin,
+)
 
 PAGE_FORMAT = 1  # the payload header's "format": bump when app.js reads it differently
 LAYER_NAMES = ("generated", "ground truth")  # with --compare; alone, the input is "buildings"
@@ -44,6 +51,7 @@ class ViewOptions:
     images: str | None = None
     title: str | None = None
     min_lod: float = 1.0
+    chunk_vertices: int = CHUNK_VERTICES  # vertices per mesh (smaller: tests of many meshes)
 
 
 @dataclass
@@ -83,11 +91,12 @@ def _building_json(feature: Feature, reports: Reports, anchor: np.ndarray,
 
 
 def layer_json(layer: Layer, features: list[Feature], reports: Reports, origin: np.ndarray,
-               block: payload.ArrayBlock, own_findings: bool = True) -> dict[str, Any]:
+               block: payload.ArrayBlock, own_findings: bool = True,
+               chunk_vertices: int = CHUNK_VERTICES) -> dict[str, Any]:
     """One layer's header entry; its chunks' arrays go into ``block``. Evaluation rows
     (RMSE) belong to a pair, so both layers show them; a validate report's findings only the
     layer it was made for (``own_findings``)."""
-    layer.chunks = make_chunks(layer.buildings, origin)
+    layer.chunks = make_chunks(layer.buildings, origin, chunk_vertices)
     attributes = [f.root.get("attributes") or {} for f in features]
     rmse = [reports.rmse(f.id) for f in features]
     buildings = [_building_json(f, reports, b.anchor, origin, own_findings)
@@ -141,7 +150,8 @@ def build_page(inputs: Sequence[str], options: ViewOptions) -> tuple[str, PageSu
     summary = PageSummary(epsg=epsg)
     layer_entries = []
     for i, (layer, features, skipped, _) in enumerate(read):
-        layer_entries.append(layer_json(layer, features, reports, origin, block, i == 0))
+        layer_entries.append(layer_json(layer, features, reports, origin, block, i == 0,
+                                        options.chunk_vertices))
         summary.buildings[layer.name] = len(layer.buildings)
         summary.triangles[layer.name] = layer.n_triangles
         summary.skipped[layer.name] = skipped

@@ -125,15 +125,16 @@ def spatial_order(buildings: list[BuildingGeometry]) -> list[int]:
     return np.lexsort((c[:, 0], col, cell[:, 1])).tolist()
 
 
-def make_chunks(buildings: list[BuildingGeometry], origin: np.ndarray) -> list[Chunk]:
-    """Consecutive buildings merged into chunks of at most :data:`CHUNK_VERTICES` vertices
-    (a larger building is a chunk of its own with 32-bit indices)."""
+def make_chunks(buildings: list[BuildingGeometry], origin: np.ndarray,
+                max_vertices: int = CHUNK_VERTICES) -> list[Chunk]:
+    """Consecutive buildings merged into chunks of at most ``max_vertices`` vertices
+    (a building above 65,535 is a chunk of its own with 32-bit indices)."""
     chunks: list[Chunk] = []
     start = 0
     while start < len(buildings):
         end, n = start, 0
         while end < len(buildings) and (end == start or n + len(buildings[end].vertices)
-                                        <= CHUNK_VERTICES):
+                                        <= max_vertices):
             n += len(buildings[end].vertices)
             end += 1
         chunks.append(_chunk(buildings, start, end, origin))
