@@ -121,6 +121,10 @@ def test_bad_input_is_one_line_exit_2_and_nothing_written(tmp_path: Path) -> Non
     assert not out.exists() and not list(tmp_path.glob(".view.html.*"))
     code, text = run("view", OSAKA, "--report", bad, "-o", out)
     assert code == 2 and "bad.city.json" in text and not out.exists()
+    code, text = run("view", OSAKA, "--images", tmp_path / "no_tiles", "-o", out)
+    assert code == 2 and "no_tiles" in text and not out.exists()
+    code, text = run("view", OSAKA, "--report", OSAKA, "-o", out)  # JSON, but not a report
+    assert code == 2 and "neither a validate report" in text and not out.exists()
 
 
 def test_help_has_examples() -> None:
