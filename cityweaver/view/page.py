@@ -8,6 +8,7 @@ file opens from disk without a server or a network.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from importlib import resources
@@ -36,6 +37,8 @@ from cityweaver.view.scene import (
     scene_origin,
 )
 
+VENDORED = "vendor/three-view.min.js"
+PLACEHOLDER = re.compile(r"@@TITLE@@|/\*@@THREE@@\*/|/\*@@APP@@\*/|@@DATA@@")
 PAGE_FORMAT = 1  # the payload header's "format": bump when app.js reads it differently
 LAYER_NAMES = ("generated", "ground truth")  # with --compare; alone, the input is "buildings"
 SINGLE_NAME = "buildings"
@@ -168,16 +171,16 @@ def build_page(inputs: Sequence[str], options: ViewOptions) -> tuple[str, PageSu
             w = summary.ground.window
             ground = {"image": block.add_bytes(summary.ground.jpeg), "mime": "image/jpeg",
                       "center": [w.cx - origin[0], w.cy - origin[1]], "side": w.side}
-    title = options.title or Path(str(inputs[0])).name
+    first = str(inputs[0])
+    title = options.title or ("stdin" if first == "-" else Path(first).name)
     header = {"format": PAGE_FORMAT, "title": title, "epsg": epsg,
               "origin": origin.tolist(), "colorBy": options.color_by, "schemes": list(SCHEMES),
               "layers": layer_entries, "ground": ground}
     data = payload.encode(payload.pack(header, block))
-    html = (_text("template.html")
-            .replace("@@TITLE@@", _escape(title))
-            .replace("/*@@THREE@@*/", _script(_text("vendor/three-view.min.js")))
-            .replace("/*@@APP@@*/", _script(_text("app.js")))
-            .replace("@@DATA@@", data))
+    parts = {"@@TITLE@@": _escape(title), "/*@@THREE@@*/": _script(_text(VENDORED)),
+             "/*@@APP@@*/": _script(_text("app.js")), "@@DATA@@": data}
+    # one pass over the template: nothing inserted is searched for placeholders again
+    html = PLACEHOLDER.sub(lambda m: parts[m.group(0)], _text("template.html"))
     return html, summary
 
 
