@@ -84,10 +84,15 @@ def has_colour(pixels: np.ndarray, hex_colour: str, tol: int = 8) -> int:
 
 
 def open_page(b: Browser, html: Path) -> None:
+    """Load the page from disk; it must ask nothing of a network (file: itself, data: and
+    blob: URLs are all it may load)."""
     b.errors.clear()
+    b.requests.clear()
     b.open(html)
     assert b.evaluate("window.cwView.error") is None
     b.evaluate("new Promise(r => requestAnimationFrame(() => r(1)))")
+    assert b.requests and all(u.startswith(("file:", "data:", "blob:")) for u in b.requests), \
+        b.requests
 
 
 # --- the page's data, without a browser -----------------------------------------------------

@@ -48,6 +48,7 @@ class Browser:
             raise FileNotFoundError("no chromium on PATH")
         self.errors: list[str] = []
         self.console: list[str] = []
+        self.requests: list[str] = []  # every URL the page asked for (Network domain)
         self._id = 0
         self._profile = tempfile.mkdtemp(prefix="cw-chromium-")
         self.process: subprocess.Popen[bytes] | None = None
@@ -65,7 +66,7 @@ class Browser:
             pages = [t for t in json.load(r) if t.get("type") == "page"]
         self._ws = websocket.create_connection(pages[0]["webSocketDebuggerUrl"],
                                                timeout=self.timeout, suppress_origin=True)
-        for domain in ("Runtime", "Log", "Page"):
+        for domain in ("Runtime", "Log", "Page", "Network"):
             self.call(f"{domain}.enable")
         self.call("Emulation.setDeviceMetricsOverride", width=self.width, height=self.height,
                   deviceScaleFactor=1, mobile=False)
@@ -118,6 +119,8 @@ class Browser:
         elif method == "Runtime.exceptionThrown":
             d = p["exceptionDetails"]
             self.errors.append(f"exception: {d.get('exception', {}).get('description', d)}")
+        elif method == "Network.requestWillBeSent":
+            self.requests.append(str(p["request"]["url"]))
         elif method == "Log.entryAdded" and p["entry"]["level"] == "error":
             self.errors.append(f"log: {p['entry'].get('text')}")
 
