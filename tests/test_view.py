@@ -392,3 +392,14 @@ def test_picking_across_many_meshes(browser: Browser, checked: Path, tmp_path: P
     assert len(picked) == 4
     assert has_colour(canvas_pixels(browser), "#1a9850") >= 3
     assert browser.errors == []
+
+
+def test_citygml_in_and_the_page_on_stdout() -> None:
+    """CityGML is imported on the fly; without -o the page goes to stdout, the summary to
+    stderr."""
+    r = CliRunner().invoke(main, ["view", str(SAMPLES / "51357382_bldg_6697_op.gml")])
+    assert r.exit_code == 0, r.output
+    assert r.stdout.startswith("<!DOCTYPE html>") and r.stdout.rstrip().endswith("</html>")
+    assert "written to stdout" in r.stderr and "written to" not in r.stdout
+    header = payload.decode(re.search(r'id="cw-data">([^<]*)<', r.stdout).group(1))[0]
+    assert header["epsg"] == 10167 and len(header["layers"][0]["buildings"]) == 4
