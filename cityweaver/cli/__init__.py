@@ -38,6 +38,8 @@ COMMANDS = {
                  "Compare GENERATED buildings with GROUND_TRUTH (RMSE, Chamfer, BMQI)."),
     "export": ("export_cmd:export",
                "Export footprints (GeoPackage, GeoJSON) or meshes (glTF binary, OBJ) for GIS."),
+    "view": ("view_cmd:view",
+             "Write one self-contained HTML page showing the buildings in 3D."),
 }
 
 # Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which
