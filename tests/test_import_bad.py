@@ -177,3 +177,27 @@ def test_untransformable_coordinates(tmp_path: Path) -> None:
                  .replace("35.1 139 0", "1.1e9 5.1e9 0"), encoding="utf-8")
     code, err, out = run(tmp_path, str(f), "--crs", "EPSG:6677")
     assert_error(code, err, out, str(f), "cannot be transformed from EPSG:25832 to EPSG:6677")
+
+
+SAMPLE_GML = Path(__file__).resolve().parent.parent / "data/samples/51357382_bldg_6697_op.gml"
+
+
+@pytest.mark.parametrize("token", ["NaN", "inf", "-Infinity"])
+@pytest.mark.parametrize("zipped", [False, True])
+def test_a_non_finite_coordinate_names_its_line(tmp_path: Path, token: str,
+                                                zipped: bool) -> None:
+    """Issue 18: NaN in a posList was refused naming the file but not the line."""
+    gml = SAMPLE_GML.read_text(encoding="utf-8")
+    at = gml.index("<gml:posList>", gml.index("lod2")) + len("<gml:posList>")
+    line = gml.count("\n", 0, at) + 1
+    bad = gml[:at] + token + gml[gml.index(" ", at):]
+    src = tmp_path / "bad.gml"
+    src.write_text(bad, encoding="utf-8")
+    name = f"{src}:{line}:"
+    if zipped:
+        with zipfile.ZipFile(tmp_path / "bad.zip", "w") as zf:
+            zf.write(src, "udx/bldg/bad.gml")
+        src = tmp_path / "bad.zip"
+        name = f"{src}!udx/bldg/bad.gml:{line}:"
+    code, err, out = run(tmp_path, str(src))
+    assert_error(code, err, out, name, "not finite")

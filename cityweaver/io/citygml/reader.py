@@ -93,6 +93,26 @@ def sniff(source: GMLSource) -> str:
                      source.name)
 
 
+_NON_FINITE = re.compile(rb"<(?:gml:)?(?:posList|pos|coordinates)\b[^>]*>[^<]*?"
+                         rb"(?<![\w.])[+-]?(?:nan|inf)", re.IGNORECASE)
+
+
+def _non_finite_line(source: GMLSource, gml_id: Any) -> int | None:
+    """The line of the first coordinate list holding NaN or infinity, from the building's
+    ``gml:id`` on (None where it cannot be found). Only an error pays for this second read:
+    the reader's hot path checks a whole building's projected vertices at once."""
+    try:
+        with source.open() as fh:
+            data = fh.read()
+    except (OSError, zipfile.BadZipFile, zlib.error, EOFError):
+        return None
+    start = data.find(f'gml:id="{gml_id}"'.encode()) if isinstance(gml_id, str) else -1
+    m = _NON_FINITE.search(data, max(start, 0))
+    if m is None and start > 0:
+        m = _NON_FINITE.search(data)
+    return None if m is None else data.count(b"\n", 0, m.end()) + 1
+
+
 def _xml_message(e: etree.XMLSyntaxError) -> str:
     """libxml2's complaint in our words. Its size limits stay on (no ``huge_tree``): a zip
     member that inflates to gigabytes of one text node stops at 10 MB instead of filling
@@ -313,12 +333,12 @@ class CityGMLStream:
             root_id = conv.convert(child, "Building", None)
             objects = conv.objects
             verts = geom.vertices()
-            verts = self._project(verts, srs, objects[root_id], source)
+            verts = self._project(verts, srs, objects[root_id], source, root_id)
             self._check(conv, verts)
             yield Feature(root_id, objects, verts)
 
     def _project(self, verts: np.ndarray, srs: SourceCRS, root: dict[str, Any],
-                 source: GMLSource) -> np.ndarray:
+                 source: GMLSource, root_id: str) -> np.ndarray:
         if self.epsg is None:
             where = self._center
             if where is None and len(verts):
@@ -333,7 +353,8 @@ class CityGMLStream:
         # through the transform, and only then is the input looked at for the message
         if not np.isfinite(out).all():
             if not np.isfinite(verts).all():
-                raise InputError("coordinates are not finite numbers", source.name)
+                raise InputError("coordinates are not finite numbers (NaN or infinity)",
+                                 source.name, _non_finite_line(source, root_id))
             raise InputError(f"coordinates cannot be transformed from EPSG:{srs.epsg} to "
                              f"EPSG:{self.epsg} (wrong srsName or axis order?); see "
                              f"--crs-override", source.name)
