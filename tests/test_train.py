@@ -276,3 +276,35 @@ def test_weights_of_another_d_model_are_one_line(full_run, tmp_path):
     assert res.returncode == 2 and len(lines) == 1, res.stderr
     assert "model.safetensors" in lines[0] and "do not match config.json" in lines[0]
     assert not (tmp_path / "out.city.json").exists()
+
+
+def _truncate(path: Path) -> None:
+    path.write_bytes(path.read_bytes()[:200])
+
+
+@pytest.mark.parametrize(("damage", "named", "words"), [
+    (lambda run, ck: (run / "latest.json").write_text("{garbage"), "latest.json", "unreadable"),
+    (lambda run, ck: (run / "latest.json").write_text(json.dumps({"step": 3, "dir": "/etc"})),
+     "latest.json", "inside the run folder"),
+    (lambda run, ck: (run / "latest.json").write_text(json.dumps({"step": 3,
+                                                                  "dir": "../../x"})),
+     "latest.json", "inside the run folder"),
+    (lambda run, ck: (ck / "trainer.json").write_text("[1, 2]"), "trainer.json", "not an object"),
+    (lambda run, ck: _truncate(ck / "model.safetensors"), "model.safetensors", "damaged"),
+    (lambda run, ck: _truncate(ck / "optimizer.safetensors"), "optimizer.safetensors",
+     "damaged"),
+])
+def test_resume_from_a_damaged_checkpoint_is_one_line(dataset, full_run, tmp_path, damage,
+                                                      named, words):
+    """Issue 18 item 12 for the mesh trainer: garbage latest.json / trainer.json and truncated
+    safetensors were tracebacks, and latest.json pointing outside the run was followed."""
+    run = tmp_path / "run"
+    shutil.copytree(full_run, run)
+    ck = run / json.loads((run / "latest.json").read_text())["dir"]
+    damage(run, ck)
+    res = subprocess.run([sys.executable, "-m", "cityweaver", "train", str(dataset), "-o",
+                          str(run), *ARGS, "--resume"], capture_output=True, text=True,
+                         check=False)
+    lines = res.stderr.strip().splitlines()
+    assert res.returncode == 2 and len(lines) == 1, res.stderr
+    assert named in lines[0] and words in lines[0]

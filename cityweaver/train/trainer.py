@@ -33,6 +33,7 @@ import torch
 from cityweaver import log
 from cityweaver.data.tokenizer import PAD, MeshTokenizer
 from cityweaver.errors import InputError
+from cityweaver.io.jsonfile import read_json_object
 from cityweaver.io.names import shareable_name
 from cityweaver.model.checkpoint import (
     config_by_name,
@@ -93,6 +94,12 @@ def write_json_lines(path: Path, lines: list[str]) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text("".join(ln + "\n" for ln in lines))
     os.replace(tmp, path)
+
+
+def _damaged(path: Path, e: Exception) -> InputError:
+    """One line for a checkpoint file that cannot be loaded."""
+    detail = str(e).splitlines()[0] if str(e) else "no detail"
+    return InputError(f"damaged checkpoint ({type(e).__name__}: {detail})", str(path))
 
 
 def _fmt_eta(sec: float) -> str:
@@ -192,7 +199,12 @@ class Trainer:
         if not latest.is_file():
             log.info(f"cityweaver train: no checkpoint in {self.run_dir}, starting from scratch")
             return None
-        return self.run_dir / json.loads(latest.read_text())["dir"]
+        name = read_json_object(latest, "latest.json").get("dir")
+        d = (self.run_dir / name).resolve() if isinstance(name, str) else None
+        if d is None or not d.is_relative_to(self.run_dir.resolve()) or not d.is_dir():
+            raise InputError("latest.json names no checkpoint folder inside the run folder",
+                             str(latest))
+        return d
 
     def _check_resume_settings(self) -> None:
         assert self.resume_from is not None
@@ -249,17 +261,27 @@ class Trainer:
              f"(its step {init.meta.get('step', '?')})")
 
     def _load_checkpoint(self, d: Path) -> None:
+        """Weights, optimizer state and RNG of checkpoint ``d``; a damaged or truncated file
+        is one line naming it (a kill mid-write cannot make one: files are renamed into
+        place, but a disk or a hand can)."""
+        from safetensors import SafetensorError
         from safetensors.torch import load_file
 
-        tensors = load_file(str(d / "model.safetensors"))
-        self.model.load_state_dict(tensors, strict=False)
-        meta = json.loads((d / "trainer.json").read_text())
-        rng = load_optimizer(self.opt, self.names, d / "optimizer.safetensors",
-                             meta["optimizer"])
-        torch.set_rng_state(rng["torch"])
+        meta = read_json_object(d / "trainer.json", "trainer.json")
+        damaged = (SafetensorError, OSError, RuntimeError, KeyError, TypeError, ValueError)
+        try:
+            self.model.load_state_dict(load_file(str(d / "model.safetensors")), strict=False)
+        except damaged as e:
+            raise _damaged(d / "model.safetensors", e) from None
+        try:
+            rng = load_optimizer(self.opt, self.names, d / "optimizer.safetensors",
+                                 meta["optimizer"])
+            torch.set_rng_state(rng["torch"])
+            self.step = int(meta["step"])
+        except damaged as e:
+            raise _damaged(d / "optimizer.safetensors", e) from None
         if "cuda" in rng and self.device.type == "cuda":
             torch.cuda.set_rng_state(rng["cuda"], self.device)
-        self.step = int(meta["step"])
         self._trim_metrics()
         log.info(f"cityweaver train: resumed from {d} at step {self.step}")
 
