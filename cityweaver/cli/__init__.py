@@ -34,6 +34,7 @@ COMMANDS = {
                  "Generate a LoD2.0 solid per building (model, procedural or lod1)."),
     "evaluate": ("evaluate_cmd:evaluate",
                  "Compare GENERATED buildings with GROUND_TRUTH (RMSE, Chamfer, BMQI)."),
+    "merge": ("merge_cmd:merge", "Join the shards of a --cluster job into one CityJSON file."),
 }
 
 # Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 
 import click
 
 from cityweaver import log
+from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import (
     EXIT_INVALID,
     EXIT_OK,
@@ -15,6 +17,8 @@ from cityweaver.cli.common import (
     handle_errors,
     quiet_option,
 )
+from cityweaver.cluster import JobResult
+from cityweaver.cluster.summary import done_records, generate_summary
 from cityweaver.generate import (
     METHODS,
     GenerateOptions,
@@ -22,6 +26,7 @@ from cityweaver.generate import (
     RoofParams,
     generate_stream,
 )
+from cityweaver.generate.methods import Method, create
 from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.inputs import open_buildings
@@ -80,11 +85,12 @@ from cityweaver.model.kinds import method_of_model
 @click.option("--jobs", "-j", type=click.IntRange(1, 256), default=1, show_default=True,
               help="Worker processes (each loads the model once); about N times faster on N "
                    "cores.")
+@cluster_options
 @quiet_option("No progress lines or per-building warnings.")
 @handle_errors
 def generate(inputs, images, model_path, output, seq, method, max_rounds, patience, simplify,
              candidates, bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device,
-             seed, threads, max_faces, precision, jobs, quiet) -> None:
+             seed, threads, max_faces, precision, jobs, cluster, force, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
     \b
@@ -93,6 +99,11 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
       cityweaver generate city.city.json --method procedural --seq | cjio --suppress_msg stdin info
       cityweaver generate city.city.json --images tiles/ --jobs 4 -o city_lod2.city.json
       cityweaver generate city.city.json --images tiles/ --method mesh -o paper.city.json
+      cityweaver generate job_import/*.city.jsonl --cluster local:4 -o job_generate/
+
+    With --cluster, -o is a folder: one shard and one record per input, and manifest.json;
+    each worker loads the model once, and seeds follow the unit, so the output does not
+    depend on the workers (--jobs is not used).
 
     Without --method, the model is used when one is available; otherwise the procedural
     baseline is used, with a warning and exit code 1.
@@ -108,8 +119,11 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
-    refuse_input_as_output(inputs, [output])
     chosen = method or (method_of_model(model_path) if model_path else "model")
+    if cluster:
+        sys.exit(_generate_cluster(list(inputs), output, options, chosen, method, images,
+                                   model_path, cluster, force, quiet))
+    refuse_input_as_output(inputs, [output])
     try:
         gen = generate_stream(open_buildings(list(inputs)), images=images, method=chosen,
                               model=model_path, options=options)
@@ -132,3 +146,32 @@ def generate(inputs, images, model_path, output, seq, method, max_rounds, patien
         extra=lambda: f", {s.fallbacks} model fallbacks, {s.failed} failed"), output, seq=seq)
     click.echo(gen.summary_text(), err=True)
     sys.exit(EXIT_INVALID if gen.summary.failed or fell_back else EXIT_OK)
+
+
+def _generate_cluster(inputs: list[str], output: str | None, options: GenerateOptions,
+                      chosen: str, method: str | None, images: str | None,
+                      model_path: str | None, cluster: str, force: bool, quiet: bool) -> int:
+    """generate --cluster: the method is set up here once, to fail (or fall back to the
+    procedural baseline) before any unit runs, and to put its model's hash into the job's
+    options hash; each worker then sets up its own copy once."""
+    opts = replace(options, method=chosen, jobs=1, images=str(images) if images else None,
+                   model=str(model_path) if model_path else None)
+    fell_back = False
+    try:
+        local: Method = create(opts)
+    except ModelUnavailable as e:
+        if method in ("model", "mesh") or model_path is not None:
+            click.echo(f"cityweaver: error: {e}", err=True)
+            return EXIT_USAGE
+        log.warn(f"{e}; generating with --method procedural instead (exit code 1)")
+        opts = replace(opts, method="procedural", images=None, model=None)
+        local, fell_back = create(opts), True
+    hashed = {**opts.header(), **local.metadata()}
+
+    def summarise(result: JobResult) -> tuple[list[str], bool]:
+        summary, counters = generate_summary(done_records(result), result.seconds)
+        lines = [summary.text(), *local.summary_lines(counters)]
+        return "\n".join(lines).splitlines(), bool(summary.failed) or fell_back
+
+    return run_cluster("generate", inputs, output, hashed, cluster, force, quiet, summarise,
+                       generate=opts)

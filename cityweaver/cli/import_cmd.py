@@ -8,7 +8,12 @@ from typing import Any
 
 import click
 
+from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import Progress, handle_errors, quiet_option
+from cityweaver.cluster import JobResult
+from cityweaver.cluster.commands import job_crs
+from cityweaver.cluster.summary import done_records, import_stats
+from cityweaver.cluster.units import unit_sources
 from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson import write_stream
@@ -64,10 +69,11 @@ def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> li
                    "y=northing), projected input kept; keep: input CRS; EPSG:N: reproject.")
 @click.option("--crs-override", default=None, metavar="EPSG:N",
               help="Use this CRS for the input instead of its srsName (unknown or missing).")
+@cluster_options
 @quiet_option("No progress lines, warnings or summary on stderr.")
 @handle_errors
 def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, crs: str,
-            crs_override: str | None, quiet: bool) -> None:
+            crs_override: str | None, cluster: str | None, force: bool, quiet: bool) -> None:
     """Import CityGML 1.0/2.0 buildings (files, folders, PLATEAU zips) into CityJSON 2.0.
 
     \b
@@ -75,7 +81,23 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
       cityweaver import data/samples/52350301_bldg_6697_op.gml -o osaka.city.json
       cityweaver import 13100_tokyo23-ku_2022_citygml_1_op.zip --seq > tokyo.city.jsonl
       cityweaver import LoD2_32_360_5641_1_NW.gml --lod 2 -o nrw.city.json
+      cityweaver import plateau_zips/ --cluster local:4 -o tokyo_job/   # then: cityweaver merge
+
+    With --cluster, -o is a folder: one CityJSONSeq shard and one record per input document
+    (a file or a zip member), and manifest.json; a rerun skips the units already done.
     """
+    if cluster:
+        # --crs auto: the zone of the first building, for every unit (as one process does)
+        options = {"lod": lod, "crs": job_crs(unit_sources(list(inputs)), crs, crs_override),
+                   "crs_override": crs_override}
+
+        def summarise(result: JobResult) -> tuple[list[str], bool]:
+            records = done_records(result)
+            epsg = next((r.get("epsg") for r in records if r.get("epsg")), None)
+            return summary_lines(import_stats(records), epsg, result.seconds), False
+
+        sys.exit(run_cluster("import", list(inputs), output, options, cluster, force, quiet,
+                             summarise))
     refuse_input_as_output(inputs, [output])
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)

@@ -11,7 +11,10 @@ from typing import Any
 import click
 import orjson
 
-from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors, quiet_option
+from cityweaver.cli.cluster_job import cluster_options, run_cluster
+from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, fail, handle_errors, quiet_option
+from cityweaver.cluster import JobResult
+from cityweaver.cluster.summary import done_records, invalid_buildings, validate_lines
 from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
@@ -63,7 +66,8 @@ def _dumps(report: dict[str, Any]) -> str:
 
 
 @click.command("validate")
-@click.argument("input_", metavar="INPUT", type=click.Path(allow_dash=True))
+@click.argument("inputs", metavar="INPUT", nargs=-1, required=True,
+                type=click.Path(allow_dash=True))
 @click.option("--report", "report_path", default=None, metavar="R.json",
               help="Write the report (val3dity's JSON shape plus BMQI) to this file.")
 @click.option("-o", "--output", default=None, metavar="ANNOTATED",
@@ -78,10 +82,12 @@ def _dumps(report: dict[str, Any]) -> str:
               help="error: exit 1 when a building is invalid; never: exit 0 anyway.")
 @click.option("--min-lod", default=2.0, show_default=True, type=float,
               help="Validate geometries of this LoD and above (1 for LoD1 checks).")
+@cluster_options
 @quiet_option("No summary or warnings on stderr.")
 @handle_errors
-def validate(input_: str, report_path: str | None, output: str | None, tilt_tol: float,
-             protrusion_tol: float, fail_on: str, min_lod: float, quiet: bool) -> None:
+def validate(inputs: tuple[str, ...], report_path: str | None, output: str | None,
+             tilt_tol: float, protrusion_tol: float, fail_on: str, min_lod: float,
+             cluster: str | None, force: bool, quiet: bool) -> None:
     """Validate the LoD2 buildings of INPUT (CityJSON 1.1/2.0, CityJSONSeq, `-`, CityGML).
 
     Every Building / BuildingPart geometry of LoD ≥ 2 gets val3dity's checks (codes 101-405,
@@ -95,8 +101,28 @@ def validate(input_: str, report_path: str | None, output: str | None, tilt_tol:
       cityweaver import x.gml --seq | cityweaver validate - -o annotated.city.jsonl
       cityweaver validate 52350301_bldg_6697_op.gml --tilt-tol 2 --fail-on never
 
+      cityweaver validate plateau_zips/ --cluster local:4 -o checked_job/
+
+    With --cluster, INPUT may be several inputs and -o is a folder: one annotated shard, one
+    report (NAME.report.json) and one record per input, and manifest.json.
+
     Exit codes: 0 all valid, 1 some building invalid, 2 bad input.
     """
+    if cluster:
+        if report_path:
+            fail("--report is per unit with --cluster (OUT_DIR/NAME.report.json)")
+        options = {"tilt_tol": tilt_tol, "protrusion_tol": protrusion_tol, "min_lod": min_lod}
+
+        def summarise(result: JobResult) -> tuple[list[str], bool]:
+            records = done_records(result)
+            invalid = invalid_buildings(records) > 0 and fail_on == "error"
+            return validate_lines(records, result.seconds), invalid
+
+        sys.exit(run_cluster("validate", list(inputs), output, options, cluster, force, quiet,
+                             summarise))
+    if len(inputs) != 1:
+        fail("validate takes one INPUT (several with --cluster)")
+    input_ = inputs[0]
     refuse_input_as_output([input_], [output, report_path])
     start = time.perf_counter()
     stream = open_buildings([input_], lod="all")

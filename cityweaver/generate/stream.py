@@ -118,12 +118,26 @@ class GenerateStream:
         self.summary.elapsed = time.perf_counter() - self.summary.started
 
     def _chunks(self) -> Iterator[tuple[int, list[Feature]]]:
-        """(index, features) in input order; the CRS is checked on the first feature."""
+        """(index, features) in input order; the CRS is checked on the first feature.
+
+        A chunk never spans two input files (the source's ``current_source``), and ``index``
+        counts the chunks of the file, from 0: a file's buildings and seeds are the same
+        whatever other files the run reads, and a cluster job, one file per unit, writes
+        the bytes a single run writes (batched network passes differ in the last bits with
+        the batch's make-up)."""
         chunk: list[Feature] = []
         index = 0
+        source: Any = None
+        checked = False
         for feature in self.source:
-            if not chunk and index == 0:
+            if not checked:
                 self._check_crs()
+                checked = True
+            here = getattr(self.source, "current_source", None)
+            if here != source:
+                if chunk:
+                    yield index, chunk
+                chunk, index, source = [], 0, here
             chunk.append(feature)
             if len(chunk) >= self.options.chunk:
                 yield index, chunk

@@ -75,9 +75,18 @@ class ChainStream:
         self.epsg: int | None = None
         self.metadata: dict[str, Any] = {}
         self.stats: dict[str, Any] = {}
+        self._current: Any = None
+
+    @property
+    def current_source(self) -> str | None:
+        """The input file the last feature came from (a CityGML stream's own document, a
+        CityJSON stream's path): generation starts a new chunk where it changes."""
+        s = self._current
+        return getattr(s, "current_source", None) or getattr(s, "path", None)
 
     def __iter__(self) -> Iterator[Feature]:
         for stream in self.streams:
+            self._current = stream
             for i, feature in enumerate(stream):
                 if i == 0:
                     self._adopt(stream)

@@ -55,8 +55,30 @@ def _zip_sources(path: Path) -> list[GMLSource]:
                       functools.partial(zip_resolver, zf, n)) for n in names]
 
 
+def _zip_member(raw: str) -> GMLSource | None:
+    """``ARCHIVE.zip!MEMBER`` (the name a zip member's source has) as that one member's
+    source, or None when ``raw`` is no such name; a cluster job's unit is one member."""
+    cut = raw.lower().find(".zip!")
+    if cut < 0:
+        return None
+    path, member = Path(raw[:cut + 4]), raw[cut + 5:]
+    if not path.is_file():
+        return None
+    try:
+        zf = zipfile.ZipFile(path)
+        size = zf.getinfo(member).file_size
+    except zipfile.BadZipFile:
+        raise InputError("not a zip archive (or a damaged one)", str(path)) from None
+    except KeyError:
+        raise InputError("no such member in the zip archive", raw) from None
+    return GMLSource(raw, functools.partial(zf.open, member), size,
+                     functools.partial(zip_resolver, zf, member))
+
+
 def documents(inputs: list[str]) -> list[GMLSource]:
     """Files, folders (recursively, ``udx/bldg/*.gml`` when present) and zips → sources.
+
+    ``ARCHIVE.zip!MEMBER`` names one member of a zip (as each zip member's source is named).
 
     Folders are searched by :func:`cityweaver.io.files.folder_files`: their ``.gml`` files
     first (in path order), then the members of their zips, zip by zip.
@@ -65,7 +87,11 @@ def documents(inputs: list[str]) -> list[GMLSource]:
     for raw in inputs:
         p = Path(raw)
         if not p.exists():
-            raise InputError("no such file or folder", raw)
+            member = _zip_member(raw)
+            if member is None:
+                raise InputError("no such file or folder", raw)
+            out.append(member)
+            continue
         if p.is_dir():
             found = folder_files(p, (".gml", ".zip"))
             files = [f for f in found if f.lower().endswith(".gml")]
