@@ -1,15 +1,17 @@
 """Figures for cluster jobs (issue 19): buildings/s of import, validate and generate in one
 process, on a LocalCluster of 1 and of 2 workers, the speed-up, and the cluster's overhead.
 
-    nice python bench/cluster.py                     # the four Matsumoto zips (PLATEAU)
-    nice python bench/cluster.py --zips 2 --nrw 40   # fewer zips, more NRW units for overhead
+    nice python bench/cluster.py               # the first 40 NRW tiles (2,065 buildings)
+    nice python bench/cluster.py --nrw 60      # more
 
 Each command runs as a user runs it (``python -m cityweaver``, wall-clock time, cluster
-start-up included): import on the Matsumoto zips (one unit per zip member), validate and
-generate (the shipped roof model) on the import job's shards. ``--jobs 2`` is generate's own
-multi-process path, for comparison. The per-unit overhead is measured on many small units
-(NRW tiles, import): (cluster wall − start-up − single-process wall) / units, where start-up
-is a job of one tiny unit. Figures, not a timed test; run it on an otherwise idle machine.
+start-up included): import on NRW CityGML tiles (one unit per tile; the four Matsumoto zips
+hold ~9,700 buildings in only four units, too few to spread and too many for a quick
+bench), validate and generate (the shipped roof model) on the import job's shards.
+``--jobs 2`` is generate's own multi-process path, for comparison. The per-unit overhead:
+(local:1 wall − start-up − single-process wall) / units, start-up being a job of one tiny
+unit; against ``--jobs``: (local:2 wall − start-up − ``--jobs 2`` wall) / units. Figures,
+not a timed test; run it on an otherwise idle machine.
 """
 
 from __future__ import annotations
@@ -71,29 +73,31 @@ def bench_command(name: str, args: list[object], tmp: Path, n: int
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--zips", type=int, default=4, help="Matsumoto zips (default 4)")
-    ap.add_argument("--nrw", type=int, default=30, help="NRW tiles for the overhead (30)")
+    ap.add_argument("--nrw", type=int, default=40,
+                    help="NRW tiles, one unit each (40: 2,065 buildings)")
     a = ap.parse_args()
-    zips = sorted((CORPUS / "plateau" / "20202_matsumoto-shi").glob("*.zip"))[:a.zips]
-    nrw = sorted((CORPUS / "citygml-de" / "nrw").glob("*.gml"))[:a.nrw]
-    if not zips:
-        sys.exit("bench/cluster.py: needs ../shared/corpus (the Matsumoto zips)")
+    tiles = sorted((CORPUS / "citygml-de" / "nrw").glob("*.gml"))[:a.nrw]
+    if not tiles:
+        sys.exit("bench/cluster.py: needs ../shared/corpus (citygml-de/nrw)")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     with tempfile.TemporaryDirectory(prefix="cw-bench-cluster-") as t:
         tmp = Path(t)
-        out = [f"cityweaver cluster bench: {os.cpu_count()} cores, "
-               f"{len(zips)} Matsumoto zips (one unit each)"]
         job = tmp / "import_local2"
-        run("import", *zips, "--cluster", "local:2", "-o", job)  # the shards, warm caches
+        run("import", *tiles, "--cluster", "local:2", "-o", job)  # the shards, warm caches
         n = buildings(job)
+        out = [f"cityweaver cluster bench: {os.cpu_count()} cores, {len(tiles)} NRW tiles "
+               f"(one unit each), {n} buildings"]
         run("merge", job, "-o", tmp / "imported.city.json")
         shards = sorted(job.glob("*.city.jsonl"))
         gen: dict[str, float] = {}
-        for name, args in (("import", list(zips)), ("validate", list(shards)),
+        times_import: dict[str, float] = {}
+        for name, args in (("import", list(tiles)), ("validate", list(shards)),
                            ("generate", list(shards))):
             lines, times = bench_command(name, args, tmp, n)
             out += lines
             gen = times
+            if name == "import":
+                times_import = times
         startup = {w: run("import", TINY, "--cluster", f"local:{w}", "-o", tmp / f"tiny{w}")
                    for w in (1, 2)}
         out.append(f"cluster start-up + one tiny unit: local:1 {startup[1]:.1f} s, "
@@ -101,14 +105,9 @@ def main() -> None:
         vs_jobs = (gen["local2"] - startup[2] - gen["jobs2"]) / len(shards)
         out.append(f"generate, local:2 against --jobs 2: {gen['local2'] - gen['jobs2']:+.1f} s "
                    f"in all, {vs_jobs:+.1f} s per unit beyond start-up ({len(shards)} units)")
-        if nrw:
-            t_one = run("import", *nrw, "-o", tmp / "nrw_single.city.jsonl")
-            t_c1 = run("import", *nrw, "--cluster", "local:1", "-o", tmp / "nrw1")
-            per_unit = (t_c1 - startup[1] - t_one) / len(nrw)
-            out.append(f"per-unit overhead (import, {len(nrw)} NRW tiles, "
-                       f"{buildings(tmp / 'nrw1')} buildings): one process {t_one:.1f} s, "
-                       f"local:1 {t_c1:.1f} s → {per_unit * 1000:.0f} ms per unit beyond "
-                       f"start-up")
+        per_unit = (times_import["local1"] - startup[1] - times_import["single"]) / len(tiles)
+        out.append(f"per-unit overhead of the cluster (import, local:1 against one process): "
+                   f"{per_unit * 1000:.0f} ms per unit beyond start-up")
         print("\n".join(out))
 
 

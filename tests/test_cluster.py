@@ -129,6 +129,8 @@ def test_import_on_two_workers_matches_one_process(tmp_path, import_job):
         canonical_text(tmp_path / "single.city.json")
     assert (tmp_path / "merged.city.json").read_bytes() == \
         (tmp_path / "single.city.json").read_bytes()
+    seq = cw("merge", job, "--seq", "-q").stdout
+    assert seq == cw("import", *inputs, "--seq", "-q").stdout
 
 
 def test_generate_on_two_workers_matches_one_process(tmp_path, import_job):

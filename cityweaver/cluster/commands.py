@@ -91,7 +91,7 @@ def import_unit(path: str, shard: Path, options: dict[str, Any]) -> dict[str, An
     extent = Extent(stream)
     write_stream(extent, str(shard), seq=True)
     stats: dict[str, Any] = {k: v for k, v in stream.stats.items()
-             if isinstance(v, (int, float)) and not isinstance(v, bool)}
+                             if isinstance(v, (int, float)) and not isinstance(v, bool)}
     stats["unknown_tags"] = dict(Counter(stream.stats.get("unknown_tags") or {}))
     stats["warning_messages"] = list(stream.stats.get("warning_messages") or [])[:10]
     return {"buildings": int(stats.get("buildings", 0)), "epsg": stream.epsg, "stats": stats,
