@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from cityweaver.cluster import Job, canonical_text
-from cityweaver.cluster.engine import plan
+from cityweaver.cluster.engine import Job, plan
+from cityweaver.cluster.merge import canonical_text
 
 distributed = pytest.importorskip("distributed")
 psutil = pytest.importorskip("psutil")  # a dependency of distributed

@@ -16,10 +16,10 @@ from typing import Any
 import click
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, fail
-from cityweaver.cluster import Job, JobResult, connect, run_job
+from cityweaver.cluster.engine import Job, JobResult, connect, run_job
 from cityweaver.cluster.records import DONE, FAILED
 from cityweaver.cluster.summary import job_lines
-from cityweaver.generate.options import GenerateOptions
+from cityweaver.cluster.tasks import Work
 
 # (result) -> (the command's summary lines, whether the command itself says exit 1)
 Summarise = Callable[[JobResult], tuple[list[str], bool]]
@@ -48,10 +48,10 @@ def out_dir(output: str | None) -> Path:
 
 
 def run_cluster(command: str, inputs: list[str], output: str | None, options: dict[str, Any],
-                address: str, force: bool, quiet: bool, summarise: Summarise,
-                generate: GenerateOptions | None = None) -> int:
+                address: str, force: bool, quiet: bool, summarise: Summarise, work: Work,
+                payload: Any = None) -> int:
     """Run the job, print the command's summary and the job's lines; the exit code."""
-    job = Job(command, list(inputs), out_dir(output), options, generate, force, quiet)
+    job = Job(command, list(inputs), out_dir(output), options, work, payload, force, quiet)
     with connect(address, quiet) as (client, what):
         if not quiet:
             click.echo(f"cityweaver {command}: cluster: {what}", err=True)

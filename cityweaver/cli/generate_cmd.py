@@ -17,8 +17,9 @@ from cityweaver.cli.common import (
     handle_errors,
     quiet_option,
 )
-from cityweaver.cluster import JobResult
-from cityweaver.cluster.summary import done_records, generate_summary
+from cityweaver.cluster.engine import JobResult
+from cityweaver.cluster.generation import generate_summary, generate_work
+from cityweaver.cluster.summary import done_records
 from cityweaver.generate import (
     METHODS,
     GenerateOptions,
@@ -174,4 +175,4 @@ def _generate_cluster(inputs: list[str], output: str | None, options: GenerateOp
         return "\n".join(lines).splitlines(), bool(summary.failed) or fell_back
 
     return run_cluster("generate", inputs, output, hashed, cluster, force, quiet, summarise,
-                       generate=opts)
+                       generate_work, opts)

@@ -10,9 +10,9 @@ import click
 
 from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import Progress, handle_errors, quiet_option
-from cityweaver.cluster import JobResult
-from cityweaver.cluster.commands import job_crs
-from cityweaver.cluster.summary import done_records, import_stats
+from cityweaver.cluster.engine import JobResult
+from cityweaver.cluster.imports import import_stats, import_work, job_crs
+from cityweaver.cluster.summary import done_records
 from cityweaver.cluster.units import unit_sources
 from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.citygml import read_citygml
@@ -97,7 +97,7 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
             return summary_lines(import_stats(records), epsg, result.seconds), False
 
         sys.exit(run_cluster("import", list(inputs), output, options, cluster, force, quiet,
-                             summarise))
+                             summarise, import_work))
     refuse_input_as_output(inputs, [output])
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)

@@ -7,7 +7,7 @@ import sys
 import click
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, handle_errors, quiet_option
-from cityweaver.cluster import merge as merge_job
+from cityweaver.cluster.merge import merge as merge_job
 from cityweaver.io.atomic import refuse_input_as_output
 
 

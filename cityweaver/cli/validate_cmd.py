@@ -13,8 +13,9 @@ import orjson
 
 from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, fail, handle_errors, quiet_option
-from cityweaver.cluster import JobResult
-from cityweaver.cluster.summary import done_records, invalid_buildings, validate_lines
+from cityweaver.cluster.engine import JobResult
+from cityweaver.cluster.summary import done_records
+from cityweaver.cluster.validation import invalid_buildings, validate_lines, validate_work
 from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
@@ -119,7 +120,7 @@ def validate(inputs: tuple[str, ...], report_path: str | None, output: str | Non
             return validate_lines(records, result.seconds), invalid
 
         sys.exit(run_cluster("validate", list(inputs), output, options, cluster, force, quiet,
-                             summarise))
+                             summarise, validate_work))
     if len(inputs) != 1:
         fail("validate takes one INPUT (several with --cluster)")
     input_ = inputs[0]

@@ -39,10 +39,9 @@ from cityweaver.cluster.records import (
     write_json,
 )
 from cityweaver.cluster.storage import INSTALL_HINT, is_url, local_signature, url_signature
-from cityweaver.cluster.tasks import UnitTask, one_line, run_unit
+from cityweaver.cluster.tasks import UnitTask, Work, one_line, run_unit
 from cityweaver.cluster.units import Unit, plan_units
 from cityweaver.errors import InputError
-from cityweaver.generate.options import GenerateOptions
 from cityweaver.io.names import shareable_name
 
 MANIFEST_EVERY = 2.0  # seconds between manifest rewrites while units finish
@@ -56,7 +55,8 @@ class Job:
     inputs: list[str]
     out_dir: Path
     options: dict[str, Any]                 # the output-shaping options (hashed)
-    generate: GenerateOptions | None = None
+    work: Work | None = None                # the command's unit work (imports.import_work ...)
+    payload: Any = None                     # the command's own options object (generate's)
     force: bool = False
     quiet: bool = False
 
@@ -159,7 +159,7 @@ def plan(job: Job) -> tuple[list[Unit], str, list[UnitTask], dict[str, dict[str,
             done[u.name] = record
             continue
         todo.append(UnitTask(job.command, u, str(job.out_dir), job.options, digest, sig,
-                             job.generate, job.quiet))
+                             job.payload, job.quiet))
     return units, digest, todo, done
 
 
@@ -168,6 +168,8 @@ def run_job(job: Job, client: Any, cluster: str = "",
             on_record: Callable[[dict[str, Any]], None] | None = None) -> JobResult:
     """Run every unit of ``job`` not done yet on ``client``; their records, the manifest."""
     distributed = distributed_module()
+    if job.work is None:
+        raise ValueError("a job needs its command's work function to run")
     job.out_dir.mkdir(parents=True, exist_ok=True)
     units, digest, todo, done = plan(job)
     result = JobResult(units, dict(done), sorted(done), cluster=cluster)
@@ -183,7 +185,7 @@ def run_job(job: Job, client: Any, cluster: str = "",
     if not job.quiet:
         log.info(f"cluster: {len(units)} units, {len(done)} done before (skipped), "
                  f"{len(todo)} to run on {cluster}")
-    futures = {client.submit(run_unit, t, key=f"cityweaver-{t.unit.name}-{digest}",
+    futures = {client.submit(run_unit, job.work, t, key=f"cityweaver-{t.unit.name}-{digest}",
                              pure=False): t for t in todo}
     pending = set(futures)
     last_save = last_line = time.perf_counter()

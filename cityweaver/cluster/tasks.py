@@ -1,39 +1,30 @@
-"""The task a worker runs for one unit: :func:`run_unit`, and the worker's model cache.
+"""The task a worker runs for one unit: :func:`run_unit`, around the command's own work.
 
-A task is a :class:`UnitTask` (plain data: it travels to the worker pickled by Dask) and
-returns the unit's record, which it has also written beside the shard. Every failure of the
-unit's own work becomes a failed record with a one-line error naming the file, so one bad
-input fails its unit and no other; the shard of a failed unit is never there (the writer's
-temp file is removed).
-
-The generation method (the roof model, loaded from its checkpoint) is created once per worker
-process and options, in :data:`_METHODS`, not once per unit: a worker that runs 500 units
-loads the model once. A record says whether its unit paid for the load (``model_loaded``).
+A task is a :class:`UnitTask` (plain data: it travels to the worker pickled by Dask) and a
+work function (``imports.import_work``, ``validation.validate_work``,
+``generation.generate_work``: Dask sends it by reference, so the worker imports only the
+command's own modules, and ``cityweaver import`` never loads the generator's). It returns
+the unit's record, which it has also written beside the shard. Every failure of the unit's
+own work becomes a failed record with a one-line error naming the file, so one bad input
+fails its unit and no other; the shard of a failed unit is never there (the writer's temp
+file is removed).
 """
 
 from __future__ import annotations
 
 import os
 import socket
-import threading
 import time
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from cityweaver import __version__, log
-from cityweaver.cluster.commands import generate_unit, import_unit, validate_unit
 from cityweaver.cluster.records import DONE, FAILED, FORMAT, write_json
 from cityweaver.cluster.storage import local_copy
 from cityweaver.cluster.units import Unit
 from cityweaver.errors import InputError
-from cityweaver.generate import methods
-from cityweaver.generate.options import GenerateOptions
-
-COMMANDS = ("import", "validate", "generate")
-
-_METHODS: dict[str, methods.Method] = {}  # options hash -> this worker process's method
-_LOCK = threading.Lock()  # a worker with several threads loads the model once, too
 
 
 @dataclass(frozen=True)
@@ -46,21 +37,12 @@ class UnitTask:
     options: dict[str, Any]          # what the options hash covers (import / validate read it)
     digest: str                      # the options hash
     signature: dict[str, Any]        # the input's size / mtime, for the resume check
-    generate: GenerateOptions | None = None
+    payload: Any = None              # the command's own options object (generate's options)
     quiet: bool = False
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
-def worker_method(task: UnitTask) -> tuple[methods.Method, bool]:
-    """This worker's method for the task's options, and whether this call created it."""
-    assert task.generate is not None
-    with _LOCK:
-        method = _METHODS.get(task.digest)
-        if method is not None:
-            return method, False
-        method = methods.create(task.generate)
-        _METHODS[task.digest] = method
-        return method, True
+# (task, the unit's input as a local path, its shard, its record so far) -> its counts
+Work = Callable[[UnitTask, str, Path, dict[str, Any]], dict[str, Any]]
 
 
 def one_line(error: BaseException) -> str:
@@ -72,7 +54,7 @@ def one_line(error: BaseException) -> str:
     return "; ".join(part.strip() for part in text.splitlines() if part.strip())
 
 
-def run_unit(task: UnitTask) -> dict[str, Any]:
+def run_unit(work: Work, task: UnitTask) -> dict[str, Any]:
     """Run one unit: its shard (atomically), then its record (atomically); the record."""
     log.set_quiet(task.quiet)
     out = Path(task.out_dir)
@@ -85,30 +67,14 @@ def run_unit(task: UnitTask) -> dict[str, Any]:
         "started": started, "model_loaded": False}
     try:
         with local_copy(unit.source) as path:
-            record.update(_work(task, path, out / unit.shard, record))
+            record.update(work(task, path, out / unit.shard, record))
         record["status"], record["error"] = DONE, None
         record["shard_bytes"] = (out / unit.shard).stat().st_size
     except Exception as e:  # noqa: BLE001 - any failure of one unit is that unit's, recorded
         record.update(status=FAILED, error=one_line(e), shard=None, buildings=0)
-    except KeyboardInterrupt:  # a local worker stopping with its client: nothing recorded
-        raise
     record["seconds"] = round(time.perf_counter() - start, 3)
     write_json(out / unit.record, record)
     return record
 
 
-def _work(task: UnitTask, path: str, shard: Path, record: dict[str, Any]) -> dict[str, Any]:
-    """The command's work on one local input."""
-    if task.command == "import":
-        return import_unit(path, shard, task.options)
-    if task.command == "validate":
-        return validate_unit(path, shard, Path(task.out_dir) / task.unit.report, task.options)
-    if task.command == "generate":
-        method, loaded = worker_method(task)
-        record["model_loaded"] = loaded
-        assert task.generate is not None
-        return generate_unit(path, shard, method, task.generate)
-    raise InputError(f"unknown cluster command {task.command!r} (choose {', '.join(COMMANDS)})")
-
-
-__all__ = ["COMMANDS", "UnitTask", "one_line", "run_unit", "worker_method"]
+__all__ = ["UnitTask", "Work", "one_line", "run_unit"]
