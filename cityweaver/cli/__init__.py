@@ -40,6 +40,7 @@ COMMANDS = {
                "Export footprints (GeoPackage, GeoJSON) or meshes (glTF binary, OBJ) for GIS."),
     "view": ("view_cmd:view",
              "Write one self-contained HTML page showing the buildings in 3D."),
+    "merge": ("merge_cmd:merge", "Join the shards of a --cluster job into one CityJSON file."),
 }
 
 # Thread pools: numpy's OpenBLAS starts one thread per core when numpy is imported, which
