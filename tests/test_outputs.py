@@ -363,12 +363,18 @@ def test_a_zip_member_inflating_to_a_huge_text_node_stops_in_one_line(samples, t
         zf.writestr("udx/bldg/" + GML, gml[:at] + "1 " * (6 << 20) + gml[at:])
     assert bomb.stat().st_size < 100_000
     out = tmp_path / "out.city.json"
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    res = _cli("import", str(bomb), "-o", str(out))
+    rss = tmp_path / "rss"
+    # the command's own peak (RUSAGE_CHILDREN would be the largest child the test run had)
+    script = ("import resource, runpy, sys\n"
+              "sys.argv = ['cityweaver', *sys.argv[2:]]\n"
+              "try:\n    runpy.run_module('cityweaver', run_name='__main__')\n"
+              "finally:\n    open(sys.argv_rss, 'w').write(str(resource.getrusage("
+              "resource.RUSAGE_SELF).ru_maxrss))\n").replace("sys.argv_rss", repr(str(rss)))
+    res = subprocess.run([sys.executable, "-c", script, "--", "import", str(bomb), "-o",
+                          str(out)], capture_output=True, text=True, check=False)
     line = _one_error_line(res, "bomb.zip!udx/bldg/" + GML)
     assert "10 MB limit" in line
-    peak_mb = max(before, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
-    assert peak_mb < 400
+    assert int(rss.read_text()) / 1024 < 400  # MB
     assert not out.exists()
     _no_part_files(tmp_path)
 
