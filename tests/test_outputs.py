@@ -364,12 +364,15 @@ def test_a_zip_member_inflating_to_a_huge_text_node_stops_in_one_line(samples, t
     assert bomb.stat().st_size < 100_000
     out = tmp_path / "out.city.json"
     rss = tmp_path / "rss"
-    # the command's own peak (RUSAGE_CHILDREN would be the largest child the test run had)
-    script = ("import resource, runpy, sys\n"
+    # the command's own peak: VmHWM of its address space (ru_maxrss keeps the high-water mark
+    # across fork and exec, so it would report the large pytest process that started it)
+    script = ("import runpy, sys\n"
               "sys.argv = ['cityweaver', *sys.argv[2:]]\n"
               "try:\n    runpy.run_module('cityweaver', run_name='__main__')\n"
-              "finally:\n    open(sys.argv_rss, 'w').write(str(resource.getrusage("
-              "resource.RUSAGE_SELF).ru_maxrss))\n").replace("sys.argv_rss", repr(str(rss)))
+              "finally:\n"
+              "    hwm = [ln.split()[1] for ln in open('/proc/self/status')"
+              " if ln.startswith('VmHWM:')][0]\n"
+              "    open(RSS, 'w').write(hwm)\n").replace("RSS", repr(str(rss)))
     res = subprocess.run([sys.executable, "-c", script, "--", "import", str(bomb), "-o",
                           str(out)], capture_output=True, text=True, check=False)
     line = _one_error_line(res, "bomb.zip!udx/bldg/" + GML)
