@@ -298,6 +298,26 @@ def cached_transformer(src: Any, dst: Any) -> Any:
     return _TRANSFORMERS[key]
 
 
+class PixelCache:
+    """The pixels and data mask of the tiles read last (:func:`read_pixels`), least recently
+    used out: a crop meets a handful of tiles, its neighbours the same ones."""
+
+    def __init__(self) -> None:
+        self._items: collections.OrderedDict[Path, tuple[np.ndarray, np.ndarray | None]] = \
+            collections.OrderedDict()
+
+    def read(self, tile: Tile, size: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """The tile's (rgb, mask), from the cache, keeping at most ``size`` tiles."""
+        if tile.path in self._items:
+            self._items.move_to_end(tile.path)
+            return self._items[tile.path]
+        got = read_pixels(tile)
+        self._items[tile.path] = got
+        while len(self._items) > size:
+            self._items.popitem(last=False)
+        return got
+
+
 class TileSource(Protocol):
     """What a crop reads: the tiles under some points, and their pixels."""
 
@@ -365,8 +385,7 @@ class TileIndex:
         self._groups: dict[str, tuple[Any, list[int], np.ndarray]] = {
             key: (crs, idx, np.array([self.tiles[i].bounds for i in idx]).reshape(-1, 4))
             for key, (crs, idx) in members.items()}
-        self._pixels: collections.OrderedDict[Path, tuple[np.ndarray, np.ndarray | None]] = \
-            collections.OrderedDict()
+        self._pixels = PixelCache()
 
     def __len__(self) -> int:
         return len(self.tiles)
@@ -421,19 +440,13 @@ class TileIndex:
         return rgb, mask, 0, 0
 
     def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
-        if tile.path in self._pixels:
-            self._pixels.move_to_end(tile.path)
-            return self._pixels[tile.path]
-        got = read_pixels(tile)
-        self._pixels[tile.path] = got
-        while len(self._pixels) > self.cache_size:
-            self._pixels.popitem(last=False)
-        return got
+        return self._pixels.read(tile, self.cache_size)
 
 
 __all__ = [
     "IMAGE_SUFFIXES",
     "MESH_CRS",
+    "PixelCache",
     "Tile",
     "TileIndex",
     "TileSource",

@@ -16,7 +16,6 @@ pyramid, with RGBA PNGs whose alpha is 0 where the source had no pixel.
 
 from __future__ import annotations
 
-import collections
 import contextlib
 import math
 import os
@@ -33,12 +32,12 @@ from cityweaver import log
 from cityweaver.errors import InputError
 from cityweaver.imagery.crop import sample_points
 from cityweaver.imagery.tiles import (
+    PixelCache,
     Tile,
     TileSource,
     cached_transformer,
     image_size,
     parse_crs,
-    read_pixels,
 )
 
 WEB_MERCATOR = 3857
@@ -156,8 +155,7 @@ class XYZTiles:
         self.levels = levels
         self._files = {(x, y): p for x, y, p in _tiles_of(self.root / str(self.zoom))}
         self._tiles: dict[tuple[int, int], Tile | None] = {}
-        self._pixels: collections.OrderedDict[Path, tuple[np.ndarray, np.ndarray | None]] = \
-            collections.OrderedDict()
+        self._pixels = PixelCache()
 
     @property
     def level(self) -> int:
@@ -222,14 +220,7 @@ class XYZTiles:
         return rgb, mask, 0, 0
 
     def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
-        if tile.path in self._pixels:
-            self._pixels.move_to_end(tile.path)
-            return self._pixels[tile.path]
-        got = read_pixels(tile)
-        self._pixels[tile.path] = got
-        while len(self._pixels) > self.cache_size:
-            self._pixels.popitem(last=False)
-        return got
+        return self._pixels.read(tile, self.cache_size)
 
 
 def source_bounds(source: TileSource, crs: Any) -> tuple[float, float, float, float]:
