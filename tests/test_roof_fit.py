@@ -77,39 +77,49 @@ def test_otsu_splits_two_levels_and_not_one():
     assert otsu(np.full(100, 3.0)) is None
 
 
-def test_oracle_on_real_nrw_ground_truth(corpus):
-    """The representation's ceiling on a real NRW tile: fitted to each ground truth's own
-    height map, the best structure's height RMSE is small, and its kind agrees with the AdV
-    roofType the tile carries for nearly every flat and gable roof."""
+NRW_TILE = "citygml-de/nrw/LoD2_32_280_5657_1_NW.gml"
+
+
+def _nrw_height_maps(corpus, size: int):
+    """(object, its LoD2 mesh, footprint, grid points, footprint mask, ground-truth height map
+    at ``size`` x ``size``) of every LoD2 object of the NRW tile with a footprint of 10 m² or
+    more."""
+    from cityweaver.geometry.footprint import footprint
     from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
-    from cityweaver.geometry.roof_types import adv_class
     from cityweaver.io.inputs import open_buildings
 
-    path = corpus / "citygml-de" / "nrw" / "LoD2_32_280_5657_1_NW.gml"
-    rmse, agree = [], []
-    for feature in open_buildings([path]):
+    for feature in open_buildings([corpus / NRW_TILE]):
         for obj in feature.city_objects.values():
             gi = pick_geometry(obj, 2)
             if gi is None:
                 continue
             mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
-            from cityweaver.geometry.footprint import footprint
-
             fp = footprint(mesh)
             if fp.is_empty or fp.area < 10:
                 continue
             win = window_of(fp)
             tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
             z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
-                                win.side / 64, 64)
-            xy, mask = _grid(fp, 64)
-            fits = fit_roofs(fp, xy, mask, z)
-            if not fits:
-                continue
-            rmse.append(fits[0].rmse)
-            cls = adv_class((obj.get("attributes") or {}).get("roofType"))
-            if cls in ("flat", "gable"):
-                agree.append(fits[0].kind == cls or (cls == "flat") != is_pitched(mesh))
+                                win.side / size, size)
+            xy, mask = _grid(fp, size)
+            yield obj, mesh, fp, xy, mask, z
+
+
+def test_oracle_on_real_nrw_ground_truth(corpus):
+    """The representation's ceiling on a real NRW tile: fitted to each ground truth's own
+    height map, the best structure's height RMSE is small, and its kind agrees with the AdV
+    roofType the tile carries for nearly every flat and gable roof."""
+    from cityweaver.geometry.roof_types import adv_class
+
+    rmse, agree = [], []
+    for obj, mesh, fp, xy, mask, z in _nrw_height_maps(corpus, 64):
+        fits = fit_roofs(fp, xy, mask, z)
+        if not fits:
+            continue
+        rmse.append(fits[0].rmse)
+        cls = adv_class((obj.get("attributes") or {}).get("roofType"))
+        if cls in ("flat", "gable"):
+            agree.append(fits[0].kind == cls or (cls == "flat") != is_pitched(mesh))
     assert len(rmse) > 50
     assert np.median(rmse) < 0.1
     assert np.mean(agree) > 0.9
@@ -148,38 +158,23 @@ def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus):
     """The generator fits a two-level shape only where its likelihood term can still reach the
     candidates (ranked_fits): on real NRW ground-truth height maps, under many random model
     predictions, its best candidates and their order are those of fitting every structure."""
+    from itertools import islice
+
     from cityweaver.generate.roofs import rank, ranked_fits
-    from cityweaver.geometry.footprint import footprint
-    from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
     from cityweaver.geometry.roof_primitives import KINDS
-    from cityweaver.io.inputs import open_buildings
 
     rng = np.random.default_rng(7)
-    path = corpus / "citygml-de" / "nrw" / "LoD2_32_280_5657_1_NW.gml"
     checked = pruned = 0
-    for feature in open_buildings([path]):
-        for obj in feature.city_objects.values():
-            gi = pick_geometry(obj, 2)
-            if gi is None or checked >= 40:
-                continue
-            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
-            fp = footprint(mesh)
-            if fp.is_empty or fp.area < 10:
-                continue
-            win = window_of(fp)
-            tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
-            z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
-                                win.side / 48, 48)
-            xy, mask = _grid(fp, 48)
-            for _ in range(3):
-                pred = {"kind": rng.dirichlet(np.full(len(KINDS), 0.3)),
-                        "axis": rng.dirichlet([0.5, 0.5]), "levels": rng.dirichlet([0.5, 0.5])}
-                every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred))
-                some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4),
-                              key=lambda f: rank(f, pred))
-                assert [f.name for f in some[:4]] == [f.name for f in every[:4]]
-                assert [f.rmse for f in some[:4]] == pytest.approx([f.rmse for f in every[:4]])
-                pruned += len(every) - len(some)
-            checked += 1
+    for _obj, _mesh, fp, xy, mask, z in islice(_nrw_height_maps(corpus, 48), 40):
+        for _ in range(3):
+            pred = {"kind": rng.dirichlet(np.full(len(KINDS), 0.3)),
+                    "axis": rng.dirichlet([0.5, 0.5]), "levels": rng.dirichlet([0.5, 0.5])}
+            every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred))
+            some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4),
+                          key=lambda f: rank(f, pred))
+            assert [f.name for f in some[:4]] == [f.name for f in every[:4]]
+            assert [f.rmse for f in some[:4]] == pytest.approx([f.rmse for f in every[:4]])
+            pruned += len(every) - len(some)
+        checked += 1
     assert checked == 40
     assert pruned > 0  # the bound does cut work on real roofs
