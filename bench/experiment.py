@@ -274,6 +274,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--jobs", type=int, default=1,
                    help="generate calls run in parallel (one CPU thread each)")
     p.add_argument("--no-render", action="store_true", help="skip the ortho tiles")
+    p.add_argument("--tiles-from", type=Path, default=None, metavar="OUT",
+                   help="use the tiles-train / tiles-unseen folders an earlier run with the "
+                        "same areas, --gsd and --seed wrote to OUT instead of rendering again")
     p.add_argument("--no-figures", action="store_true")
     return p.parse_args(argv)
 
@@ -374,7 +377,11 @@ def main(argv: list[str] | None = None) -> int:
                      for m in wanted)
         if args.no_render or not needed:
             continue
-        tiles[style], note = render_tiles(areas, out, style, args.seed, args.gsd)
+        earlier = args.tiles_from / f"tiles-{style}" if args.tiles_from else None
+        if earlier is not None and earlier.is_dir():
+            tiles[style], note = earlier, f"{style} style: the tiles of {_rel(earlier)}"
+        else:
+            tiles[style], note = render_tiles(areas, out, style, args.seed, args.gsd)
         notes.append(f"images: {note}")
         log(note)
     notes.append(budget_note(args))

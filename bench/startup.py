@@ -9,7 +9,9 @@ of them alike; the figure is the best of ``--runs`` CPU times (user + sys of the
 
 - ``python -c pass`` and ``python -S -c pass``: the interpreter alone, with and without
   ``site`` (site-packages' ``.pth`` files; an editable install adds its import finder there),
-  the floor under every figure;
+  the floor under every figure; ``python -c "import numpy, shapely, click"`` (one BLAS
+  thread, as the commands run): the libraries that validate cannot do without, the floor
+  under its figure;
 - ``cityweaver --version`` (target ≤ 0.06 s), ``cityweaver --help``;
 - ``cityweaver validate ONE --report R -q --fail-on never`` on a one-building CityJSON file
   written from ``data/samples/osaka_51357382.city.json`` (target ≤ 0.15 s; the same run that
@@ -39,6 +41,8 @@ from cityweaver.io.inputs import open_buildings
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT / "data" / "samples"
+FLOOR = ("import os; os.environ.setdefault('OPENBLAS_NUM_THREADS', '1'); "
+         "import numpy, shapely, click")
 TARGETS = {"cityweaver --version": 0.06, "validate (one building)": 0.15}
 
 
@@ -65,6 +69,7 @@ def commands(tmp: Path) -> dict[str, list[str]]:
     return {
         "python -c pass": [sys.executable, "-c", "pass"],
         "python -S -c pass": [sys.executable, "-S", "-c", "pass"],
+        "import numpy, shapely, click": [sys.executable, "-c", FLOOR],
         "cityweaver --version": [*cw, "--version"],
         "cityweaver --help": [*cw, "--help"],
         "validate (one building)": [*cw, "validate", str(one), "--report",
@@ -100,7 +105,8 @@ def main() -> int:
         best, med = min(xs), statistics.median(xs)
         target = TARGETS.get(name)
         vs = f"  target {target:.2f} s: {best / target:.2f} x" if target else ""
-        above = "" if name.startswith("python") else f"  (+{best - floor:.3f} over python -c pass)"
+        above = ("" if name.startswith(("python", "import")) else
+                 f"  (+{best - floor:.3f} over python -c pass)")
         sys.stdout.write(f"{name:<{width}}  {best:.3f} s ({med:.3f}){vs}{above}\n")
         rows.append({"command": name, "best": best, "median": med, "runs": xs,
                      "target": target})

@@ -147,3 +147,48 @@ def test_roof_model_on_a_real_nrw_tile_beats_lod1_on_pitched_roofs(corpus, tmp_p
                         for p in (False, True)}
     assert rmse["model"][True] < 0.6 * rmse["lod1"][True]
     assert rmse["model"][False] <= rmse["lod1"][False] + 0.02
+
+
+def _model_with_choice(tmp_path, choice) -> str:
+    """A copy of the shipped roof model whose config.json sets ``choice``."""
+    import shutil
+
+    folder = tmp_path / "model"
+    shutil.copytree(DEFAULT_ROOF_MODEL, folder)
+    cfg = json.loads((folder / "config.json").read_text())
+    cfg["choice"] = choice
+    (folder / "config.json").write_text(json.dumps(cfg))
+    return str(folder)
+
+
+def test_the_models_choice_decides_flat_against_pitched(samples, tmp_path):
+    """config.json's ``choice.flat_above`` hands the flat/pitched call to the kind head: at 0
+    every roof is flat (p(flat) > 0 here); at 1 a roof is flat only where no pitched structure
+    fits the footprint at all, so no more are flat than by default (a real Osaka mesh, no
+    image). The choice is recorded in the output's cw_model, and every solid stays valid."""
+    flat = {}
+    for flat_above in (None, 0.0, 1.0):
+        out = tmp_path / f"out{flat_above}.city.json"
+        choice = {} if flat_above is None else {"flat_above": flat_above}
+        model = _model_with_choice(tmp_path / str(flat_above), choice)
+        res = _run(["generate", str(samples / "52350301_bldg_6697_op.gml"), "--model", model,
+                    "-o", str(out)])
+        assert res.exit_code == 0, res.output
+        doc = json.loads(out.read_text())
+        assert doc["metadata"]["cw_model"]["choice"] == {"likelihood_weight": 0.1, **choice}
+        kinds = [a["cw_roof_type"] for o in doc["CityObjects"].values()
+                 if (a := o["attributes"]).get("cw_method") == "model"]
+        assert len(kinds) > 50
+        flat[flat_above] = kinds.count("flat")
+        for feature in open_buildings([out]):
+            assert validate_feature(feature).errors == []
+    assert flat[1.0] <= flat[None] < flat[0.0] == len(kinds)
+
+
+def test_a_bad_choice_in_the_model_config_is_a_one_line_error(samples, tmp_path):
+    model = _model_with_choice(tmp_path, {"flat_above": 1.5})
+    res = _run(["generate", str(samples / SAMPLE), "--method", "model", "--model", model,
+                "-o", str(tmp_path / "out.city.json")])
+    assert res.exit_code == 2
+    assert "choice.flat_above 1.5 is not in [0, 1]" in res.output
+    assert not (tmp_path / "out.city.json").exists()

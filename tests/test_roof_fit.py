@@ -154,26 +154,33 @@ def test_all_shapes_at_once_match_one_least_squares_each(seed, top):
         assert errs[k] == pytest.approx(float(np.sqrt(np.mean(resid**2))), abs=1e-8)
 
 
-def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus):
+@pytest.mark.parametrize("gate", [None, 0.5])
+def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus, gate):
     """The generator fits a two-level shape only where its likelihood term can still reach the
     candidates (ranked_fits): on real NRW ground-truth height maps, under many random model
-    predictions, its best candidates and their order are those of fitting every structure."""
+    predictions, its best candidates and their order are those of fitting every structure.
+    With the kind head deciding flat against pitched (``flat_above``), the first candidate is of
+    the class the head chose wherever a structure of that class fits."""
     from itertools import islice
 
-    from cityweaver.generate.roofs import rank, ranked_fits
+    from cityweaver.generate.roofs import RoofChoice, rank, ranked_fits
     from cityweaver.geometry.roof_primitives import KINDS
 
+    choice = RoofChoice(flat_above=gate)
     rng = np.random.default_rng(7)
     checked = pruned = 0
     for _obj, _mesh, fp, xy, mask, z in islice(_nrw_height_maps(corpus, 48), 40):
         for _ in range(3):
             pred = {"kind": rng.dirichlet(np.full(len(KINDS), 0.3)),
                     "axis": rng.dirichlet([0.5, 0.5]), "levels": rng.dirichlet([0.5, 0.5])}
-            every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred))
-            some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4),
-                          key=lambda f: rank(f, pred))
+            every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred, choice))
+            some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4, choice),
+                          key=lambda f: rank(f, pred, choice))
             assert [f.name for f in some[:4]] == [f.name for f in every[:4]]
             assert [f.rmse for f in some[:4]] == pytest.approx([f.rmse for f in every[:4]])
+            head_flat = pred["kind"][KINDS.index("flat")] > (gate or 0)
+            if gate is not None and any((f.kind == "flat") == head_flat for f in every):
+                assert (some[0].kind == "flat") == head_flat
             pruned += len(every) - len(some)
         checked += 1
     assert checked == 40

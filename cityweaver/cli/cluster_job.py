@@ -11,18 +11,18 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, EXIT_USAGE, fail
-from cityweaver.cluster.engine import Job, JobResult, connect, run_job
-from cityweaver.cluster.records import DONE, FAILED
-from cityweaver.cluster.summary import job_lines
-from cityweaver.cluster.tasks import Work
+
+if TYPE_CHECKING:  # the cluster package loads only with --cluster (start-up of every command)
+    from cityweaver.cluster.engine import JobResult
+    from cityweaver.cluster.tasks import Work
 
 # (result) -> (the command's summary lines, whether the command itself says exit 1)
-Summarise = Callable[[JobResult], tuple[list[str], bool]]
+Summarise = Callable[["JobResult"], tuple[list[str], bool]]
 
 
 def cluster_options(func: Callable[..., Any]) -> Callable[..., Any]:
@@ -51,6 +51,10 @@ def run_cluster(command: str, inputs: list[str], output: str | None, options: di
                 address: str, force: bool, quiet: bool, summarise: Summarise, work: Work,
                 payload: Any = None) -> int:
     """Run the job, print the command's summary and the job's lines; the exit code."""
+    from cityweaver.cluster.engine import Job, connect, run_job
+    from cityweaver.cluster.records import DONE, FAILED
+    from cityweaver.cluster.summary import job_lines
+
     job = Job(command, list(inputs), out_dir(output), options, work, payload, force, quiet)
     with connect(address, quiet) as (client, what):
         if not quiet:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 import click
 
@@ -17,9 +18,6 @@ from cityweaver.cli.common import (
     handle_errors,
     quiet_option,
 )
-from cityweaver.cluster.engine import JobResult
-from cityweaver.cluster.generation import generate_summary, generate_work
-from cityweaver.cluster.summary import done_records
 from cityweaver.generate import (
     METHODS,
     GenerateOptions,
@@ -32,6 +30,9 @@ from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.cityjson import write_stream
 from cityweaver.io.inputs import open_buildings
 from cityweaver.model.kinds import method_of_model
+
+if TYPE_CHECKING:
+    from cityweaver.cluster.engine import JobResult
 
 
 @click.command("generate")
@@ -161,7 +162,11 @@ def _generate_cluster(inputs: list[str], output: str | None, options: GenerateOp
                       model_path: str | None, cluster: str, force: bool, quiet: bool) -> int:
     """generate --cluster: the method is set up here once, to fail (or fall back to the
     procedural baseline) before any unit runs, and to put its model's hash into the job's
-    options hash; each worker then sets up its own copy once."""
+    options hash; each worker then sets up its own copy once. (The cluster package is
+    imported here only: start-up.)"""
+    from cityweaver.cluster.generation import generate_summary, generate_work
+    from cityweaver.cluster.summary import done_records
+
     opts = replace(options, method=chosen, jobs=1, images=str(images) if images else None,
                    model=str(model_path) if model_path else None)
     fell_back = False

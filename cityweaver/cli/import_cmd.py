@@ -4,19 +4,18 @@ from __future__ import annotations
 
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import Progress, handle_errors, quiet_option
-from cityweaver.cluster.engine import JobResult
-from cityweaver.cluster.imports import import_stats, import_work, job_crs
-from cityweaver.cluster.summary import done_records
-from cityweaver.cluster.units import unit_sources
 from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson import write_stream
+
+if TYPE_CHECKING:
+    from cityweaver.cluster.engine import JobResult
 
 
 def summary_lines(stats: dict[str, Any], epsg: int | None, seconds: float) -> list[str]:
@@ -87,17 +86,8 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
     (a file or a zip member), and manifest.json; a rerun skips the units already done.
     """
     if cluster:
-        # --crs auto: the zone of the first building, for every unit (as one process does)
-        options = {"lod": lod, "crs": job_crs(unit_sources(list(inputs)), crs, crs_override),
-                   "crs_override": crs_override}
-
-        def summarise(result: JobResult) -> tuple[list[str], bool]:
-            records = done_records(result)
-            epsg = next((r.get("epsg") for r in records if r.get("epsg")), None)
-            return summary_lines(import_stats(records), epsg, result.seconds), False
-
-        sys.exit(run_cluster("import", list(inputs), output, options, cluster, force, quiet,
-                             summarise, import_work))
+        sys.exit(_import_cluster(list(inputs), output, lod, crs, crs_override, cluster, force,
+                                 quiet))
     refuse_input_as_output(inputs, [output])
     start = time.perf_counter()
     stream = read_citygml(list(inputs), lod=lod, crs=crs, crs_override=crs_override)
@@ -106,3 +96,23 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
         for line in summary_lines(stream.stats, stream.epsg, time.perf_counter() - start):
             click.echo(f"cityweaver import: {line}", err=True)
     sys.stdout.flush()
+
+
+def _import_cluster(inputs: list[str], output: str | None, lod: str, crs: str,
+                    crs_override: str | None, cluster: str, force: bool, quiet: bool) -> int:
+    """import --cluster (the cluster package is imported here only: start-up)."""
+    from cityweaver.cluster.imports import import_stats, import_work, job_crs
+    from cityweaver.cluster.summary import done_records
+    from cityweaver.cluster.units import unit_sources
+
+    # --crs auto: the zone of the first building, for every unit (as one process does)
+    options = {"lod": lod, "crs": job_crs(unit_sources(inputs), crs, crs_override),
+               "crs_override": crs_override}
+
+    def summarise(result: JobResult) -> tuple[list[str], bool]:
+        records = done_records(result)
+        epsg = next((r.get("epsg") for r in records if r.get("epsg")), None)
+        return summary_lines(import_stats(records), epsg, result.seconds), False
+
+    return run_cluster("import", inputs, output, options, cluster, force, quiet, summarise,
+                       import_work)

@@ -6,16 +6,13 @@ import json
 import sys
 import time
 from collections import Counter
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 import orjson
 
 from cityweaver.cli.cluster_job import cluster_options, run_cluster
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, fail, handle_errors, quiet_option
-from cityweaver.cluster.engine import JobResult
-from cityweaver.cluster.summary import done_records
-from cityweaver.cluster.validation import invalid_buildings, validate_lines, validate_work
 from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
 from cityweaver.io.inputs import open_buildings
@@ -24,6 +21,9 @@ from cityweaver.io.names import shareable_name
 from cityweaver.quality import bmqi
 from cityweaver.quality.annotate import annotate_feature
 from cityweaver.quality.validate import build_report, parameters, validate_stream
+
+if TYPE_CHECKING:
+    from cityweaver.cluster.engine import JobResult
 
 
 def summary_lines(report: dict[str, Any], seconds: float, worst: int = 5) -> list[str]:
@@ -113,14 +113,8 @@ def validate(inputs: tuple[str, ...], report_path: str | None, output: str | Non
         if report_path:
             fail("--report is per unit with --cluster (OUT_DIR/NAME.report.json)")
         options = {"tilt_tol": tilt_tol, "protrusion_tol": protrusion_tol, "min_lod": min_lod}
-
-        def summarise(result: JobResult) -> tuple[list[str], bool]:
-            records = done_records(result)
-            invalid = invalid_buildings(records) > 0 and fail_on == "error"
-            return validate_lines(records, result.seconds), invalid
-
-        sys.exit(run_cluster("validate", list(inputs), output, options, cluster, force, quiet,
-                             summarise, validate_work))
+        sys.exit(_validate_cluster(list(inputs), output, options, fail_on, cluster, force,
+                                   quiet))
     if len(inputs) != 1:
         fail("validate takes one INPUT (several with --cluster)")
     input_ = inputs[0]
@@ -163,3 +157,18 @@ def validate(inputs: tuple[str, ...], report_path: str | None, output: str | Non
     sys.stdout.flush()
     invalid = not report["validity"]
     sys.exit(EXIT_INVALID if invalid and fail_on == "error" else EXIT_OK)
+
+
+def _validate_cluster(inputs: list[str], output: str | None, options: dict[str, Any],
+                      fail_on: str, cluster: str, force: bool, quiet: bool) -> int:
+    """validate --cluster (the cluster package is imported here only: start-up)."""
+    from cityweaver.cluster.summary import done_records
+    from cityweaver.cluster.validation import invalid_buildings, validate_lines, validate_work
+
+    def summarise(result: JobResult) -> tuple[list[str], bool]:
+        records = done_records(result)
+        invalid = invalid_buildings(records) > 0 and fail_on == "error"
+        return validate_lines(records, result.seconds), invalid
+
+    return run_cluster("validate", inputs, output, options, cluster, force, quiet, summarise,
+                       validate_work)

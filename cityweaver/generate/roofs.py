@@ -7,9 +7,11 @@ building a predicted height map and its roof-kind, ridge-axis and level probabil
 roof structure (:func:`~cityweaver.geometry.roof_fit.fit_roofs`) is fitted to the predicted
 heights and ranked by
 
-    RMSE to the predicted map (m) + ``LIKELIHOOD_WEIGHT`` × -log p(kind, axis, levels)
+    RMSE to the predicted map (m) + weight × -log p(kind, axis, levels)
 
-so the ranking is what the image says, not what a validity score can see. The best
+so the ranking is what the image says, not what a validity score can see. The weight, and
+whether the kind head alone decides flat against pitched (the fits then rank within that
+class), are the model's :class:`RoofChoice`, calibrated on its training areas. The best
 ``candidates`` are built (:func:`~cityweaver.geometry.roof_solid.solid_from_cells`) and scored
 with BMQI and the LoD2.0 validator, in rank order; the first with no validator error and BMQI
 >= ``bmqi_threshold`` is kept, else the best-ranked valid one. When none is valid, the building
@@ -22,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +50,46 @@ from cityweaver.model.roofnet import load_roofnet, model_identity
 
 LIKELIHOOD_WEIGHT = 0.1  # metres of height-map RMSE per nat of the model's roof probabilities
 MIN_EAVE = 0.5           # metres: generated eaves stay at least this high above the ground
+OTHER_CLASS = 1000.0     # rank added to a fit of the class the kind head did not choose
+
+
+@dataclass(frozen=True)
+class RoofChoice:
+    """How the fitted roofs are ranked, as the model's ``config.json`` sets it (``"choice"``;
+    models without one get the defaults).
+
+    ``flat_above``: where set, the kind head alone decides flat against pitched — flat where
+    p(flat) is above this — and the fits of the other class rank behind every fit of the
+    chosen one: they are tried only where no solid of the chosen class is valid.
+    Why: the head's flat/pitched call is more often right than the fits' (on the training
+    areas' shards), and the fits then do what they are good at, the shape within the class.
+    """
+
+    likelihood_weight: float = LIKELIHOOD_WEIGHT
+    flat_above: float | None = None
+
+    @classmethod
+    def of(cls, config: dict[str, Any]) -> RoofChoice:
+        raw = config.get("choice") or {}
+        if not isinstance(raw, dict):
+            raise ValueError("config.json: \"choice\" is not an object")
+        weight = float(raw.get("likelihood_weight", LIKELIHOOD_WEIGHT))
+        flat_above = raw.get("flat_above")
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"config.json: choice.likelihood_weight {weight} is not >= 0")
+        if flat_above is not None and not 0.0 <= float(flat_above) <= 1.0:
+            raise ValueError(f"config.json: choice.flat_above {flat_above} is not in [0, 1]")
+        return cls(weight, None if flat_above is None else float(flat_above))
+
+    def class_penalty(self, kind: str, pred: dict[str, Any]) -> float:
+        """OTHER_CLASS for a fit whose flat/pitched class the kind head did not choose."""
+        if self.flat_above is None:
+            return 0.0
+        head_flat = float(pred["kind"][KINDS.index("flat")]) > self.flat_above
+        return 0.0 if (kind == "flat") == head_flat else OTHER_CLASS
+
+
+DEFAULT_CHOICE = RoofChoice()
 
 
 class RoofMethod(Method):
@@ -65,6 +107,7 @@ class RoofMethod(Method):
                                    "and `cityweaver train`, or use --method procedural)")
         try:
             self.net, self.config = load_roofnet(path)
+            self.choice = RoofChoice.of(self.config)
         except Exception as e:
             raise ModelUnavailable(f"not a cityweaver roof model: {e}") from e
         self.identity = model_identity(path)
@@ -86,7 +129,10 @@ class RoofMethod(Method):
         return out
 
     def metadata(self) -> dict[str, Any]:
-        return {"cw_model": self.identity}
+        choice = {"likelihood_weight": self.choice.likelihood_weight}
+        if self.choice.flat_above is not None:
+            choice["flat_above"] = self.choice.flat_above
+        return {"cw_model": {**self.identity, "choice": choice}}
 
     def summary_lines(self, counters: dict[str, float]) -> list[str]:
         kinds = {k[5:]: int(v) for k, v in counters.items() if k.startswith("roof:")}
@@ -155,10 +201,13 @@ class RoofMethod(Method):
         _, ground, height = b.usable()
         z = pred["height"] * height + ground
         top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
-        fits = ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates)
-        ranked = sorted(fits, key=lambda f: rank(f, pred))
+        fits = ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates,
+                           self.choice)
+        ranked = sorted(fits, key=lambda f: rank(f, pred, self.choice))
         best: Outcome | None = None
         for k, fit in enumerate(ranked[:self.options.candidates], start=1):
+            if best is not None and self.choice.class_penalty(fit.kind, pred):
+                break  # a valid roof of the class the head chose beats any of the other
             shell = build_roof(fp, ground, fit)
             if shell is None:
                 continue
@@ -190,10 +239,19 @@ class RoofMethod(Method):
                                   roof_type="flat", extra={"cw_roof_levels": 1}))
 
 
-def rank(fit: RoofFit, pred: dict[str, Any]) -> float:
+def rank(fit: RoofFit, pred: dict[str, Any], choice: RoofChoice = DEFAULT_CHOICE) -> float:
     """A fit's rank: RMSE to the predicted heights plus the weighted -log probability of its
-    kind, ridge axis (ridged kinds only) and levels under the model."""
-    return fit.rmse + LIKELIHOOD_WEIGHT * nll(fit.kind, fit.two_level, fit.across, pred)
+    kind, ridge axis (ridged kinds only) and levels under the model (plus
+    :meth:`RoofChoice.class_penalty`)."""
+    return fit.rmse + bound(fit.kind, fit.two_level, fit.across, pred, choice)
+
+
+def bound(kind: str, two_level: bool, across: bool, pred: dict[str, Any],
+          choice: RoofChoice) -> float:
+    """The part of :func:`rank` that does not depend on the fit's RMSE: a lower bound of the
+    rank of any fit of this structure."""
+    return (choice.likelihood_weight * nll(kind, two_level, across, pred)
+            + choice.class_penalty(kind, pred))
 
 
 def nll(kind: str, two_level: bool, across: bool, pred: dict[str, Any]) -> float:
@@ -206,25 +264,25 @@ def nll(kind: str, two_level: bool, across: bool, pred: dict[str, Any]) -> float
 
 
 def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: float | None,
-                pred: dict[str, Any], candidates: int) -> list[RoofFit]:
+                pred: dict[str, Any], candidates: int,
+                choice: RoofChoice = DEFAULT_CHOICE) -> list[RoofFit]:
     """The fits of :func:`fit_roofs` that can reach the best ``candidates`` by :func:`rank`,
     in :func:`fit_roofs` order.
 
-    A fit's rank is at least its likelihood term (its RMSE is not negative), so once the
-    one-level fits are known, a two-level shape whose likelihood term alone exceeds the
+    A fit's rank is at least its :func:`bound` (its RMSE is not negative), so once the
+    one-level fits are known, a two-level shape whose bound alone exceeds the
     ``candidates``-th best rank cannot be among the candidates and is not fitted: the same
     candidates in the same order as fitting everything, at a fraction of the cost where the
     model calls the roof one-level (most buildings).
     """
     fitter = RoofFitter(fp, xy, mask, z, top=top)
     one = fitter.one_level()
-    ranks = sorted(rank(f, pred) for f in one)
+    ranks = sorted(rank(f, pred, choice) for f in one)
     cutoff = ranks[candidates - 1] if len(ranks) >= candidates else math.inf
 
     def keep(name: str) -> bool:
         kind, _, rest = name.partition("-")
-        bound = LIKELIHOOD_WEIGHT * nll(kind, True, rest.startswith("short"), pred)
-        return bound <= cutoff
+        return bound(kind, True, rest.startswith("short"), pred, choice) <= cutoff
 
     two = fitter.two_levels(keep)
     return sorted(one + two, key=RoofFit.score)
@@ -240,4 +298,5 @@ def build_roof(footprint: Any, ground: float, fit: RoofFit) -> Shell | None:
         return None
 
 
-__all__ = ["RoofMethod", "build_roof", "nll", "rank", "ranked_fits"]
+__all__ = ["DEFAULT_CHOICE", "RoofChoice", "RoofMethod", "bound", "build_roof", "nll", "rank",
+           "ranked_fits"]

@@ -43,6 +43,7 @@ from cityweaver.geometry.surfaces import (
     flatten_geometries,
 )
 from cityweaver.geometry.triangulate import cross, triangulate_rings
+from cityweaver.io.arrays import sorted_unique
 
 SNAP_TOLERANCE = 0.001
 CLASSIFY = {
@@ -291,7 +292,7 @@ def mesh_from_surfaces(ss: SurfaceSet, vertices: np.ndarray, snap: float = SNAP_
                        group: np.ndarray | None = None) -> BuildingMesh:
     """Mesh of an already flattened SurfaceSet (indices into ``vertices``)."""
     vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    used = np.unique(ss.ring_verts) if len(ss.ring_verts) else np.zeros(0, np.int64)
+    used = sorted_unique(ss.ring_verts) if len(ss.ring_verts) else np.zeros(0, np.int64)
     mesh_v, remap = snap_points(vertices, used, snap)
     clean = clean_rings(ss, remap)
     faces, fpoly = triangulate_rings(mesh_v, clean.ring_verts, clean.ring_len, clean.ring_poly,

@@ -47,6 +47,7 @@ from cityweaver.geometry.tjunctions import (
     split_rings,
 )
 from cityweaver.geometry.triangulate import newell_normals
+from cityweaver.io.arrays import sorted_unique
 
 # T_JUNCTION_TOL (m): a vertex this close to an unpaired edge, and at least this far from its
 # ends, lies on it. val3dity's snap tolerance: inserting such a vertex moves the polygon by no
@@ -85,7 +86,7 @@ def t_junction_splits(points: np.ndarray, edges: np.ndarray, tol: float = T_JUNC
     :mod:`cityweaver.geometry.tjunctions`). Only such vertices count: a T-junction leaves
     both sides unpaired."""
     open_e = unpaired_edges(edges)
-    return edge_splits(points, open_e, np.unique(open_e), tol)
+    return edge_splits(points, open_e, sorted_unique(open_e), tol)
 
 
 def split_t_junctions(points: np.ndarray, polygons: list[Polygon], tol: float = T_JUNCTION_TOL,
@@ -96,7 +97,7 @@ def split_t_junctions(points: np.ndarray, polygons: list[Polygon], tol: float = 
     inserted = 0
     for _ in range(rounds):
         open_e = unpaired_edges(ring_edges(polygons))
-        polygons, added = split_rings(points, polygons, open_e, np.unique(open_e), tol)
+        polygons, added = split_rings(points, polygons, open_e, sorted_unique(open_e), tol)
         if added == 0:
             break
         inserted += added
@@ -109,7 +110,7 @@ def boundary_loops(open_edges: np.ndarray) -> list[np.ndarray] | None:
     if len(open_edges) == 0:
         return []
     src, dst = open_edges[:, 0], open_edges[:, 1]
-    if len(np.unique(src)) < len(src) or len(np.unique(dst)) < len(dst) \
+    if len(sorted_unique(src)) < len(src) or len(sorted_unique(dst)) < len(dst) \
             or not np.array_equal(np.sort(src), np.sort(dst)):
         return None
     nxt = dict(zip(src.tolist(), dst.tolist(), strict=True))
@@ -153,7 +154,7 @@ def repair_shell(points: np.ndarray, polygons: list[Polygon], tol: float = T_JUN
     if loops is None:
         rep.closed = False
         return rep
-    base_z = float(points[np.unique(np.concatenate([r for p in polygons for r in p])), 2].min())
+    base_z = float(points[sorted_unique(np.concatenate([r for p in polygons for r in p])), 2].min())
     for loop in loops:
         ring = loop[::-1].copy()  # the opening's edges run the other way round in its filler
         area2 = np.linalg.norm(newell_normals(points, ring, np.array([len(ring)]))[0])
@@ -224,7 +225,7 @@ def repair_geometry(geometry: dict[str, Any], vertices: np.ndarray, snap: float 
     T-junction vertices inserted and the semantic type of every polygon added."""
     g = copy.deepcopy(geometry)
     shells = _shells(g)
-    used = np.unique(np.array([v for sh in shells for s in sh for r in s for v in r], np.int64))
+    used = sorted_unique(np.array([v for sh in shells for s in sh for r in s for v in r], np.int64))
     if len(used) == 0:
         return g, 0, []
     pts, remap = snap_points(np.asarray(vertices, np.float64), used, snap)

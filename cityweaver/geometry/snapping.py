@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cityweaver.io.arrays import sorted_unique
+
 
 def snap_first(pts: np.ndarray, group: np.ndarray, snap: float) -> tuple[np.ndarray, np.ndarray]:
     """Merge points as val3dity does, group by group: (kept points, index of each input point's
@@ -119,7 +121,7 @@ def _close_pairs(p: np.ndarray, g: np.ndarray, snap: float, cell: float = 0.05
     length = np.diff(np.r_[start, len(order)])
     runs = np.flatnonzero(length > 1)
     out = []
-    for k in np.unique(length[runs]).tolist():
+    for k in sorted_unique(length[runs]).tolist():
         s0 = start[runs[length[runs] == k]]
         a, b = np.triu_indices(k, 1)
         out.append(np.stack([idx[order[(s0[:, None] + a).ravel()]],

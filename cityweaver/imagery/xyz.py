@@ -39,6 +39,7 @@ from cityweaver.imagery.tiles import (
     image_size,
     parse_crs,
 )
+from cityweaver.io.arrays import sorted_unique
 
 WEB_MERCATOR = 3857
 HALF_WORLD = math.pi * 6378137.0  # 20037508.342789244 m: Web Mercator's x (and y) extent
@@ -204,7 +205,7 @@ class XYZTiles:
             return
         tx, ty = tile_of(mx[ok], my[ok], self.level)
         n = 1 << self.level
-        for key in np.unique(tx * n + ty).tolist():  # each tile once, west to east
+        for key in sorted_unique(tx * n + ty).tolist():  # each tile once, west to east
             tile = self.tile(key // n, key % n)
             if tile is not None:
                 yield tile, mx, my

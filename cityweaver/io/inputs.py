@@ -12,7 +12,6 @@ from pathlib import Path
 from typing import Any
 
 from cityweaver.errors import InputError
-from cityweaver.io.citygml import read_citygml
 from cityweaver.io.cityjson.reader import CityJSONStream, is_cityjson_path
 from cityweaver.io.features import ChainStream
 
@@ -34,6 +33,8 @@ def open_buildings(inputs: Sequence[str | Path], **citygml_options: Any) -> Chai
         else:
             gml.append(p)
     if gml:
+        from cityweaver.io.citygml import read_citygml  # lxml: only where there is CityGML
+
         streams.insert(0, read_citygml(gml, **citygml_options))
     return ChainStream(streams)
 

@@ -45,6 +45,7 @@ from cityweaver.geometry.footprint import footprints as _footprints
 from cityweaver.geometry.mesh import FaceGeometry, vertex_components
 from cityweaver.geometry.surfaces import SURFACE_ROOF, SURFACE_WALL
 from cityweaver.geometry.tjunctions import T_JUNCTION_TOL, on_edge
+from cityweaver.io.arrays import sorted_unique
 
 CONSTANTS: dict[str, Any] = {
     "combination": "geometric mean of r_aa, r_fv, r_oe",
@@ -135,7 +136,7 @@ def _split_open_edges(m: _Meshes, tol: float) -> tuple[np.ndarray, np.ndarray]:
         return good, total
     v = m.vertices
     mo = mesh_of_edge[counts == 1]
-    pe, pc = _near_pairs(v, open_e, mo, np.unique(open_e), m.mesh_of_vertex, tol)
+    pe, pc = _near_pairs(v, open_e, mo, sorted_unique(open_e), m.mesh_of_vertex, tol)
     on, t = on_edge(v[open_e[pe, 0]], v[open_e[pe, 1]], v[pc], tol)
     hit_e, hit_v, hit_t = pe[on], pc[on], t[on]
     segs = open_e
@@ -263,7 +264,7 @@ def _boundary_distances(xy: np.ndarray, which: np.ndarray, geoms: np.ndarray) ->
     """Distance of each point to the boundary of its footprint ``geoms[which]`` (for points
     outside it, its distance to the footprint), in numpy over (point, boundary segment)
     pairs of the same footprint: what shapely.distance gives, without a Point per point."""
-    used = np.unique(which)
+    used = sorted_unique(which)
     # boundary(...) of a (Multi)Polygon is a (Multi)LineString: segments join consecutive
     # coordinates of the same part
     parts = shapely.get_parts(shapely.boundary(geoms[used]), return_index=True)

@@ -16,6 +16,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from cityweaver.geometry import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL, BuildingMesh, footprint
+from cityweaver.io.arrays import sorted_unique
 
 
 def _copy(mesh: BuildingMesh, vertices: np.ndarray | None = None, faces: np.ndarray | None = None,
@@ -42,7 +43,7 @@ def largest_polygon(mesh: BuildingMesh, surface_type: int) -> int | None:
 def _wall_frame(mesh: BuildingMesh, poly: int) -> tuple[np.ndarray, np.ndarray, float, float]:
     """(vertex ids, outward horizontal unit normal, base z, top z) of a wall polygon."""
     faces = mesh.faces[mesh.face_poly == poly]
-    ids = np.unique(faces)
+    ids = sorted_unique(faces)
     n = (mesh.face_normals[mesh.face_poly == poly] *
          mesh.face_areas[mesh.face_poly == poly, None]).sum(axis=0)
     n[2] = 0.0
@@ -132,7 +133,7 @@ def delete_roof_face(mesh: BuildingMesh, fp: BaseGeometry | None = None) -> Buil
         for cand in np.argsort(-area).tolist():
             if area[cand] <= 0:
                 break
-            xy = mesh.vertices[np.unique(mesh.faces[mesh.face_poly == cand])][:, :2]
+            xy = mesh.vertices[sorted_unique(mesh.faces[mesh.face_poly == cand])][:, :2]
             if shapely.intersects_xy(fp.buffer(0.01), xy[:, 0], xy[:, 1]).all():
                 poly = cand
                 break
@@ -158,7 +159,7 @@ def collapse_roof(mesh: BuildingMesh) -> BuildingMesh:
     roof = mesh.face_type == SURFACE_ROOF
     if not roof.any():
         return _copy(mesh)
-    ids = np.unique(mesh.faces[roof])
+    ids = sorted_unique(mesh.faces[roof])
     v = mesh.vertices.copy()
     p = v[ids]
     c = p.mean(axis=0)

@@ -18,6 +18,7 @@ A building is valid when it has no error (warnings do not count).
 
 from __future__ import annotations
 
+import statistics
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -396,8 +397,9 @@ def build_report(reports: list[FeatureReport], params: dict[str, Any], skipped: 
                                   "importer drops the closing point)" if c == 103 else
                                   "not implemented: a geometry without reported errors may "
                                   "still have this one")} for c in NOT_IMPLEMENTED],
-        "bmqi_overview": ({"median": float(np.median(scores)), "min": float(np.min(scores)),
-                           "mean": float(np.mean(scores))} if scores else {}),
+        # statistics, not numpy: np.median imports numpy.ma (start-up of a small run)
+        "bmqi_overview": ({"median": float(statistics.median(scores)), "min": float(min(scores)),
+                           "mean": float(statistics.fmean(scores))} if scores else {}),
         "bmqi_definition": bmqi.definition(),
         "features": [r.as_dict() for r in reports],
     }

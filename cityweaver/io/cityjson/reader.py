@@ -27,6 +27,7 @@ import orjson
 
 from cityweaver import log
 from cityweaver.errors import InputError
+from cityweaver.io.arrays import sorted_unique
 from cityweaver.io.cityjson.writer import NotPlain, map_boundaries, map_rings
 from cityweaver.io.features import Feature
 
@@ -196,7 +197,7 @@ def _make_feature(root_id: str, objects: dict[str, dict], verts: np.ndarray,
             if isinstance(g, dict) and g.get("type") == "GeometryInstance":
                 continue
             used.extend(checked_indices(g, len(verts), f"{oid} geometry {k}", path, line))
-    uniq = np.unique(np.asarray(used, dtype=np.int64)) if used else np.zeros(0, np.int64)
+    uniq = sorted_unique(np.asarray(used, dtype=np.int64))
     # the feature's own table (old index → new); a whole-document array only for boundaries
     # the table cannot map (not plain lists of ints, or negative indices)
     get = dict(zip(uniq.tolist(), range(len(uniq)), strict=True)).__getitem__ \
