@@ -149,24 +149,38 @@ class RoofMethod(Method):
     def run(self, inputs: list[BuildingInput], epsg: int | None, chunk: int) -> list[Outcome]:
         t0 = time.perf_counter()
         outs: list[Outcome | None] = [None] * len(inputs)
+        for i, got in enumerate(self.predictions(inputs, epsg)):
+            if isinstance(got, Outcome):
+                outs[i] = got
+            else:
+                outs[i] = self._building(inputs[i], *got)
+        self.seconds += time.perf_counter() - t0
+        return [o if o is not None else Outcome(None, "failed", message="not generated")
+                for o in outs]
+
+    def predictions(self, inputs: list[BuildingInput], epsg: int | None
+                    ) -> list[Outcome | tuple[Any, RoofInput, dict[str, Any]]]:
+        """Per building, its cleaned footprint, model input and the model's prediction (one
+        batched forward pass), or the failed Outcome of a footprint no solid can stand on.
+        (Also what ``bench/roof_choice.py`` calibrates the :class:`RoofChoice` on.)"""
+        out: list[Outcome | tuple[Any, RoofInput, dict[str, Any]]] = []
         ready: list[tuple[int, Any, RoofInput, np.ndarray | None]] = []
         crs = parse_crs(epsg) if epsg is not None else None
         for i, b in enumerate(inputs):
             try:
                 fp = clean_footprint(b.usable()[0])
             except (FootprintError, ValueError) as e:
-                outs[i] = Outcome(None, "failed", message=str(e))
+                out.append(Outcome(None, "failed", message=str(e)))
                 continue
             image = self._crop(b, fp, crs)
             inp = roof_input(fp, float(b.height or 0), b.attributes, epsg, b.height_source,
                              image is not None, lod1_height=b.lod1_height)
             ready.append((i, fp, inp, image))
+            out.append(Outcome(None, "failed", message="not generated"))  # set below
         preds = self._predict([(inp, img) for _, _, inp, img in ready])
         for (i, fp, inp, _), pred in zip(ready, preds, strict=True):
-            outs[i] = self._building(inputs[i], fp, inp, pred)
-        self.seconds += time.perf_counter() - t0
-        return [o if o is not None else Outcome(None, "failed", message="not generated")
-                for o in outs]
+            out[i] = (fp, inp, pred)
+        return out
 
     def _crop(self, b: BuildingInput, fp: Any, crs: Any) -> np.ndarray | None:
         if self.images is None:
@@ -198,11 +212,8 @@ class RoofMethod(Method):
 
     def _building(self, b: BuildingInput, fp: Any, inp: RoofInput, pred: dict[str, Any]
                   ) -> Outcome:
-        _, ground, height = b.usable()
-        z = pred["height"] * height + ground
-        top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
-        fits = ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates,
-                           self.choice)
+        ground = b.usable()[1]
+        fits = self.fits(b, fp, inp, pred, self.choice)
         ranked = sorted(fits, key=lambda f: rank(f, pred, self.choice))
         best: Outcome | None = None
         for k, fit in enumerate(ranked[:self.options.candidates], start=1):
@@ -222,6 +233,16 @@ class RoofMethod(Method):
         if best is not None:
             return self._kept(best)
         return self._flat_fallback(b, fp, ground, fits, len(ranked[:self.options.candidates]))
+
+    def fits(self, b: BuildingInput, fp: Any, inp: RoofInput, pred: dict[str, Any],
+             choice: RoofChoice) -> list[RoofFit]:
+        """The roof structures fitted to the predicted heights that can reach the candidates
+        under ``choice`` (:func:`ranked_fits`), in metres."""
+        _, ground, height = b.usable()
+        z = pred["height"] * height + ground
+        top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
+        return ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates,
+                           choice)
 
     def _kept(self, out: Outcome) -> Outcome:
         kind = out.roof_type or "flat"
