@@ -61,8 +61,9 @@ class RoofChoice:
     ``flat_above``: where set, the kind head alone decides flat against pitched — flat where
     p(flat) is above this — and the fits of the other class rank behind every fit of the
     chosen one: they are tried only where no solid of the chosen class is valid.
-    Why: the head's flat/pitched call is more often right than the fits' (on the training
-    areas' shards), and the fits then do what they are good at, the shape within the class.
+    Why: on the model's training areas the head's flat/pitched call agrees with the ground
+    truth more often than the class of the best-ranked fit (``bench/roof_choice.py``), and
+    the fits then do what they are good at, the shape within the class.
     """
 
     likelihood_weight: float = LIKELIHOOD_WEIGHT
@@ -148,15 +149,10 @@ class RoofMethod(Method):
     # --- the method ----------------------------------------------------------------------
     def run(self, inputs: list[BuildingInput], epsg: int | None, chunk: int) -> list[Outcome]:
         t0 = time.perf_counter()
-        outs: list[Outcome | None] = [None] * len(inputs)
-        for i, got in enumerate(self.predictions(inputs, epsg)):
-            if isinstance(got, Outcome):
-                outs[i] = got
-            else:
-                outs[i] = self._building(inputs[i], *got)
+        outs = [got if isinstance(got, Outcome) else self._building(b, *got)
+                for b, got in zip(inputs, self.predictions(inputs, epsg), strict=True)]
         self.seconds += time.perf_counter() - t0
-        return [o if o is not None else Outcome(None, "failed", message="not generated")
-                for o in outs]
+        return outs
 
     def predictions(self, inputs: list[BuildingInput], epsg: int | None
                     ) -> list[Outcome | tuple[Any, RoofInput, dict[str, Any]]]:
