@@ -2,6 +2,8 @@
 
     python bench/roof_speed.py                       # held-out NRW tile + Matsumoto buildings
     python bench/roof_speed.py --buildings 300 --methods model,mesh,procedural,lod1
+    python bench/roof_speed.py --inputs citygml-de/nrw/A.gml citygml-de/nrw/B.gml ... \
+        --buildings 100000 --tiles EXPERIMENT_OUT/tiles-train   # one big process per CRS
 
 The inputs are the ground truth stripped of LoD2 (as held-out measurements give it to the
 generator), tiles rendered from it in a ``train`` style. Each method runs in a fresh process
@@ -9,7 +11,11 @@ generator), tiles rendered from it in a ``train`` style. Each method runs in a f
 ``--runs`` rounds; printed per method: buildings, wall and CPU seconds of the process (start-up
 and model load included) and of the generation alone (the stream's own clock), buildings per
 CPU-second, peak RSS, and the ratio to ``--reference`` (default ``mesh``: the triangle-token
-model, the default method before the roof model). Figures, not a timed test.
+model, the default method before the roof model). One process runs per CRS of the inputs, so
+many inputs of one CRS (``--inputs``) measure a city-sized process, whose start-up (torch,
+the model, the tile index) is paid once; ``--tiles`` takes tiles already rendered from the
+same ground truth (``bench/experiment.py``'s ``tiles-train``) instead of rendering them.
+Figures, not a timed test.
 """
 
 from __future__ import annotations
@@ -31,7 +37,8 @@ INPUTS = ["citygml-de/nrw/LoD2_32_328_5722_1_NW.gml",
           "plateau/20202_matsumoto-shi/54372776_bldg_6697_op.zip"]
 
 
-def prepare(n: int, folder: Path) -> tuple[Path, Path]:
+def prepare(n: int, folder: Path, inputs: list[str], tiles: Path | None
+            ) -> tuple[list[Path], Path]:
     from cityweaver.geometry.strip import strip_lod2
     from cityweaver.imagery.render import render_ortho
     from cityweaver.io.cityjson import write_stream
@@ -40,7 +47,7 @@ def prepare(n: int, folder: Path) -> tuple[Path, Path]:
 
     out = []
     epsg = None
-    for rel in INPUTS:
+    for rel in inputs:
         stream = open_buildings([CORPUS / rel])
         truth = []
         for f in stream:
@@ -48,7 +55,7 @@ def prepare(n: int, folder: Path) -> tuple[Path, Path]:
             if s is not None:
                 out.append((stream.epsg, s))
                 truth.append(f)
-            if len(truth) >= n // len(INPUTS):
+            if len(truth) >= n // len(inputs):
                 break
         epsg = epsg or stream.epsg
         write_stream(ListStream(truth, epsg=stream.epsg), str(folder / f"truth-{len(out)}.json"))
@@ -58,8 +65,9 @@ def prepare(n: int, folder: Path) -> tuple[Path, Path]:
         p = folder / f"input-{code}.city.json"
         write_stream(ListStream([f for e, f in out if e == code], epsg=code), str(p))
         files.append(p)
-    tiles = folder / "tiles"
-    render_ortho(sorted(folder.glob("truth-*.json")), tiles, style="train", seed=1)
+    if tiles is None:
+        tiles = folder / "tiles"
+        render_ortho(sorted(folder.glob("truth-*.json")), tiles, style="train", seed=1)
     return files, tiles
 
 
@@ -90,15 +98,20 @@ def run(method: str, files: list[Path], tiles: Path, folder: Path) -> dict[str, 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--buildings", type=int, default=200, help="in all, half from each input")
+    p.add_argument("--buildings", type=int, default=200,
+                   help="in all, an equal share from each input")
     p.add_argument("--methods", default="model,mesh,lod1")
     p.add_argument("--reference", default="mesh")
     p.add_argument("--runs", type=int, default=1)
+    p.add_argument("--inputs", nargs="+", default=INPUTS,
+                   help="ground-truth files, relative to ../shared/corpus")
+    p.add_argument("--tiles", type=Path, default=None,
+                   help="tiles already rendered from these inputs' ground truth")
     args = p.parse_args()
     methods = args.methods.split(",")
     with tempfile.TemporaryDirectory(prefix="cw-roof-speed-") as tmp:
         folder = Path(tmp)
-        files, tiles = prepare(args.buildings, folder)
+        files, tiles = prepare(args.buildings, folder, args.inputs, args.tiles)
         results: dict[str, list[dict[str, float]]] = {m: [] for m in methods}
         for _ in range(args.runs):
             for m in methods:
