@@ -11,7 +11,9 @@ import grimp
 PACKAGE = Path(__file__).resolve().parent.parent / "cityweaver"
 MAX_LINES = 500
 # the lazy loaders: the CLI's command table and the generation methods' registry (importlib)
-LAZY_LOADERS = {"cli/__init__.py", "generate/methods.py"}
+# modules that import by name on purpose: the commands, the generation methods, and the CityGML
+# reader (lxml) behind open_buildings, each loaded only by the run that needs it (start-up)
+LAZY_LOADERS = {"cli/__init__.py", "generate/methods.py", "io/inputs.py"}
 
 
 def _modules() -> list[Path]:

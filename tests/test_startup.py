@@ -29,6 +29,7 @@ except SystemExit:
     pass
 sys.stderr.write("\\nPROBE " + json.dumps({
     "modules": sorted(m for m in sys.modules if "." not in m),
+    "dotted": sorted(m for m in sys.modules if m.startswith(("cityweaver.", "numpy."))),
     "env": {v: os.environ.get(v) for v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS",
                                            "MKL_NUM_THREADS")}}) + "\\n")
 """
@@ -64,6 +65,19 @@ def test_validate_and_import_load_only_what_they_need(tmp_path):
     _, seen = _probe(["import", str(SAMPLES / "51357382_bldg_6697_op.gml"), "-o",
                       str(tmp_path / "o.city.json"), "-q"])
     assert not {"torch", "scipy", "shapely", "matplotlib", "PIL"} & set(seen["modules"])
+
+
+def test_validate_of_cityjson_skips_the_cluster_package_lxml_and_numpy_ma(tmp_path):
+    """What a plain validate of a CityJSON file does not need, it does not import: the cluster
+    package (only --cluster), lxml and the CityGML reader (only CityGML input), numpy.ma
+    (which plain np.unique and np.median pull in); a report is still written."""
+    _, seen = _probe(["validate", str(SAMPLES / "osaka_51357382.city.json"), "--report",
+                      str(tmp_path / "r.json"), "-q"])
+    assert "lxml" not in seen["modules"]
+    assert not [m for m in seen["dotted"] if m.split(".")[:2] in (
+        ["cityweaver", "cluster"], ["numpy", "ma"]) or m.startswith("cityweaver.io.citygml")]
+    assert "cityweaver.quality.validate" in seen["dotted"]
+    assert json.loads((tmp_path / "r.json").read_text())["bmqi_overview"]["median"] > 0.9
 
 
 @pytest.mark.parametrize(("args", "environ", "expected"), [

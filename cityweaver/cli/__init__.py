@@ -13,6 +13,7 @@ import importlib
 import os
 import signal
 import sys
+from types import ModuleType
 from typing import Any
 
 from cityweaver import __version__
@@ -50,6 +51,12 @@ COMMANDS = {
 # generate keep torch's own thread choice (their --threads).
 THREAD_VARIABLES = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 TORCH_COMMANDS = ("train", "generate")
+
+
+def cluster_runs() -> ModuleType:
+    """:mod:`cityweaver.cli.cluster_runs`, imported now: what ``--cluster`` runs (the cluster
+    package is start-up that every other run would pay)."""
+    return importlib.import_module("cityweaver.cli.cluster_runs")
 
 
 def load_command(name: str) -> Any:

@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING
 import click
 
 from cityweaver import log
-from cityweaver.cli.cluster_job import cluster_options, run_cluster
+from cityweaver.cli import cluster_runs
+from cityweaver.cli.cluster_job import cluster_options
 from cityweaver.cli.common import (
     EXIT_INVALID,
     EXIT_OK,
@@ -162,11 +163,8 @@ def _generate_cluster(inputs: list[str], output: str | None, options: GenerateOp
                       model_path: str | None, cluster: str, force: bool, quiet: bool) -> int:
     """generate --cluster: the method is set up here once, to fail (or fall back to the
     procedural baseline) before any unit runs, and to put its model's hash into the job's
-    options hash; each worker then sets up its own copy once. (The cluster package is
-    imported here only: start-up.)"""
-    from cityweaver.cluster.generation import generate_summary, generate_work
-    from cityweaver.cluster.summary import done_records
-
+    options hash; each worker then sets up its own copy once."""
+    cr = cluster_runs()
     opts = replace(options, method=chosen, jobs=1, images=str(images) if images else None,
                    model=str(model_path) if model_path else None)
     fell_back = False
@@ -182,9 +180,9 @@ def _generate_cluster(inputs: list[str], output: str | None, options: GenerateOp
     hashed = {**opts.header(), **local.metadata()}
 
     def summarise(result: JobResult) -> tuple[list[str], bool]:
-        summary, counters = generate_summary(done_records(result), result.seconds)
+        summary, counters = cr.generate_summary(cr.done_records(result), result.seconds)
         lines = [summary.text(), *local.summary_lines(counters)]
         return "\n".join(lines).splitlines(), bool(summary.failed) or fell_back
 
-    return run_cluster("generate", inputs, output, hashed, cluster, force, quiet, summarise,
-                       generate_work, opts)
+    return int(cr.run_cluster("generate", inputs, output, hashed, cluster, force, quiet,
+                              summarise, cr.generate_work, opts))

@@ -8,7 +8,8 @@ from typing import TYPE_CHECKING, Any
 
 import click
 
-from cityweaver.cli.cluster_job import cluster_options, run_cluster
+from cityweaver.cli import cluster_runs
+from cityweaver.cli.cluster_job import cluster_options
 from cityweaver.cli.common import Progress, handle_errors, quiet_option
 from cityweaver.io.atomic import refuse_input_as_output
 from cityweaver.io.citygml import read_citygml
@@ -100,19 +101,16 @@ def import_(inputs: tuple[str, ...], output: str | None, seq: bool, lod: str, cr
 
 def _import_cluster(inputs: list[str], output: str | None, lod: str, crs: str,
                     crs_override: str | None, cluster: str, force: bool, quiet: bool) -> int:
-    """import --cluster (the cluster package is imported here only: start-up)."""
-    from cityweaver.cluster.imports import import_stats, import_work, job_crs
-    from cityweaver.cluster.summary import done_records
-    from cityweaver.cluster.units import unit_sources
-
+    """import --cluster."""
+    cr = cluster_runs()
     # --crs auto: the zone of the first building, for every unit (as one process does)
-    options = {"lod": lod, "crs": job_crs(unit_sources(inputs), crs, crs_override),
+    options = {"lod": lod, "crs": cr.job_crs(cr.unit_sources(inputs), crs, crs_override),
                "crs_override": crs_override}
 
     def summarise(result: JobResult) -> tuple[list[str], bool]:
-        records = done_records(result)
+        records = cr.done_records(result)
         epsg = next((r.get("epsg") for r in records if r.get("epsg")), None)
-        return summary_lines(import_stats(records), epsg, result.seconds), False
+        return summary_lines(cr.import_stats(records), epsg, result.seconds), False
 
-    return run_cluster("import", inputs, output, options, cluster, force, quiet, summarise,
-                       import_work)
+    return int(cr.run_cluster("import", inputs, output, options, cluster, force, quiet,
+                              summarise, cr.import_work))

@@ -11,7 +11,8 @@ from typing import TYPE_CHECKING, Any
 import click
 import orjson
 
-from cityweaver.cli.cluster_job import cluster_options, run_cluster
+from cityweaver.cli import cluster_runs
+from cityweaver.cli.cluster_job import cluster_options
 from cityweaver.cli.common import EXIT_INVALID, EXIT_OK, fail, handle_errors, quiet_option
 from cityweaver.io.atomic import atomic_output, refuse_input_as_output
 from cityweaver.io.cityjson import CityJSONWriter
@@ -161,14 +162,13 @@ def validate(inputs: tuple[str, ...], report_path: str | None, output: str | Non
 
 def _validate_cluster(inputs: list[str], output: str | None, options: dict[str, Any],
                       fail_on: str, cluster: str, force: bool, quiet: bool) -> int:
-    """validate --cluster (the cluster package is imported here only: start-up)."""
-    from cityweaver.cluster.summary import done_records
-    from cityweaver.cluster.validation import invalid_buildings, validate_lines, validate_work
+    """validate --cluster."""
+    cr = cluster_runs()
 
     def summarise(result: JobResult) -> tuple[list[str], bool]:
-        records = done_records(result)
-        invalid = invalid_buildings(records) > 0 and fail_on == "error"
-        return validate_lines(records, result.seconds), invalid
+        records = cr.done_records(result)
+        invalid = cr.invalid_buildings(records) > 0 and fail_on == "error"
+        return cr.validate_lines(records, result.seconds), invalid
 
-    return run_cluster("validate", inputs, output, options, cluster, force, quiet, summarise,
-                       validate_work)
+    return int(cr.run_cluster("validate", inputs, output, options, cluster, force, quiet,
+                              summarise, cr.validate_work))

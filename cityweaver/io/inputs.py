@@ -7,6 +7,7 @@ stdin are accepted alike everywhere.
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -33,9 +34,9 @@ def open_buildings(inputs: Sequence[str | Path], **citygml_options: Any) -> Chai
         else:
             gml.append(p)
     if gml:
-        from cityweaver.io.citygml import read_citygml  # lxml: only where there is CityGML
-
-        streams.insert(0, read_citygml(gml, **citygml_options))
+        # by name, so that lxml and the CityGML reader load only where there is CityGML
+        citygml = importlib.import_module("cityweaver.io.citygml")
+        streams.insert(0, citygml.read_citygml(gml, **citygml_options))
     return ChainStream(streams)
 
 
