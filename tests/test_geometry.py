@@ -237,3 +237,16 @@ def test_cleaned_footprints_stay_inside_their_input(poly, tol):
     assert out.is_valid and out.exterior.is_ccw
     assert out.difference(poly).area <= 1e-9 * poly.area
     assert poly.area - out.area <= max(tol, MIN_EDGE) * poly.length
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.integers(-2**62, 2**62), max_size=300), st.sampled_from([1, 2, 3]))
+def test_sorted_unique_is_np_unique_without_numpy_ma(values, columns):
+    """io.arrays.sorted_unique (what the readers and checks use so that numpy.ma is not
+    imported) gives np.unique's flattened, sorted distinct values, dtype kept, for any shape."""
+    from cityweaver.io.arrays import sorted_unique
+
+    arr = np.array(values[:len(values) // columns * columns], dtype=np.int64).reshape(-1, columns)
+    got = sorted_unique(arr)
+    want = np.unique(arr)
+    assert got.dtype == want.dtype and got.tolist() == want.tolist()
