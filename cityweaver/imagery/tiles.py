@@ -212,17 +212,6 @@ def is_geotiff(tile: Tile) -> bool:
     return tile.path.suffix.lower() in (".tif", ".tiff")
 
 
-def read_region(tile: Tile, c0: int, r0: int, c1: int, r1: int
-                ) -> tuple[np.ndarray, np.ndarray | None]:
-    """Pixels (and data mask) of the tile's columns c0..c1 and rows r0..r1 (inclusive, within
-    the tile), read window-wise from a GeoTIFF, else cut from the whole image."""
-    if is_geotiff(tile):
-        return _read_geotiff_pixels(tile.path, (c0, r0, c1, r1))
-    rgb, mask = read_pixels(tile)
-    return (rgb[r0:r1 + 1, c0:c1 + 1],
-            None if mask is None else mask[r0:r1 + 1, c0:c1 + 1])
-
-
 def read_pixels(tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
     """A tile's RGB pixels (h, w, 3) uint8 and which hold data ((h, w) bool: alpha > 0 or
     not GDAL nodata), the mask None where every pixel does. GeoTIFFs are read with rasterio,
@@ -425,22 +414,15 @@ class TileIndex:
             for j in np.flatnonzero(hit & _bbox_hits(b, tx, ty)):
                 yield self.tiles[idx[j]], tx, ty
 
-    def pixels(self, tile: Tile) -> np.ndarray:
-        """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
-        return self._read(tile)[0]
-
     def region(self, tile: Tile, c0: int, r0: int, c1: int, r1: int
                ) -> tuple[np.ndarray, np.ndarray | None, int, int]:
         """Pixels holding columns c0..c1, rows r0..r1 (see :class:`TileSource`): a window of
         a GeoTIFF larger than ``whole_read_pixels``, else the whole image (cached)."""
         if is_geotiff(tile) and tile.width * tile.height > self.whole_read_pixels:
-            rgb, mask = read_region(tile, c0, r0, c1, r1)
+            rgb, mask = _read_geotiff_pixels(tile.path, (c0, r0, c1, r1))
             return rgb, mask, c0, r0
-        rgb, mask = self._read(tile)
+        rgb, mask = self._pixels.read(tile, self.cache_size)
         return rgb, mask, 0, 0
-
-    def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
-        return self._pixels.read(tile, self.cache_size)
 
 
 __all__ = [
@@ -455,7 +437,6 @@ __all__ = [
     "open_tile",
     "parse_crs",
     "read_pixels",
-    "read_region",
     "read_world_file",
     "world_file_text",
 ]

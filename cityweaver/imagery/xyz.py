@@ -4,7 +4,7 @@ GSI's seamless orthophotos (``cyberjapandata.gsi.go.jp/xyz/seamlessphoto/{z}/{x}
 PLATEAU's ortho tiles come this way: at zoom ``z`` the square ``±HALF_WORLD`` metres of Web
 Mercator is cut into ``2**z × 2**z`` tiles, ``x`` counted from the west, ``y`` from the north
 (the XYZ / "slippy map" convention, not TMS). :class:`XYZTiles` is a tile source like
-:class:`cityweaver.imagery.tiles.TileIndex` (the same ``candidates`` / ``pixels`` / ``valid``),
+:class:`cityweaver.imagery.tiles.TileIndex` (the same ``candidates`` / ``region``),
 so a crop does not care which kind it reads: each crop sample point is reprojected into
 EPSG:3857 with pyproj, the tiles under the points are found by arithmetic (no index of the
 whole pyramid is held), and crops spanning tile borders take each point from the tile that
@@ -210,18 +210,11 @@ class XYZTiles:
             if tile is not None:
                 yield tile, mx, my
 
-    def pixels(self, tile: Tile) -> np.ndarray:
-        """The tile's RGB pixels (h, w, 3) uint8, from a small LRU cache."""
-        return self._read(tile)[0]
-
     def region(self, tile: Tile, c0: int, r0: int, c1: int, r1: int
                ) -> tuple[np.ndarray, np.ndarray | None, int, int]:
         """The whole tile (cached): its pixels, which hold data (alpha > 0), offset 0, 0."""
-        rgb, mask = self._read(tile)
+        rgb, mask = self._pixels.read(tile, self.cache_size)
         return rgb, mask, 0, 0
-
-    def _read(self, tile: Tile) -> tuple[np.ndarray, np.ndarray | None]:
-        return self._pixels.read(tile, self.cache_size)
 
 
 def source_bounds(source: TileSource, crs: Any) -> tuple[float, float, float, float]:
