@@ -41,6 +41,7 @@ from shapely.geometry.polygon import orient
 
 from cityweaver.geometry.shell import Shell
 from cityweaver.geometry.surfaces import SURFACE_GROUND, SURFACE_ROOF, SURFACE_WALL
+from cityweaver.geometry.triangulate import signed_area
 
 GRID = 1e-3        # metres: vertices lie on the writer's millimetre grid
 XY_SNAP = 2.5e-3   # metres: no two distinct nodes are closer (they would snap together)
@@ -154,12 +155,6 @@ def _ring_xy(ring: shapely.LinearRing) -> np.ndarray:
     return np.asarray(ring.coords, dtype=np.float64)[:-1, :2]
 
 
-def _signed_area(xy: np.ndarray) -> float:
-    x, y = xy[:, 0], xy[:, 1]
-    x1, y1 = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
-    return 0.5 * float(np.sum(x * y1 - x1 * y))
-
-
 def _clean(ring: list[int]) -> list[int]:
     """Without consecutive repeats and without spikes (a, b, a); [] if under 3 nodes remain."""
     out = list(ring)
@@ -215,9 +210,9 @@ def _node_faces(faces: list[Polygon], footprint: Polygon, merge: float
         for r in rs:
             ids = _clean([int(node_of[k + j]) for j in range(len(r))])
             k += len(r)
-            if ids and abs(_signed_area(xy[ids])) > 1e-9:
+            if ids and abs(signed_area(xy[ids])) > 1e-9:
                 face.append(ids)
-        out.append(face if face and _signed_area(xy[face[0]]) > 0 else [])
+        out.append(face if face and signed_area(xy[face[0]]) > 0 else [])
     return xy, out
 
 
@@ -350,14 +345,14 @@ def _loops(edges: list[tuple[int, int]]) -> list[list[int]] | None:
 def _as_polygons(loops: list[list[int]], xy: np.ndarray) -> list[Rings] | None:
     """Counter-clockwise loops are exteriors; each clockwise loop is a hole of the smallest
     exterior that contains it (None if none does)."""
-    outer = [lp for lp in loops if _signed_area(xy[lp]) > 0]
-    holes = [lp for lp in loops if _signed_area(xy[lp]) <= 0]
+    outer = [lp for lp in loops if signed_area(xy[lp]) > 0]
+    holes = [lp for lp in loops if signed_area(xy[lp]) <= 0]
     polys: list[Rings] = [[lp] for lp in outer]
     shapes = [Polygon(xy[lp]) for lp in outer]
     for h in holes:
         probe = shapely.Point(*xy[h[0]])
         inside = [k for k, s in enumerate(shapes)
-                  if s.buffer(XY_SNAP).contains(probe) and s.area > abs(_signed_area(xy[h]))]
+                  if s.buffer(XY_SNAP).contains(probe) and s.area > abs(signed_area(xy[h]))]
         if not inside:
             return None
         polys[min(inside, key=lambda j: shapes[j].area)].append(h)

@@ -73,6 +73,14 @@ def triangulate_polygon(rings: list[np.ndarray] | np.ndarray) -> np.ndarray:
     return faces
 
 
+def signed_area(xy: np.ndarray) -> float:
+    """The signed area of an open ring of 2-d points (k, 2): positive when anticlockwise
+    (the shoelace formula; the validator's ring orientation and the roof kernel's faces)."""
+    x, y = xy[:, 0], xy[:, 1]
+    x1, y1 = np.concatenate([x[1:], x[:1]]), np.concatenate([y[1:], y[:1]])
+    return 0.5 * float(np.sum(x * y1 - x1 * y))
+
+
 def _signed_area2(points: np.ndarray, tri: np.ndarray, n: np.ndarray) -> np.ndarray:
     a, b, c = points[tri[:, 0]], points[tri[:, 1]], points[tri[:, 2]]
     return np.einsum("ij,ij->i", cross(b - a, c - a), n)

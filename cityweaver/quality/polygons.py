@@ -21,6 +21,7 @@ from cityweaver.geometry.triangulate import (
     cross,
     newell_normals,
     plane_frames,
+    signed_area,
     triangulate_rings,
 )
 from cityweaver.quality.records import CheckBatch
@@ -303,11 +304,6 @@ def _check_rings(b: CheckBatch, start: np.ndarray, bad: np.ndarray) -> None:
             bad[p] = True
 
 
-def _signed_area(xy: np.ndarray) -> float:
-    x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
 def _ring_relations(rings: list[np.ndarray]) -> tuple[int, str]:
     """The first ring error of a polygon with holes (0 when there is none): an interior ring
     equal to another ring (202), GEOS's reason for an invalid polygon (201, 205, 206, 207),
@@ -322,9 +318,9 @@ def _ring_relations(rings: list[np.ndarray]) -> tuple[int, str]:
     reason = shapely.is_valid_reason(shapely.Polygon(rings[0], rings[1:]))
     if not reason.startswith("Valid Geometry"):
         return next((code for text, code in _GEOS_CODES if text in reason), 201), reason
-    ea = _signed_area(rings[0])
+    ea = signed_area(rings[0])
     for i in range(1, len(rings)):
-        if np.sign(_signed_area(rings[i])) == np.sign(ea):
+        if np.sign(signed_area(rings[i])) == np.sign(ea):
             return 208, f"interior ring {i} oriented like the exterior"
     return 0, ""
 
