@@ -1,4 +1,4 @@
-"""What both exports need: buildings in metres."""
+"""What both exports need: buildings in metres, and one order of LoDs."""
 
 from __future__ import annotations
 
@@ -7,7 +7,15 @@ from typing import Any
 
 from cityweaver.errors import InputError
 from cityweaver.geo.crs import is_geographic
+from cityweaver.geometry.mesh import lod_value
 from cityweaver.io.features import Feature
+
+
+def lod_order(lod: Any) -> tuple[float, int]:
+    """Sort key of a geometry's ``lod`` as written: by value, and at equal value the longer
+    text later, so a generated ``"2.0"`` comes after an imported ``"2"``."""
+    text = str(lod)
+    return lod_value(text), len(text)
 
 
 def metric_features(stream: Any, name: str | None = None) -> Iterator[Feature]:
@@ -20,4 +28,4 @@ def metric_features(stream: Any, name: str | None = None) -> Iterator[Feature]:
         yield feature
 
 
-__all__ = ["metric_features"]
+__all__ = ["lod_order", "metric_features"]

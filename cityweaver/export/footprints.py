@@ -31,8 +31,8 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from cityweaver import log
 from cityweaver.errors import InputError
+from cityweaver.export.common import lod_order
 from cityweaver.geo.crs import horizontal_epsg
-from cityweaver.geometry.mesh import lod_value
 from cityweaver.geometry.targets import building_input, generation_targets
 from cityweaver.io.atomic import atomic_path
 from cityweaver.io.features import Feature
@@ -53,7 +53,7 @@ class FootprintTable:
 
 def _highest_lod(feature: Feature) -> str | None:
     lods = [str(g.get("lod")) for _, g in feature.geometries() if g.get("lod") is not None]
-    return max(lods, key=lambda s: (lod_value(s), len(s))) if lods else None
+    return max(lods, key=lod_order) if lods else None
 
 
 def _multi(geom: Any) -> MultiPolygon | None:

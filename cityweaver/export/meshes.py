@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from cityweaver.export.common import lod_order
 from cityweaver.geometry.mesh import BuildingMesh, lod_value, mesh_from_feature
 from cityweaver.geometry.surfaces import (
     SURFACE_GROUND,
@@ -61,11 +62,6 @@ class MeshSet:
         return np.round((lo + hi) / 2)
 
 
-def _lod_key(geometry: dict[str, Any]) -> tuple[float, int]:
-    lod = str(geometry.get("lod"))
-    return lod_value(lod), len(lod)  # "2.0" (generated) after "2" (imported)
-
-
 def select_lod(feature: Feature, lod: str | None = None) -> Feature:
     """A copy of ``feature`` whose objects keep one surface geometry each: the one of LoD
     ``lod`` (as written, e.g. ``"2.0"``), else the highest, ``"2.0"`` beating ``"2"``."""
@@ -75,7 +71,7 @@ def select_lod(feature: Feature, lod: str | None = None) -> Feature:
                  if g.get("type") != "GeometryInstance" and lod_value(g.get("lod")) >= 1]
         if lod is not None:
             geoms = [g for g in geoms if str(g.get("lod")) == lod]
-        best = max(geoms, key=_lod_key, default=None)
+        best = max(geoms, key=lambda g: lod_order(g.get("lod")), default=None)
         objects[oid] = {**obj, "geometry": [best] if best is not None else []}
     return Feature(feature.id, objects, feature.vertices)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
+import shutil
 import stat
 import sys
 import tempfile
@@ -161,8 +162,4 @@ def atomic_path(target: str | os.PathLike | None, suffix: str = "") -> Iterator[
             os.chmod(tmp, 0o666 & ~_umask())
             os.replace(tmp, path)
     finally:
-        for leftover in tmp_dir.iterdir() if tmp_dir.exists() else ():
-            with contextlib.suppress(OSError):
-                leftover.unlink()
-        with contextlib.suppress(OSError):
-            tmp_dir.rmdir()
+        shutil.rmtree(tmp_dir, ignore_errors=True)  # with whatever else the library left there
