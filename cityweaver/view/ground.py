@@ -16,7 +16,8 @@ import numpy as np
 
 from cityweaver import log
 from cityweaver.imagery.crop import CropWindow, crop
-from cityweaver.imagery.tiles import TileIndex, parse_crs
+from cityweaver.imagery.sources import open_tiles
+from cityweaver.imagery.tiles import parse_crs
 
 MAX_PIXELS = 2048  # side of the ground image; WebGL guarantees 4096, phones 2048+
 TARGET_GSD = 0.25  # m per pixel wanted where the scene is small enough
@@ -39,7 +40,7 @@ def ground_image(tiles: str | Path, bbox: tuple[float, float, float, float],
     where no tile covers any of it."""
     from PIL import Image
 
-    index = TileIndex(Path(tiles))
+    index = open_tiles(Path(tiles))  # any tile folder --images takes, XYZ included
     window = CropWindow.around(bbox, MARGIN)
     size = int(min(MAX_PIXELS, max(64, math.ceil(window.side / TARGET_GSD))))
     pixels, coverage = crop(index, window, parse_crs(epsg), size)

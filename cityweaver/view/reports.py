@@ -8,13 +8,13 @@ apart by their keys, so one option serves both.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from cityweaver.errors import InputError
+from cityweaver.io.jsonfile import read_json_object
 from cityweaver.quality.validate import DESCRIPTIONS_ALL
 
 ROW_KEYS = ("status", "rmse", "chamfer", "hausdorff", "bmqi_generated", "bmqi_ground_truth")
@@ -34,16 +34,11 @@ class Reports:
 
 def read_report(path: str | Path) -> Reports:
     """A validate or evaluate JSON report; an InputError naming the file otherwise."""
-    try:
-        data = json.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("no such report file", str(path)) from None
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise InputError(f"not a JSON report ({e})", str(path)) from None
-    if isinstance(data, dict) and isinstance(data.get("features"), list):
+    data = read_json_object(Path(path), "report", missing="no such report file")
+    if isinstance(data.get("features"), list):
         return Reports(findings={str(f.get("id")): _findings(f) for f in data["features"]
                                  if isinstance(f, dict)})
-    if isinstance(data, dict) and isinstance(data.get("buildings"), list):
+    if isinstance(data.get("buildings"), list):
         return Reports(rows={str(r.get("id")): {k: r[k] for k in ROW_KEYS if k in r}
                              for r in data["buildings"] if isinstance(r, dict)})
     raise InputError("neither a validate report (features) nor an evaluate --json report "
