@@ -48,6 +48,17 @@ class Progress:
                            f"buildings/s{more}", err=True)
 
 
+zoom_option = click.option(
+    "--zoom", type=click.IntRange(0, 30), default=None,
+    help="XYZ --images: the zoom level to read (default: the highest present).")
+
+
+def check_zoom(zoom: int | None, images: str | None) -> None:
+    """--zoom names a level of an --images folder: a usage error without one."""
+    if zoom is not None and not images:
+        raise click.UsageError("--zoom is for an XYZ --images folder; give --images")
+
+
 def quiet_option(help_text: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     """``-q/--quiet``: the command's own summary off, and the library's warnings and progress
     lines too (:func:`cityweaver.log.set_quiet`, set before the command runs)."""

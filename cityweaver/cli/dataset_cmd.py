@@ -8,7 +8,13 @@ from __future__ import annotations
 
 import click
 
-from cityweaver.cli.common import EXIT_INVALID, handle_errors, quiet_option
+from cityweaver.cli.common import (
+    EXIT_INVALID,
+    check_zoom,
+    handle_errors,
+    quiet_option,
+    zoom_option,
+)
 from cityweaver.data.build import BuildOptions, build_dataset
 from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
 
@@ -24,8 +30,7 @@ from cityweaver.data.roofset import RoofBuildOptions, build_roof_dataset
               help="Folder of image tiles (world files, GeoTIFF, mesh-code names, or an XYZ "
                    "web-map folder {z}/{x}/{y}.jpg|png). roof: one crop each from them "
                    "instead of rendered stand-in crops.")
-@click.option("--zoom", default=None, type=click.IntRange(0, 30),
-              help="XYZ --images: the zoom level to read (default: the highest present).")
+@zoom_option
 @click.option("--images-crs", default=None, metavar="EPSG:N",
               help="CRS of world-file tiles that have no .prj.")
 @click.option("--max-faces", default=None, type=click.IntRange(min=1),
@@ -80,8 +85,7 @@ def dataset(inputs: tuple[str, ...], out_dir: str, kind: str, images: str | None
       cityweaver dataset data/samples --kind mesh --images tiles -o ds_mesh --max-faces 150
     """
     _refuse_options_of_the_other_kind(kind)
-    if zoom is not None and not images:
-        raise click.UsageError("--zoom is for an XYZ --images folder; give --images")
+    check_zoom(zoom, images)
     if kind == "roof":
         share = 0.8 if split is None else split
         _roof(inputs, out_dir, RoofBuildOptions(styles=styles, split=share, seed=seed,

@@ -16,8 +16,10 @@ from cityweaver.cli.common import (
     EXIT_OK,
     EXIT_USAGE,
     Progress,
+    check_zoom,
     handle_errors,
     quiet_option,
+    zoom_option,
 )
 from cityweaver.generate import (
     METHODS,
@@ -41,8 +43,7 @@ if TYPE_CHECKING:
 @click.option("--images", type=click.Path(), default=None,
               help="Folder of aerial tiles: world files / GeoTIFF / mesh-code names, or an "
                    "XYZ web-map folder {z}/{x}/{y}.jpg|png (EPSG:3857).")
-@click.option("--zoom", type=click.IntRange(0, 30), default=None,
-              help="XYZ --images: the zoom level to read (default: the highest present).")
+@zoom_option
 @click.option("--model", "model_path", type=click.Path(), default=None,
               help="Model folder (default: the method's shipped one, cityweaver/models/roof/ "
                    "for model, cityweaver/models/mesh/ for mesh).")
@@ -127,8 +128,7 @@ def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, 
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,
                               roof=RoofParams(pitch_deg=pitch, shape=roof))
-    if zoom is not None and not images:
-        raise click.UsageError("--zoom is for an XYZ --images folder; give --images")
+    check_zoom(zoom, images)
     chosen = method or (method_of_model(model_path) if model_path else "model")
     if cluster:
         sys.exit(_generate_cluster(list(inputs), output, options, chosen, method, images,

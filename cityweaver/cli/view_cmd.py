@@ -38,7 +38,8 @@ def summary_line(summary: PageSummary, size: int, seconds: float, target: str | 
 @click.option("--compare", "compare", multiple=True, metavar="GT.city.json",
               help="Ground truth to show beside the input or toggled with it (repeatable).")
 @click.option("--images", default=None, metavar="TILES",
-              help="A folder of ortho tiles: their crop is laid on the ground.")
+              help="A folder of ortho tiles (any kind generate's --images takes, XYZ "
+                   "included): their crop is laid on the ground.")
 @click.option("--title", default=None, help="The page's title (default: the first input's name).")
 @click.option("--min-lod", default=1.0, show_default=True, type=float,
               help="Show each building's highest geometry of this LoD or above.")
