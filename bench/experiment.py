@@ -10,6 +10,7 @@ RMSE, BMQI and roof types against the ground truth. Methods:
 
     model                        the roof model (generate's default), train-style tiles
     model, no image              the roof model without --images
+    model, no attributes         the roof model with --ignore-attributes (the image alone)
     model, unseen style          the roof model on the unseen-style tiles
     mesh                         the paper's triangle-token model (--method mesh), BMQI loop
     mesh, unified vocabulary     a mesh checkpoint trained with the MeshXL-style vocabulary
@@ -96,12 +97,14 @@ LOD2_FOLDERS = ("plateau", "cityjson", "citygml-de", "citygml-nl")
 EXCLUDED_SOURCES = ("conformance",)
 TRAIN_SHARE = 0.8
 
-METHODS = ("model", "model, no image", "model, unseen style", "mesh",
+METHODS = ("model", "model, no attributes", "model, no image", "model, unseen style", "mesh",
            "mesh, unified vocabulary", "procedural", "lod1")
 # cheap methods first, so the time they leave passes on to the slow (mesh) rows
-RUN_ORDER = ("lod1", "procedural", "model", "model, no image", "model, unseen style", "mesh",
+RUN_ORDER = ("lod1", "procedural", "model", "model, no attributes", "model, no image",
+             "model, unseen style", "mesh",
              "mesh, unified vocabulary")
-SHORT = {"model": "model", "noimage": "model, no image", "unseen": "model, unseen style",
+SHORT = {"model": "model", "noattr": "model, no attributes", "noimage": "model, no image",
+         "unseen": "model, unseen style",
          "mesh": "mesh", "unified": "mesh, unified vocabulary", "procedural": "procedural",
          "lod1": "lod1"}
 
@@ -154,6 +157,8 @@ def method_settings(name: str, args: argparse.Namespace, tiles: dict[str, Path |
         return {"method": "mesh", "model": model, "images": tiles["train"]}
     settings: dict[str, Any] = {"method": "model", "model": args.model,
                                 "images": tiles["unseen" if "unseen" in name else "train"]}
+    if name == "model, no attributes":
+        settings["ignore_attributes"] = True
     if name == "model, no image":
         settings["images"] = None
     elif not settings["images"]:
@@ -255,7 +260,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="default: the shipped triangle-token model")
     p.add_argument("--unified-model", type=Path, default=None)
     p.add_argument("--methods", default="all",
-                   help="comma list of model,noimage,unseen,mesh,unified,procedural,lod1")
+                   help="comma list of model,noattr,noimage,unseen,mesh,unified,procedural,lod1")
     p.add_argument("--height", choices=("attribute", "span"), default="attribute",
                    help="what height the stripped input carries (see the module docstring)")
     p.add_argument("--all-areas", action="store_true",

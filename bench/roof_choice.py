@@ -11,8 +11,9 @@ areas it was trained on, never on held-out ones.
 definition: over 30 % of the roof area tilts more than 5°). Every area must be a training
 area of the model's dataset (its ``dataset_manifest.json``): the bench refuses held-out ones.
 
-For every building the model gets the same inputs as in ``cityweaver generate``; the bench
-records p(flat) of its kind head and whether any pitched structure fits the footprint at all.
+For every building the model gets the same inputs as in ``cityweaver generate`` (its
+roof-type attributes weighed in as the model's ``choice.attributes`` says); the bench records
+p(flat) of its kind head and whether any pitched structure fits the footprint at all.
 It then prints the flat/pitched agreement with the ground truth of
 
 - the rank rule (RMSE to the predicted heights + 0.1 × -log p, no gate: the class of the best
@@ -32,6 +33,7 @@ import json
 import math
 import sys
 from collections import defaultdict
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -40,7 +42,7 @@ import torch
 from cityweaver.generate import DEFAULT_ROOF_MODEL
 from cityweaver.generate.methods import create
 from cityweaver.generate.options import GenerateOptions
-from cityweaver.generate.roofs import DEFAULT_CHOICE, RoofMethod, rank
+from cityweaver.generate.roofs import RoofMethod, rank
 from cityweaver.geo.areas import area_of
 from cityweaver.geometry.targets import building_input, generation_targets
 from cityweaver.io.inputs import open_buildings
@@ -62,6 +64,7 @@ def building_rows(cal: Path, method: RoofMethod) -> list[dict[str, Any]]:
     structure fits, and whether the rank rule (no gate) calls it pitched."""
     report = json.loads(next(iter(sorted((cal / "reports").glob("*.json")))).read_text())
     truth = {b["id"]: b for b in report["buildings"] if b.get("status") == "ok"}
+    ungated = replace(method.choice, flat_above=None)  # its attribute prior kept, no gate
     rows = []
     for path in sorted((cal / "input").glob("*.city.json")):
         stream = open_buildings([path])
@@ -73,10 +76,10 @@ def building_rows(cal: Path, method: RoofMethod) -> list[dict[str, Any]]:
                 if not isinstance(got, tuple):
                     continue
                 fp, inp, pred = got
-                fits = method.fits(b, fp, inp, pred, DEFAULT_CHOICE)
+                fits = method.fits(b, fp, inp, pred, ungated)
                 if not fits:
                     continue
-                best = min(fits, key=lambda f: rank(f, pred))
+                best = min(fits, key=lambda f: rank(f, pred, ungated))
                 rows.append({"area": truth[oid]["area"],
                              "pitched": bool(truth[oid]["pitched_ground_truth"]),
                              "p_flat": float(pred["kind"][0]),

@@ -76,6 +76,9 @@ if TYPE_CHECKING:
               show_default=True, help="Procedural roof shape (auto: gable/hip/flat by footprint).")
 @click.option("--pitch", type=click.FloatRange(1, 80), default=30.0, show_default=True,
               help="Procedural roof pitch in degrees.")
+@click.option("--ignore-attributes", is_flag=True,
+              help="Let the image alone decide each roof: do not weigh the roof type the "
+                   "input's attributes give (NRW's roofType codes, Vienna's FLACHDACH ...).")
 @click.option("--replace-lods", is_flag=True, help="Drop the input's other LoDs.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="cpu",
               show_default=True, help="Where the model runs.")
@@ -96,7 +99,8 @@ if TYPE_CHECKING:
 @quiet_option("No progress lines or per-building warnings.")
 @handle_errors
 def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, patience, simplify,
-             candidates, bmqi_threshold, top_p, temperature, roof, pitch, replace_lods, device,
+             candidates, bmqi_threshold, top_p, temperature, roof, pitch, ignore_attributes,
+             replace_lods, device,
              seed, threads, max_faces, precision, jobs, cluster, force, quiet) -> None:
     """Generate a LoD2.0 solid (Roof/Wall/Ground semantics, BMQI attributes) per building.
 
@@ -116,6 +120,10 @@ def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, 
     Without --method, the model is used when one is available; otherwise the procedural
     baseline is used, with a warning and exit code 1.
 
+    Where the input gives a roof type (NRW's AdV roofType, Vienna's DACHFORM codes), the model
+    weighs it with the image: a roof the data call gable is written pitched even where the
+    image shows no slope. --ignore-attributes turns that off.
+
     Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
     (procedural used instead), 2 bad input or an unusable --model.
     """
@@ -124,6 +132,7 @@ def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, 
                               candidates=candidates,
                               bmqi_threshold=bmqi_threshold, top_p=top_p,
                               temperature=temperature, replace_lods=replace_lods,
+                              use_attributes=not ignore_attributes,
                               device=device, seed=seed,
                               max_faces=max_faces, threads=threads or None, jobs=jobs,
                               precision=precision,

@@ -226,6 +226,8 @@ def generate_cmd(piece: Piece, settings: dict[str, Any], target: Path) -> list[s
     for key in ("zoom", "max_rounds", "candidates"):
         if settings.get(key) is not None:
             cmd += [f"--{key.replace('_', '-')}", str(settings[key])]
+    if settings.get("ignore_attributes"):
+        cmd.append("--ignore-attributes")
     return cmd
 
 

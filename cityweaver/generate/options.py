@@ -57,6 +57,7 @@ class GenerateOptions:
     top_p: float = 0.95
     temperature: float = 1.0
     roof: RoofParams = field(default_factory=RoofParams)
+    use_attributes: bool = True       # the model weighs the input's roof-type attributes
     replace_lods: bool = False
     drop_lods: tuple[str, ...] = ()   # lod prefixes dropped from the output ("2" = LoD2.x)
     chunk: int = 16

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -33,6 +34,7 @@ import torch
 
 from cityweaver import log
 from cityweaver.data.roof_inputs import SIZE, RoofInput, channels, roof_input, window_of
+from cityweaver.generate.attribute_prior import AttributePrior
 from cityweaver.generate.methods import Method, ModelUnavailable
 from cityweaver.generate.options import GenerateOptions
 from cityweaver.generate.runner import open_images
@@ -64,10 +66,15 @@ class RoofChoice:
     Why: on the model's training areas the head's flat/pitched call agrees with the ground
     truth more often than the class of the best-ranked fit (``bench/roof_choice.py``), and
     the fits then do what they are good at, the shape within the class.
+
+    ``attributes``: what the input's roof-type attributes say
+    (:class:`~cityweaver.generate.attribute_prior.AttributePrior`), folded into the kind
+    head's probabilities before the call and the ranking; None: the image alone decides.
     """
 
     likelihood_weight: float = LIKELIHOOD_WEIGHT
     flat_above: float | None = None
+    attributes: AttributePrior | None = None
 
     @classmethod
     def of(cls, config: dict[str, Any]) -> RoofChoice:
@@ -80,7 +87,11 @@ class RoofChoice:
             raise ValueError(f"config.json: choice.likelihood_weight {weight} is not >= 0")
         if flat_above is not None and not 0.0 <= float(flat_above) <= 1.0:
             raise ValueError(f"config.json: choice.flat_above {flat_above} is not in [0, 1]")
-        return cls(weight, None if flat_above is None else float(flat_above))
+        try:
+            prior = AttributePrior.of(raw.get("attributes"))
+        except ValueError as e:
+            raise ValueError(f"config.json: {e}") from e
+        return cls(weight, None if flat_above is None else float(flat_above), prior)
 
     def class_penalty(self, kind: str, pred: dict[str, Any]) -> float:
         """OTHER_CLASS for a fit whose flat/pitched class the kind head did not choose."""
@@ -119,12 +130,14 @@ class RoofMethod(Method):
             except Exception as e:  # noqa: BLE001 - one unreadable folder must not stop the city
                 log.warn(f"{e}; generating without images")
         self.without_image = 0
+        self.with_attributes = 0
         self.seconds = 0.0
         self.kinds: dict[str, int] = {}
 
     # --- what the stream asks ----------------------------------------------------------
     def counters(self) -> dict[str, float]:
         out: dict[str, float] = {"without_image": self.without_image,
+                                 "with_attributes": self.with_attributes,
                                  "model_seconds": self.seconds}
         out.update({f"roof:{k}": v for k, v in self.kinds.items()})
         return out
@@ -133,6 +146,9 @@ class RoofMethod(Method):
         choice = {"likelihood_weight": self.choice.likelihood_weight}
         if self.choice.flat_above is not None:
             choice["flat_above"] = self.choice.flat_above
+        if self.choice.attributes is not None:
+            choice["attributes"] = (sorted(self.choice.attributes.tables)
+                                    if self.options.use_attributes else "ignored")
         return {"cw_model": {**self.identity, "choice": choice}}
 
     def summary_lines(self, counters: dict[str, float]) -> list[str]:
@@ -144,6 +160,9 @@ class RoofMethod(Method):
             lines.append("  no --images: the model's no-image input was used for every building")
         elif counters.get("without_image"):
             lines.append(f"  {int(counters['without_image'])} building(s) had no image")
+        if counters.get("with_attributes"):
+            lines.append(f"  {int(counters['with_attributes'])} building(s) carried a roof "
+                         "type the model weighed in (--ignore-attributes: the image alone)")
         return lines
 
     # --- the method ----------------------------------------------------------------------
@@ -175,8 +194,19 @@ class RoofMethod(Method):
             out.append(Outcome(None, "failed", message="not generated"))  # set below
         preds = self._predict([(inp, img) for _, _, inp, img in ready])
         for (i, fp, inp, _), pred in zip(ready, preds, strict=True):
-            out[i] = (fp, inp, pred)
+            out[i] = (fp, inp, self._with_attributes(pred, inputs[i]))
         return out
+
+    def _with_attributes(self, pred: dict[str, Any], b: BuildingInput) -> dict[str, Any]:
+        """The prediction with the kind probabilities the building's attributes move
+        (``declared``: whether they declare the roof pitched)."""
+        prior = self.choice.attributes
+        if prior is None or not self.options.use_attributes:
+            return pred
+        kind, declared = prior.apply(pred["kind"], b.attributes)
+        if not np.allclose(kind, pred["kind"]):
+            self.with_attributes += 1
+        return {**pred, "kind": kind, "declared": declared}
 
     def _crop(self, b: BuildingInput, fp: Any, crs: Any) -> np.ndarray | None:
         if self.images is None:
@@ -237,8 +267,11 @@ class RoofMethod(Method):
         _, ground, height = b.usable()
         z = pred["height"] * height + ground
         top = ground + height * (1.0 + pred["top"]) if "top" in pred else None
+        rise = None
+        if pred.get("declared") and choice.attributes is not None:
+            rise = {k: share * height for k, share in choice.attributes.rise.items()}
         return ranked_fits(fp, inp.grid(), inp.mask, z, top, pred, self.options.candidates,
-                           choice)
+                           choice, rise)
 
     def _kept(self, out: Outcome) -> Outcome:
         kind = out.roof_type or "flat"
@@ -282,7 +315,8 @@ def nll(kind: str, two_level: bool, across: bool, pred: dict[str, Any]) -> float
 
 def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: float | None,
                 pred: dict[str, Any], candidates: int,
-                choice: RoofChoice = DEFAULT_CHOICE) -> list[RoofFit]:
+                choice: RoofChoice = DEFAULT_CHOICE,
+                declared_rise: Mapping[str, float] | None = None) -> list[RoofFit]:
     """The fits of :func:`fit_roofs` that can reach the best ``candidates`` by :func:`rank`,
     in :func:`fit_roofs` order.
 
@@ -291,9 +325,15 @@ def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: f
     ``candidates``-th best rank cannot be among the candidates and is not fitted: the same
     candidates in the same order as fitting everything, at a fraction of the cost where the
     model calls the roof one-level (most buildings).
+
+    ``declared_rise`` (metres per pitched kind): the input's attributes declare the roof
+    pitched; where no pitched structure fits the heights, the pitched structures at these
+    rises (:meth:`RoofFitter.at_rise`) join the fits.
     """
     fitter = RoofFitter(fp, xy, mask, z, top=top)
     one = fitter.one_level()
+    if declared_rise and not any(f.kind != "flat" for f in one):
+        one += fitter.at_rise(declared_rise)
     ranks = sorted(rank(f, pred, choice) for f in one)
     cutoff = ranks[candidates - 1] if len(ranks) >= candidates else math.inf
 

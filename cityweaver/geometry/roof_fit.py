@@ -16,7 +16,7 @@ ridge r are a linear least-squares fit; every fit reports its RMSE over the foot
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -215,6 +215,27 @@ class RoofFitter:
         named, phi = self.outline_shapes()
         return [RoofFit(err, name, (p,))
                 for err, name, p, _ in _fit_named(named, phi, self.zz, self.min_rise, self.top)]
+
+    def at_rise(self, rise: Mapping[str, float]) -> list[RoofFit]:
+        """One-level pitched structures of the kinds in ``rise`` whose ridge is at the top
+        (``top``, else the highest height) and whose eaves are ``rise[kind]`` metres lower,
+        whatever the heights say: the candidates of a roof the input's attributes declare
+        pitched where the heights have no rise to fit (see
+        :mod:`cityweaver.generate.attribute_prior`). RMSE to the heights, as the fits."""
+        if not self.usable:
+            return []
+        named, phi = self.outline_shapes()
+        r = float(self.top) if self.top is not None else float(np.max(self.zz))
+        out = []
+        for (name, prim), row in zip(named, phi, strict=True):
+            lift = rise.get(prim.kind)
+            if lift is None or lift <= 0:
+                continue
+            e = r - lift
+            z = e + (r - e) * np.nan_to_num(row, neginf=0.0)
+            out.append(RoofFit(float(np.sqrt(np.mean((z - self.zz) ** 2))), name,
+                               (replace(prim, e=e, r=r),)))
+        return out
 
     def two_levels(self, keep: Callable[[str], bool] | None = None) -> list[RoofFit]:
         """The two-level structures: a main body over the high part, a base under the rest
