@@ -192,3 +192,44 @@ def test_a_bad_choice_in_the_model_config_is_a_one_line_error(samples, tmp_path)
     assert res.exit_code == 2
     assert "choice.flat_above 1.5 is not in [0, 1]" in res.output
     assert not (tmp_path / "out.city.json").exists()
+
+
+def test_the_inputs_roof_type_attribute_is_weighed_with_the_image(corpus, tmp_path):
+    """A held-out NRW tile, stripped of LoD2, its AdV roofType codes kept, and no image (where
+    the image cannot tell): with the shipped model's attribute prior the flat/pitched call
+    agrees with the ground truth on at least 95 % of the buildings and more often than with
+    --ignore-attributes; every building coded 3100 (gable) gets a pitched roof, every one
+    coded 1000 (flat) a flat one; each output records what was used, and stays valid."""
+    from cityweaver.evaluate.matching import evaluate_features, load_references
+    from cityweaver.geometry.strip import strip_lod2
+    from cityweaver.io.cityjson import write_stream
+    from cityweaver.io.features import ListStream
+
+    truth = corpus / "citygml-de" / "nrw" / "LoD2_32_368_5641_1_NW.gml"  # a validation area
+    stream = open_buildings([truth])
+    stripped = [s for s in (strip_lod2(f) for f in stream) if s is not None]
+    inp = tmp_path / "in.city.json"
+    write_stream(ListStream(stripped, epsg=stream.epsg), str(inp))
+    refs, _ = load_references([truth])
+    agreement, pitched_gables = {}, {}
+    for flag, used in (([], ["roofType"]), (["--ignore-attributes"], "ignored")):
+        out = tmp_path / f"out{len(flag)}.city.json"
+        res = _run(["generate", str(inp), "--method", "model", "-o", str(out), *flag])
+        assert res.exit_code == 0, res.output
+        doc = json.loads(out.read_text())
+        assert doc["metadata"]["cw_model"]["choice"]["attributes"] == used
+        assert doc["metadata"]["cw_generate"]["use_attributes"] == (not flag)
+        code = {oid: str(o["attributes"].get("roofType")) for oid, o in
+                doc["CityObjects"].items() if o["attributes"].get("cw_method") == "model"}
+        kind = {oid: doc["CityObjects"][oid]["attributes"]["cw_roof_type"] for oid in code}
+        assert list(code.values()).count("3100") >= 20
+        pitched_gables[used if flag else "used"] = [kind[o] != "flat" for o in code
+                                                    if code[o] == "3100"]
+        if not flag:
+            assert all(kind[o] == "flat" for o in code if code[o] == "1000")
+        rows = evaluate_features([("a", f) for f in open_buildings([out])], refs, "m").pairs()
+        assert all(r["valid_generated"] for r in rows)
+        agreement[bool(flag)] = np.mean([r["pitched_generated"] == r["pitched_ground_truth"]
+                                         for r in rows])
+    assert all(pitched_gables["used"])
+    assert agreement[False] >= 0.95 and agreement[False] > agreement[True]

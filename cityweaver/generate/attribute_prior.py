@@ -34,7 +34,7 @@ from cityweaver.geometry.roof_primitives import KINDS
 
 ALPHA = 5.0          # pseudo-buildings of P(kind | attribute given) mixed into each value's counts
 MIN_BUILDINGS = 20   # training buildings a value needs to count as evidence
-DECLARED_BELOW = 0.05
+DECLARED_BELOW = 0.1   # a value declares a pitched roof where over 90 % of its training roofs are
 PITCHED_KINDS = tuple(k for k in KINDS if k != "flat")
 
 
