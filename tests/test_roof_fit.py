@@ -14,7 +14,14 @@ from shapely.geometry import Polygon
 from cityweaver.data.roof_inputs import window_of
 from cityweaver.geometry import SURFACE_GROUND
 from cityweaver.geometry.raster import surface_heights
-from cityweaver.geometry.roof_fit import fit_rise, fit_rises, fit_roofs, otsu, outline_rect
+from cityweaver.geometry.roof_fit import (
+    RoofFitter,
+    fit_rise,
+    fit_rises,
+    fit_roofs,
+    otsu,
+    outline_rect,
+)
 from cityweaver.geometry.roof_primitives import Primitive, Rect, roof_function
 from cityweaver.geometry.roof_types import is_pitched
 
@@ -185,3 +192,26 @@ def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus, gate):
         checked += 1
     assert checked == 40
     assert pruned > 0  # the bound does cut work on real roofs
+
+
+@settings(max_examples=20, deadline=None)
+@given(ang=st.floats(0, math.pi), level=st.floats(2, 10), rise=st.floats(0.5, 4),
+       known_top=st.booleans())
+def test_a_declared_pitched_roof_gets_pitched_fits_on_a_flat_height_map(ang, level, rise,
+                                                                         known_top):
+    """A flat height map has no rise a pitched fit keeps; ``at_rise`` still gives each asked
+    kind, ridge at the top (the known top, else the highest height), eaves ``rise`` lower."""
+    c, s = math.cos(ang), math.sin(ang)
+    fp = Polygon([(x * c - y * s, x * s + y * c) for x, y in [(0, 0), (12, 0), (12, 7), (0, 7)]])
+    xy, mask = _grid(fp)
+    z = np.full(mask.shape, level)
+    top = level if known_top else None
+    fitter = RoofFitter(fp, xy, mask, z, top=top)
+    assert all(f.kind == "flat" for f in fitter.one_level())
+    fits = fitter.at_rise({"gable": rise, "shed": rise})
+    assert {f.kind for f in fits} == {"gable", "shed"}
+    for f in fits:
+        assert f.main.r == pytest.approx(level) and f.main.r - f.main.e == pytest.approx(rise)
+        heights, _ = roof_function(list(f.prims), xy[mask])
+        assert f.rmse == pytest.approx(float(np.sqrt(np.mean((heights - level) ** 2))),
+                                       rel=0.05, abs=0.02)

@@ -98,7 +98,7 @@ class AttributePrior:
         return cls(tables, dict(rise))
 
     def to_json(self) -> dict[str, Any]:
-        """What ``choice.attributes`` holds (probabilities by kind name, rounded)."""
+        """What ``choice.attributes`` holds (probabilities by kind name, to 6 decimals)."""
         return {"tables": {name: {"buildings": t.buildings, "given": _by_kind(t.given),
                                   "values": {v: _by_kind(p) for v, p in sorted(t.values.items())}}
                            for name, t in self.tables.items()},
