@@ -11,7 +11,9 @@ heights and ranked by
 
 so the ranking is what the image says, not what a validity score can see. The weight, and
 whether the kind head alone decides flat against pitched (the fits then rank within that
-class), are the model's :class:`RoofChoice`, calibrated on its training areas. The best
+class), are the model's :class:`RoofChoice`, calibrated on its training areas; so is what a
+roof-type attribute of the input says
+(:mod:`~cityweaver.generate.attribute_prior`), folded into the kind probabilities first. The best
 ``candidates`` are built (:func:`~cityweaver.geometry.roof_solid.solid_from_cells`) and scored
 with BMQI and the LoD2.0 validator, in rank order; the first with no validator error and BMQI
 >= ``bmqi_threshold`` is kept, else the best-ranked valid one. When none is valid, the building
