@@ -120,9 +120,9 @@ def generate(inputs, images, zoom, model_path, output, seq, method, max_rounds, 
     Without --method, the model is used when one is available; otherwise the procedural
     baseline is used, with a warning and exit code 1.
 
-    Where the input gives a roof type (NRW's AdV roofType, Vienna's DACHFORM codes), the model
-    weighs it with the image: a roof the data call gable is written pitched even where the
-    image shows no slope. --ignore-attributes turns that off.
+    Where the input gives a roof type (NRW's AdV roofType, Vienna's FLACHDACH / SATTELDACH
+    ...), the model weighs it with the image: a roof the data call gable is written pitched
+    even where the image shows no slope. --ignore-attributes turns that off.
 
     Exit codes: 0 all generated, 1 some buildings failed (others still written) or no model
     (procedural used instead), 2 bad input or an unusable --model.

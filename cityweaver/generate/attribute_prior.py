@@ -36,6 +36,7 @@ ALPHA = 5.0          # pseudo-buildings of P(kind | attribute given) mixed into 
 MIN_BUILDINGS = 20   # training buildings a value needs to count as evidence
 DECLARED_BELOW = 0.1   # a value declares a pitched roof where over 90 % of its training roofs are
 PITCHED_KINDS = tuple(k for k in KINDS if k != "flat")
+FLAT = KINDS.index("flat")
 
 
 @dataclass(frozen=True)
@@ -117,7 +118,7 @@ class AttributePrior:
             if ratio is None:
                 continue
             out = out * ratio
-            declared |= bool(table.values[attribute_value(attributes[name])][0]
+            declared |= bool(table.values[attribute_value(attributes[name])][FLAT]
                              <= self.declared_below)
         total = float(out.sum())
         if not (math.isfinite(total) and total > 0):

@@ -145,7 +145,7 @@ class RoofMethod(Method):
         return out
 
     def metadata(self) -> dict[str, Any]:
-        choice = {"likelihood_weight": self.choice.likelihood_weight}
+        choice: dict[str, Any] = {"likelihood_weight": self.choice.likelihood_weight}
         if self.choice.flat_above is not None:
             choice["flat_above"] = self.choice.flat_above
         if self.choice.attributes is not None:
