@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cityweaver.data.roofset import read_roof_shards
 from cityweaver.generate import DEFAULT_ROOF_MODEL
 from cityweaver.generate.attribute_prior import PITCHED_KINDS, AttributePrior
 from cityweaver.geometry.roof_primitives import KINDS
@@ -38,23 +39,20 @@ def training_counts(dataset: Path) -> tuple[dict[str, Counter[str]], dict[str, l
     counts: dict[str, Counter[str]] = defaultdict(Counter)
     rises: dict[str, list[float]] = defaultdict(list)
     seen: set[tuple[str, str]] = set()
-    for path in sorted((dataset / "train").glob("*.npz")):
-        with np.load(path, allow_pickle=False) as z:
-            ids, objs, kinds = z["id"], z["object"], z["kind"]
-            types, masks, targets = z["roof_type"], z["mask"], z["target"]
-            for i in range(len(ids)):
-                key = (str(ids[i]), str(objs[i]))
-                if key in seen:
-                    continue
-                seen.add(key)
-                kind = KINDS[int(kinds[i])]
-                if str(types[i]):
-                    counts[str(types[i])][kind] += 1
-                if kind in PITCHED_KINDS:
-                    t = targets[i].astype(np.float64)[masks[i].astype(bool)]
-                    t = t[np.isfinite(t)]
-                    if len(t) >= 10:
-                        rises[kind].append(float(np.percentile(t, 98) - np.percentile(t, 2)))
+    z = read_roof_shards(dataset, "train")
+    for i in range(len(z.get("id", ()))):
+        key = (str(z["id"][i]), str(z["object"][i]))
+        if key in seen:
+            continue
+        seen.add(key)
+        kind = KINDS[int(z["kind"][i])]
+        if str(z["roof_type"][i]):
+            counts[str(z["roof_type"][i])][kind] += 1
+        if kind in PITCHED_KINDS:
+            t = z["target"][i].astype(np.float64)[z["mask"][i].astype(bool)]
+            t = t[np.isfinite(t)]
+            if len(t) >= 10:
+                rises[kind].append(float(np.percentile(t, 98) - np.percentile(t, 2)))
     return counts, rises
 
 
@@ -67,7 +65,7 @@ def main() -> int:
     args = ap.parse_args()
     cfg_path = args.model / "config.json"
     cfg = json.loads(cfg_path.read_text())
-    want = (cfg.get("dataset") or {}).get("manifest_sha256") or cfg.get("manifest_sha256")
+    want = (cfg.get("dataset") or {}).get("manifest_sha256")
     got = hashlib.sha256((args.dataset / "manifest.json").read_bytes()).hexdigest()
     if want and want != got:
         sys.exit(f"roof_attributes: {args.dataset} is not the dataset {args.model} was trained "
