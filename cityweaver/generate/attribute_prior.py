@@ -47,11 +47,6 @@ class AttributeTable:
     given: np.ndarray
     buildings: int
 
-    def ratio(self, value: Any) -> np.ndarray | None:
-        """P(kind | value) / P(kind | given), or None where the value is not in the table."""
-        got = self.values.get(attribute_value(value))
-        return None if got is None else got / np.maximum(self.given, 1e-9)
-
 
 @dataclass(frozen=True)
 class AttributePrior:
@@ -112,14 +107,12 @@ class AttributePrior:
         out = np.asarray(kind, dtype=np.float64)
         declared = False
         for name, table in self.tables.items():
-            if name not in attributes:
+            p = table.values.get(attribute_value(attributes[name])) if name in attributes \
+                else None
+            if p is None:
                 continue
-            ratio = table.ratio(attributes[name])
-            if ratio is None:
-                continue
-            out = out * ratio
-            declared |= bool(table.values[attribute_value(attributes[name])][FLAT]
-                             <= self.declared_below)
+            out = out * p / np.maximum(table.given, 1e-9)  # P(kind | value) / P(kind | given)
+            declared |= bool(p[FLAT] <= self.declared_below)
         total = float(out.sum())
         if not (math.isfinite(total) and total > 0):
             return np.asarray(kind, dtype=np.float64), False
