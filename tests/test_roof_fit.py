@@ -21,6 +21,7 @@ from cityweaver.geometry.roof_fit import (
     fit_roofs,
     otsu,
     outline_rect,
+    wing_cuts,
 )
 from cityweaver.geometry.roof_primitives import Primitive, Rect, roof_function
 from cityweaver.geometry.roof_types import is_pitched
@@ -75,6 +76,55 @@ def test_two_levels_are_found_for_a_house_with_a_low_annex():
     z, _ = roof_function([base, main], xy.reshape(-1, 2))
     best = fit_roofs(fp, xy, mask, z.reshape(mask.shape))[0]
     assert best.two_level and best.kind == "gable" and best.rmse < 0.2
+
+
+def _rotated(points: list[tuple[float, float]], ang: float) -> Polygon:
+    c, s = math.cos(ang), math.sin(ang)
+    return Polygon([(x * c - y * s, x * s + y * c) for x, y in points])
+
+
+@settings(max_examples=15, deadline=None)
+@given(ang=st.floats(0, math.pi), length=st.floats(12, 20), width=st.floats(5, 8),
+       arm=st.floats(5, 10), e=st.floats(2, 8), rise=st.floats(1.5, 5))
+def test_an_l_shaped_cross_gable_is_fitted_by_two_wings_and_built_valid(ang, length, width,
+                                                                         arm, e, rise):
+    """An L plan: a gabled body and a gabled wing at right angles, ridges at one height, the
+    wing's roof running over the corner to meet the body's in valleys. No single shape over
+    the outline rectangle follows it; the two-wing structure does, and its solid is a valid
+    closed LoD2.0 solid by the validator."""
+    from cityweaver.generate.roofs import build_roof
+    from cityweaver.generate.scoring import safe_score
+
+    c, s = math.cos(ang), math.sin(ang)
+    fp = _rotated([(0, 0), (length, 0), (length, width + arm), (length - width, width + arm),
+                   (length - width, width), (0, width)], ang)
+    u, v = np.array([c, s]), np.array([-s, c])
+
+    def at(x: float, y: float) -> tuple[float, float]:
+        p = x * u + y * v
+        return float(p[0]), float(p[1])
+
+    body = Primitive("gable", Rect(*at(length / 2, width / 2), c, s, length / 2, width / 2),
+                     e, e + rise)
+    wing = Primitive("gable", Rect(*at(length - width / 2, (width + arm) / 2), -s, c,
+                                   (width + arm) / 2, width / 2), e, e + rise)
+    xy, mask = _grid(fp, 64)
+    z, _ = roof_function([body, wing], xy.reshape(-1, 2))
+    z = z.reshape(mask.shape)
+    fitter = RoofFitter(fp, xy, mask, z)
+    assert wing_cuts(fp, np.array([fitter.rect0.ux, fitter.rect0.uy]))
+    best = min(fitter.wings(), key=lambda f: f.rmse)
+    assert best.wings and best.kind == "gable" and best.rmse < 0.05
+    assert min(f.rmse for f in fitter.one_level()) > best.rmse + 0.2
+    shell = build_roof(fp, 0.0, best)
+    assert shell is not None
+    _, errors = safe_score(shell, fp, "L")
+    assert errors == []
+
+
+def test_a_rectangle_has_no_wing_cuts():
+    fp = _rotated([(0, 0), (14, 0), (14, 8), (0, 8)], 0.4)
+    assert wing_cuts(fp, np.array([math.cos(0.4), math.sin(0.4)])) == []
 
 
 def test_otsu_splits_two_levels_and_not_one():
@@ -163,9 +213,9 @@ def test_all_shapes_at_once_match_one_least_squares_each(seed, top):
 
 @pytest.mark.parametrize("gate", [None, 0.5])
 def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus, gate):
-    """The generator fits a two-level shape only where its likelihood term can still reach the
-    candidates (ranked_fits): on real NRW ground-truth height maps, under many random model
-    predictions, its best candidates and their order are those of fitting every structure.
+    """The generator fits a two-level or two-wing shape only where its likelihood term can still
+    reach the candidates (ranked_fits): on real NRW ground-truth height maps, under many random
+    model predictions, its best candidates and their order are those of fitting every structure.
     With the kind head deciding flat against pitched (``flat_above``), the first candidate is of
     the class the head chose wherever a structure of that class fits."""
     from itertools import islice
@@ -180,7 +230,8 @@ def test_pruned_ranking_keeps_the_same_candidates_on_real_roofs(corpus, gate):
         for _ in range(3):
             pred = {"kind": rng.dirichlet(np.full(len(KINDS), 0.3)),
                     "axis": rng.dirichlet([0.5, 0.5]), "levels": rng.dirichlet([0.5, 0.5])}
-            every = sorted(fit_roofs(fp, xy, mask, z), key=lambda f: rank(f, pred, choice))
+            every = sorted(fit_roofs(fp, xy, mask, z) + RoofFitter(fp, xy, mask, z).wings(),
+                           key=lambda f: rank(f, pred, choice))
             some = sorted(ranked_fits(fp, xy, mask, z, None, pred, 4, choice),
                           key=lambda f: rank(f, pred, choice))
             assert [f.name for f in some[:4]] == [f.name for f in every[:4]]

@@ -55,6 +55,7 @@ from cityweaver.model.roofnet import load_roofnet, model_identity
 LIKELIHOOD_WEIGHT = 0.1  # metres of height-map RMSE per nat of the model's roof probabilities
 MIN_EAVE = 0.5           # metres: generated eaves stay at least this high above the ground
 OTHER_CLASS = 1000.0     # rank added to a fit of the class the kind head did not choose
+WINGS_GAIN = 0.05        # metres of height-map RMSE a two-wing roof must gain over one shape
 
 
 @dataclass(frozen=True)
@@ -294,8 +295,10 @@ class RoofMethod(Method):
 def rank(fit: RoofFit, pred: dict[str, Any], choice: RoofChoice = DEFAULT_CHOICE) -> float:
     """A fit's rank: RMSE to the predicted heights plus the weighted -log probability of its
     kind, ridge axis (ridged kinds only) and levels under the model (plus
-    :meth:`RoofChoice.class_penalty`)."""
-    return fit.rmse + bound(fit.kind, fit.two_level, fit.across, pred, choice)
+    :meth:`RoofChoice.class_penalty`); a two-wing roof, which the model's heads do not name
+    (it counts as one level of its main wing's kind), also pays WINGS_GAIN."""
+    return (fit.rmse + bound(fit.kind, fit.two_level, fit.across, pred, choice)
+            + (WINGS_GAIN if fit.wings else 0.0))
 
 
 def bound(kind: str, two_level: bool, across: bool, pred: dict[str, Any],
@@ -339,12 +342,13 @@ def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: f
     ranks = sorted(rank(f, pred, choice) for f in one)
     cutoff = ranks[candidates - 1] if len(ranks) >= candidates else math.inf
 
-    def keep(name: str) -> bool:
+    def keep(name: str, two_level: bool = True, extra: float = 0.0) -> bool:
         kind, _, rest = name.partition("-")
-        return bound(kind, True, rest.startswith("short"), pred, choice) <= cutoff
+        return bound(kind, two_level, rest.startswith("short"), pred, choice) + extra <= cutoff
 
     two = fitter.two_levels(keep)
-    return sorted(one + two, key=RoofFit.score)
+    wings = fitter.wings(lambda name: keep(name, False, WINGS_GAIN))
+    return sorted(one + two + wings, key=RoofFit.score)
 
 
 def build_roof(footprint: Any, ground: float, fit: RoofFit) -> Shell | None:

@@ -8,7 +8,11 @@ structures tried, over the footprint's minimum rotated rectangle (its long side 
   and hip (three end depths) and half-hip (two) with the ridge along either axis; pyramid;
 - two levels: a main body (any of the above, over the rectangle around the largest connected
   part of the heights above an Otsu split) over a base (flat, shed or gable over the whole
-  outline, fitted to the rest): a house and its porch, annex or lower wing.
+  outline, fitted to the rest): a house and its porch, annex or lower wing;
+- two wings (:meth:`RoofFitter.wings`, only where the outline has a concave corner): the
+  footprint cut in two by a line through such a corner, square to a side of the outline
+  rectangle, and a primitive over each piece: the cross-gabled and hipped roofs of L-, T- and
+  U-shaped plans, which no single rectangle's roof follows.
 
 For a given shape, heights are z = e + (r - e)·phi(x, y) with phi in [0, 1], so the eave e and
 ridge r are a linear least-squares fit; every fit reports its RMSE over the footprint's pixels.
@@ -23,6 +27,7 @@ import numpy as np
 import shapely
 from scipy.ndimage import label
 from shapely.geometry import MultiPolygon, Polygon
+from shapely.geometry.polygon import orient
 
 from cityweaver.geometry.roof_primitives import Primitive, Rect
 
@@ -32,7 +37,10 @@ HALFHIP_ETAS = (0.3, 0.6)     # where a half-hip's end plane starts, as a share 
 HALFHIP_DEPTH = 0.5
 MIN_LEVEL_SHARE = 0.08        # each level holds at least this share of the pixels
 BASE_GAIN = 0.03              # metres: a pitched base must beat a flat one by this much
-TWO_LEVEL_PENALTY = 0.05      # metres of RMSE a two-level structure must gain to be preferred
+TWO_LEVEL_PENALTY = 0.05      # metres of RMSE a two-primitive structure must gain to be preferred
+WING_MIN = 2.0                # metres: each wing is at least this wide across the cut
+CORNER_EDGE = 1.0             # metres: both edges at a concave corner at least this long
+MAX_CUTS = 4                  # wing cuts tried per footprint (two per concave corner)
 
 
 @dataclass(frozen=True)
@@ -48,6 +56,11 @@ class RoofFit:
         return self.name.startswith("2lvl-")
 
     @property
+    def wings(self) -> bool:
+        """Two primitives side by side over the two pieces of a cut footprint."""
+        return self.name.startswith("wings-")
+
+    @property
     def main(self) -> Primitive:
         return self.prims[-1]
 
@@ -59,15 +72,16 @@ class RoofFit:
     @property
     def across(self) -> bool:
         """Whether the main ridge runs along the rectangle's short side."""
-        core = self.name[5:] if self.two_level else self.name
+        core = self.name.partition("-")[2] if self.two_level or self.wings else self.name
         parts = core.split("-")
         return len(parts) > 1 and parts[1] == "short"
 
     def score(self) -> float:
-        """RMSE with the two-level penalty: what the oracle ranks by. Rounded to a micrometre,
+        """RMSE with the penalty of a structure of two primitives (two levels or two wings):
+        what the oracle ranks by. Rounded to a micrometre,
         so that two shapes describing one roof (an equal-pitch hip along the long side is also
         a steeper one across it) tie, and the first listed wins."""
-        return round(self.rmse + (TWO_LEVEL_PENALTY if self.two_level else 0.0), 6)
+        return round(self.rmse + (TWO_LEVEL_PENALTY if len(self.prims) > 1 else 0.0), 6)
 
 
 def largest_polygon(footprint: Polygon | MultiPolygon) -> Polygon:
@@ -198,6 +212,7 @@ class RoofFitter:
         self.pts, self.zz = xy[self.sel], z[self.sel]
         self.min_rise, self.top = min_rise, top
         self.usable = int(self.sel.sum()) >= 4
+        self.footprint = footprint
         self.rect0 = outline_rect(largest_polygon(footprint)) if self.usable else None
         self._outline: tuple[list[tuple[str, Primitive]], np.ndarray] | None = None
 
@@ -270,6 +285,52 @@ class RoofFitter:
                                (base, main)))
         return out
 
+    def wings(self, keep: Callable[[str], bool] | None = None) -> list[RoofFit]:
+        """The two-wing structures (see the module docstring), for each cut of
+        :func:`wing_cuts` and each main shape ``keep`` admits.
+
+        The piece whose heights reach higher is the main wing: its shapes are fitted with the
+        ridge at ``top`` like a one-level roof's; the other piece gets its best-fitting shape,
+        free in height. Each primitive covers its piece's rectangle (from the piece's outline,
+        so that together they cover the footprint; the narrower piece's from its whole arm, see
+        :func:`_with_arm`), and the roof is their maximum.
+        """
+        if not self.usable or self.rect0 is None or not isinstance(self.footprint, Polygon):
+            return []
+        u = np.array([self.rect0.ux, self.rect0.uy])
+        out = []
+        for axis, at in wing_cuts(self.footprint, u):
+            side = self.pts @ axis < at
+            if min(side.sum(), (~side).sum()) < max(6, MIN_LEVEL_SHARE * len(side)):
+                continue
+            outlines = [_outline_xy(_band(self.footprint, axis, -np.inf, at)),
+                        _outline_xy(_band(self.footprint, axis, at, np.inf))]
+            if min(len(o) for o in outlines) < 3:
+                continue
+            outlines, arm = _with_arm(self.footprint, axis, outlines)
+            rects = [aligned_rect(o, u) for o in outlines]
+            sels = [side, ~side]
+            clear = sels[1 - arm] & ~rects[arm].contains(self.pts)  # the body beside the arm
+            if clear.sum() >= 6:
+                sels[1 - arm] = clear
+            hi = int(np.percentile(self.zz[~side], 90) > np.percentile(self.zz[side], 90))
+            named_o, phi_o = _phis(rects[1 - hi], self.pts)
+            other = _fit_named(named_o, phi_o[:, sels[1 - hi]], self.zz[sels[1 - hi]],
+                               self.min_rise)
+            if not other:
+                continue
+            _, _, prim_o, k_o = min(other, key=lambda t: t[0])
+            z_o = _lift(prim_o, phi_o[k_o])
+            named, phi = _phis(rects[hi], self.pts, keep)
+            for _err, name, main, k in _fit_named(named, phi[:, sels[hi]], self.zz[sels[hi]],
+                                                  self.min_rise, self.top):
+                zt = np.maximum(z_o, _lift(main, phi[k]))
+                if not np.isfinite(zt).all():
+                    continue
+                out.append(RoofFit(float(np.sqrt(np.mean((zt - self.zz) ** 2))),
+                                   "wings-" + name, (prim_o, main)))
+        return out
+
     def _best_base(self, low: np.ndarray) -> tuple[Primitive, np.ndarray]:
         """The base under the ``low`` pixels and its z at every footprint pixel: flat at the
         median, unless a shed or gable over the outline fits BASE_GAIN better."""
@@ -297,6 +358,70 @@ def fit_roofs(footprint: Polygon | MultiPolygon, xy: np.ndarray, mask: np.ndarra
     """
     fitter = RoofFitter(footprint, xy, mask, z, min_rise, top)
     return sorted(fitter.one_level() + fitter.two_levels(), key=RoofFit.score)
+
+
+def wing_cuts(footprint: Polygon, u: np.ndarray) -> list[tuple[np.ndarray, float]]:
+    """(axis, offset) of the lines p·axis = offset through the footprint's concave corners,
+    square to u and to its normal, that leave at least WING_MIN of the footprint on each side;
+    at most MAX_CUTS, the deepest corners first. A rectangle has none."""
+    ring = np.asarray(orient(footprint).exterior.coords)[:-1]
+    if len(ring) < 6:
+        return []
+    prev, nxt = ring - np.roll(ring, 1, axis=0), np.roll(ring, -1, axis=0) - ring
+    cross = prev[:, 0] * nxt[:, 1] - prev[:, 1] * nxt[:, 0]
+    short = np.minimum(np.hypot(*prev.T), np.hypot(*nxt.T)) < CORNER_EDGE
+    turn = cross / np.maximum(np.hypot(*prev.T) * np.hypot(*nxt.T), 1e-12)
+    concave = [k for k in np.argsort(turn) if turn[k] < -0.3 and not short[k]]
+    v = np.array([-u[1], u[0]])
+    out: list[tuple[np.ndarray, float]] = []
+    for k in concave:
+        for axis in (u, v):
+            s = ring @ axis
+            at = float(ring[k] @ axis)
+            if min(at - s.min(), s.max() - at) >= WING_MIN and \
+                    not any(np.array_equal(axis, a) and abs(at - b) < 0.1 for a, b in out):
+                out.append((axis, at))
+    return out[:MAX_CUTS]
+
+
+def _band(footprint: Polygon, axis: np.ndarray, lo: float, hi: float) -> shapely.Geometry:
+    """The part of the footprint where lo < p·axis < hi (either bound may be +-inf)."""
+    c = np.asarray(footprint.centroid.coords[0])
+    big = 2.0 * (footprint.length + 1.0)
+    mid = float(c @ axis)
+    lo, hi = max(lo, mid - big), min(hi, mid + big)
+    normal = np.array([-axis[1], axis[0]])
+    on = c - axis * mid  # p·axis = 0 here
+    corners = [on + axis * lo - normal * big, on + axis * hi - normal * big,
+               on + axis * hi + normal * big, on + axis * lo + normal * big]
+    # a footprint edge on the cut line comes back as a zero-width spike (or a line), which
+    # would stretch the piece's rectangle: shrinking and growing by a micrometre drops it
+    piece = footprint.intersection(Polygon(corners))
+    return piece.buffer(-1e-6, join_style="mitre").buffer(1e-6, join_style="mitre")
+
+
+def _with_arm(footprint: Polygon, axis: np.ndarray, outlines: list[np.ndarray]
+              ) -> tuple[list[np.ndarray], int]:
+    """The two pieces' outlines, the narrower piece (across the cut) grown into its whole arm
+    (the footprint within its band across the cut), and which piece that is. An L's wing then
+    reaches over the corner to the far side of the main body, where the two roofs meet in
+    valleys, as built; the body is fitted to its pixels beside the arm."""
+    normal = np.array([-axis[1], axis[0]])
+    extent = [float(np.ptp(o @ normal)) for o in outlines]
+    k = int(extent[1] < extent[0])
+    t = outlines[k] @ normal
+    arm = _outline_xy(_band(footprint, normal, float(t.min()), float(t.max())))
+    if len(arm) >= 3:
+        outlines = list(outlines)
+        outlines[k] = arm
+    return outlines, k
+
+
+def _outline_xy(piece: shapely.Geometry) -> np.ndarray:
+    """Every exterior vertex of the polygons of a cut's piece, (k, 2) (none: (0, 2))."""
+    rings = [np.asarray(p.exterior.coords)[:, :2] for p in shapely.get_parts(piece)
+             if isinstance(p, Polygon) and not p.is_empty]
+    return np.concatenate(rings) if rings else np.zeros((0, 2))
 
 
 def otsu(z: np.ndarray, bins: int = 32) -> float | None:
@@ -338,4 +463,4 @@ def aligned_rect(pts: np.ndarray, u: np.ndarray) -> Rect:
 
 
 __all__ = ["RoofFit", "RoofFitter", "fit_rise", "fit_rises", "fit_roofs", "outline_rect",
-           "shapes"]
+           "shapes", "wing_cuts"]
