@@ -122,6 +122,20 @@ def test_an_l_shaped_cross_gable_is_fitted_by_two_wings_and_built_valid(ang, len
     assert errors == []
 
 
+@settings(max_examples=30, deadline=None)
+@given(ang=st.floats(0, 2 * math.pi), a=st.floats(2, 20), b=st.floats(2, 20),
+       seed=st.integers(0, 2**16))
+def test_the_shapes_height_maps_at_once_are_each_primitives_own(ang, a, b, seed):
+    """RoofFitter evaluates every shape's planes in one pass; each row is exactly what that
+    shape's own Primitive.height gives, inside and outside the rectangle."""
+    fp = _rotated([(0, 0), (2 * a, 0), (2 * a, 2 * b), (0, 2 * b)], ang)
+    pts = np.random.default_rng(seed).uniform(-3, 2 * max(a, b) + 3, size=(300, 2))
+    fitter = RoofFitter(fp, pts[:, None, :], np.ones((300, 1), bool), np.zeros((300, 1)))
+    named, phi = fitter.outline_shapes()
+    for (_, prim), row in zip(named, phi, strict=True):
+        np.testing.assert_allclose(row, prim.height(pts), rtol=0, atol=1e-9)
+
+
 def test_a_rectangle_has_no_wing_cuts():
     fp = _rotated([(0, 0), (14, 0), (14, 8), (0, 8)], 0.4)
     assert wing_cuts(fp, np.array([math.cos(0.4), math.sin(0.4)])) == []

@@ -171,11 +171,22 @@ def fit_rises(phi: np.ndarray, z: np.ndarray, top: float | None = None
 def _phis(rect: Rect, pts: np.ndarray, keep: Callable[[str], bool] | None = None
           ) -> tuple[list[tuple[str, Primitive]], np.ndarray]:
     """The :func:`shapes` over ``rect`` that ``keep`` admits and their phi at ``pts`` (S, k),
-    -inf outside the rectangle."""
+    -inf outside the rectangle.
+
+    What :meth:`Primitive.height` gives shape by shape, in one pass: every shape lies over the
+    same rectangle (turned or flipped), so the inside test is made once, and all planes are
+    evaluated together (the per-shape calls were a large share of the generator's fits)."""
     named = [(n, p) for n, p in shapes(rect) if keep is None or keep(n)]
     if not named:
         return [], np.zeros((0, len(pts)))
-    return named, np.stack([p.height(pts) for _, p in named])
+    planes = [p.planes() for _, p in named]
+    coef = np.zeros((len(named), max(map(len, planes)), 3))
+    coef[..., 2] = np.inf  # padding planes never win the minimum
+    for k, ps in enumerate(planes):
+        coef[k, :len(ps)] = ps
+    z = (coef[:, :, 0, None] * pts[None, None, :, 0] + coef[:, :, 1, None] * pts[None, None, :, 1]
+         + coef[:, :, 2, None]).min(axis=1)
+    return named, np.where(rect.contains(pts)[None], z, -np.inf)
 
 
 def _fit_named(named: list[tuple[str, Primitive]], phi: np.ndarray, z: np.ndarray,
