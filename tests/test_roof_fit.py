@@ -280,3 +280,55 @@ def test_a_declared_pitched_roof_gets_pitched_fits_on_a_flat_height_map(ang, lev
         heights, _ = roof_function(list(f.prims), xy[mask])
         assert f.rmse == pytest.approx(float(np.sqrt(np.mean((heights - level) ** 2))),
                                        rel=0.05, abs=0.02)
+
+
+MATSUMOTO = "plateau/20202_matsumoto-shi/54372786_bldg_6697_op.zip"
+
+
+def test_two_wings_lower_the_ceiling_on_real_plateau_plans_and_build_valid(corpus):
+    """On real Matsumoto ground truth (a training mesh), among the buildings whose footprint
+    has a concave corner: fitting two wings as well lowers the representation's ceiling (the
+    best structure's RMSE to each building's own height map), wins on a share of them, and
+    every winning two-wing roof builds into a solid the validator passes."""
+    from itertools import islice
+
+    import shapely
+
+    from cityweaver.generate.roofs import build_roof
+    from cityweaver.generate.scoring import safe_score
+    from cityweaver.geometry.footprint import clean_footprint, footprint
+    from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
+    from cityweaver.geometry.roof_fit import RoofFit
+    from cityweaver.io.inputs import open_buildings
+
+    one, both, won, valid = [], [], 0, 0
+    for feature in islice(open_buildings([corpus / MATSUMOTO]), 300):
+        for obj in feature.city_objects.values():
+            gi = pick_geometry(obj, 2)
+            if gi is None:
+                continue
+            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
+            fp = footprint(mesh)
+            if fp.is_empty or fp.area < 30:
+                continue
+            fp = clean_footprint(fp)
+            win = window_of(fp)
+            x, y = win.grid(48)
+            xy, mask = np.stack([x, y], -1), shapely.contains_xy(fp, x, y)
+            tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
+            z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
+                                win.side / 48, 48)
+            fitter = RoofFitter(fp, xy, mask, z)
+            fits = fit_roofs(fp, xy, mask, z)
+            if not fits or not wing_cuts(fp, np.array([fitter.rect0.ux, fitter.rect0.uy])):
+                continue
+            best = min(fits + fitter.wings(), key=RoofFit.score)
+            one.append(fits[0].rmse)
+            both.append(best.rmse)
+            if best.wings:
+                won += 1
+                shell = build_roof(fp, float(mesh.vertices[:, 2].min()), best)
+                valid += shell is not None and not safe_score(shell, fp, "w")[1]
+    assert len(one) > 80
+    assert np.mean(both) < np.mean(one) - 0.02
+    assert won >= 10 and valid == won
