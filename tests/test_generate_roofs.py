@@ -233,3 +233,38 @@ def test_the_inputs_roof_type_attribute_is_weighed_with_the_image(corpus, tmp_pa
                                          for r in rows])
     assert all(pitched_gables["used"])
     assert agreement[False] >= 0.95 and agreement[False] > agreement[True]
+
+
+def test_l_shaped_plans_get_two_wing_roofs_that_validate(corpus, tmp_path):
+    """Real Matsumoto buildings (a training mesh), stripped of LoD2, no image: where the
+    ranking keeps a two-wing roof (footprints with a concave corner) it is written as such
+    (``cw_roof_structure``, counted in the summary), and each of them is a valid solid by
+    ``cityweaver validate``'s checks; every model-made building says its structure."""
+    from itertools import islice
+
+    from cityweaver.geometry.strip import strip_lod2
+    from cityweaver.io.cityjson import write_stream
+    from cityweaver.io.features import ListStream
+
+    stream = open_buildings([corpus / "plateau/20202_matsumoto-shi/54372786_bldg_6697_op.zip"])
+    stripped = [s for s in (strip_lod2(f) for f in islice(stream, 200)) if s is not None]
+    inp, out = tmp_path / "in.city.json", tmp_path / "out.city.json"
+    write_stream(ListStream(stripped, epsg=stream.epsg), str(inp))
+    res = CliRunner().invoke(main, ["generate", str(inp), "-o", str(out)],
+                             catch_exceptions=False)
+    doc = json.loads(out.read_text())
+    made = {oid: o for oid, o in doc["CityObjects"].items()
+            if o["attributes"].get("cw_method") == "model"}
+    structures = [o["attributes"]["cw_roof_structure"] for o in made.values()]
+    assert set(structures) <= {"one shape", "main on base", "two wings"}
+    wings = {oid for oid, o in made.items()
+             if o["attributes"]["cw_roof_structure"] == "two wings"}
+    assert len(wings) >= 3
+    assert f"({len(wings)} of them two wings)" in res.output
+    checked = 0
+    for feature in open_buildings([out]):
+        if feature.id in wings:
+            report = validate_feature(feature)
+            assert report is not None and report.validity, (feature.id, report.codes)
+            checked += 1
+    assert checked == len(wings)

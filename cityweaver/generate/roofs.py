@@ -134,6 +134,7 @@ class RoofMethod(Method):
                 log.warn(f"{e}; generating without images")
         self.without_image = 0
         self.with_attributes = 0
+        self.wings = 0
         self.seconds = 0.0
         self.kinds: dict[str, int] = {}
 
@@ -141,7 +142,7 @@ class RoofMethod(Method):
     def counters(self) -> dict[str, float]:
         out: dict[str, float] = {"without_image": self.without_image,
                                  "with_attributes": self.with_attributes,
-                                 "model_seconds": self.seconds}
+                                 "two_wings": self.wings, "model_seconds": self.seconds}
         out.update({f"roof:{k}": v for k, v in self.kinds.items()})
         return out
 
@@ -158,7 +159,9 @@ class RoofMethod(Method):
         kinds = {k[5:]: int(v) for k, v in counters.items() if k.startswith("roof:")}
         lines = [f"  roof model {self.identity['name']} ({self.identity['sha256']}): "
                  f"{counters.get('model_seconds', 0.0):.1f} s in the network and the fits",
-                 "  roofs written: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))]
+                 "  roofs written: " + ", ".join(f"{k} {v}" for k, v in sorted(kinds.items()))
+                 + (f" ({int(counters['two_wings'])} of them two wings)"
+                    if counters.get("two_wings") else "")]
         if self.images is None:
             lines.append("  no --images: the model's no-image input was used for every building")
         elif counters.get("without_image"):
@@ -255,7 +258,8 @@ class RoofMethod(Method):
             if errors:
                 continue
             out = Outcome(shell, "model", k, result, errors, roof_type=fit.kind,
-                          extra={"cw_roof_levels": 2 if fit.two_level else 1})
+                          extra={"cw_roof_levels": 2 if fit.two_level else 1,
+                                 "cw_roof_structure": structure(fit)})
             if result is None or result.bmqi >= self.options.bmqi_threshold:
                 return self._kept(out)
             best = best or out
@@ -279,6 +283,8 @@ class RoofMethod(Method):
     def _kept(self, out: Outcome) -> Outcome:
         kind = out.roof_type or "flat"
         self.kinds[kind] = self.kinds.get(kind, 0) + 1
+        if (out.extra or {}).get("cw_roof_structure") == "two wings":
+            self.wings += 1
         return out
 
     def _flat_fallback(self, b: BuildingInput, fp: Any, ground: float, fits: list[RoofFit],
@@ -289,7 +295,13 @@ class RoofMethod(Method):
         shell = prism(fp, ground, max(top, ground + MIN_EAVE))
         result, errors = safe_score(shell, fp, b.object_id)
         return self._kept(Outcome(shell, "model", tried, result, errors, fallback=True,
-                                  roof_type="flat", extra={"cw_roof_levels": 1}))
+                                  roof_type="flat", extra={"cw_roof_levels": 1,
+                                                           "cw_roof_structure": "one shape"}))
+
+
+def structure(fit: RoofFit) -> str:
+    """What ``cw_roof_structure`` says of a fitted roof."""
+    return "two wings" if fit.wings else "main on base" if fit.two_level else "one shape"
 
 
 def rank(fit: RoofFit, pred: dict[str, Any], choice: RoofChoice = DEFAULT_CHOICE) -> float:
