@@ -289,7 +289,8 @@ def test_two_wings_lower_the_ceiling_on_real_plateau_plans_and_build_valid(corpu
     """On real Matsumoto ground truth (a training mesh), among the buildings whose footprint
     has a concave corner: fitting two wings as well lowers the representation's ceiling (the
     best structure's RMSE to each building's own height map), wins on a share of them, and
-    every winning two-wing roof builds into a solid the validator passes."""
+    every winning two-wing roof builds into a solid the validator passes; a flat main wing
+    only ever has a flat wing beside it."""
     from itertools import islice
 
     import shapely
@@ -322,7 +323,9 @@ def test_two_wings_lower_the_ceiling_on_real_plateau_plans_and_build_valid(corpu
             fits = fit_roofs(fp, xy, mask, z)
             if not fits or not wing_cuts(fp, np.array([fitter.rect0.ux, fitter.rect0.uy])):
                 continue
-            best = min(fits + fitter.wings(), key=RoofFit.score)
+            wings = fitter.wings()
+            assert all(f.prims[0].kind == "flat" for f in wings if f.kind == "flat")
+            best = min(fits + wings, key=RoofFit.score)
             one.append(fits[0].rmse)
             both.append(best.rmse)
             if best.wings:

@@ -55,7 +55,7 @@ from cityweaver.model.roofnet import load_roofnet, model_identity
 LIKELIHOOD_WEIGHT = 0.1  # metres of height-map RMSE per nat of the model's roof probabilities
 MIN_EAVE = 0.5           # metres: generated eaves stay at least this high above the ground
 OTHER_CLASS = 1000.0     # rank added to a fit of the class the kind head did not choose
-WINGS_GAIN = 0.05        # metres of height-map RMSE a two-wing roof must gain over one shape
+WINGS_GAIN = 0.02        # metres of height-map RMSE a two-wing roof must gain over one shape
 
 
 @dataclass(frozen=True)

@@ -78,9 +78,9 @@ class RoofFit:
 
     def score(self) -> float:
         """RMSE with the penalty of a structure of two primitives (two levels or two wings):
-        what the oracle ranks by. Rounded to a micrometre,
-        so that two shapes describing one roof (an equal-pitch hip along the long side is also
-        a steeper one across it) tie, and the first listed wins."""
+        what the oracle ranks by. Rounded to a micrometre, so that two shapes describing one
+        roof (an equal-pitch hip along the long side is also a steeper one across it) tie, and
+        the first listed wins."""
         return round(self.rmse + (TWO_LEVEL_PENALTY if len(self.prims) > 1 else 0.0), 6)
 
 
@@ -302,8 +302,9 @@ class RoofFitter:
 
         The piece whose heights reach higher is the main wing: its shapes are fitted with the
         ridge at ``top`` like a one-level roof's; the other piece gets its best-fitting shape,
-        free in height. Each primitive covers its piece's rectangle (from the piece's outline,
-        so that together they cover the footprint; the narrower piece's from its whole arm, see
+        free in height: flat beside a flat main wing, any shape beside a pitched one. Each
+        primitive covers its piece's rectangle (from the piece's outline, so that together
+        they cover the footprint; the narrower piece's from its whole arm, see
         :func:`_with_arm`), and the roof is their maximum.
         """
         if not self.usable or self.rect0 is None or not isinstance(self.footprint, Polygon):
@@ -330,12 +331,20 @@ class RoofFitter:
                                self.min_rise)
             if not other:
                 continue
-            _, _, prim_o, k_o = min(other, key=lambda t: t[0])
-            z_o = _lift(prim_o, phi_o[k_o])
+            # beside a flat main wing only a flat one: a roof the head calls flat stays flat
+            flats = [t for t in other if t[2].kind == "flat"]
+            best_o = {False: min(other, key=lambda t: t[0])}
+            if flats:
+                best_o[True] = min(flats, key=lambda t: t[0])
+            z_o = {flat: (t[2], _lift(t[2], phi_o[t[3]])) for flat, t in best_o.items()}
             named, phi = _phis(rects[hi], self.pts, keep)
             for _err, name, main, k in _fit_named(named, phi[:, sels[hi]], self.zz[sels[hi]],
                                                   self.min_rise, self.top):
-                zt = np.maximum(z_o, _lift(main, phi[k]))
+                flat = main.kind == "flat"
+                if flat not in z_o:
+                    continue
+                prim_o, zo = z_o[flat]
+                zt = np.maximum(zo, _lift(main, phi[k]))
                 if not np.isfinite(zt).all():
                     continue
                 out.append(RoofFit(float(np.sqrt(np.mean((zt - self.zz) ** 2))),
