@@ -4,8 +4,8 @@ Per chunk of buildings: each footprint is cleaned (:func:`clean_footprint`, as t
 procedural baselines clean it), its crop is cut from the tiles (none: the model's no-image
 input), and one batched forward pass of :class:`~cityweaver.model.roofnet.RoofNet` gives each
 building a predicted height map and its roof-kind, ridge-axis and level probabilities. Every
-roof structure (:func:`~cityweaver.geometry.roof_fit.fit_roofs`) is fitted to the predicted
-heights and ranked by
+roof structure (:func:`~cityweaver.geometry.roof_fit.fit_roofs`, and two wings where the
+footprint has a concave corner) is fitted to the predicted heights and ranked by
 
     RMSE to the predicted map (m) + weight × -log p(kind, axis, levels)
 
