@@ -258,7 +258,7 @@ class RoofMethod(Method):
             if errors:
                 continue
             out = Outcome(shell, "model", k, result, errors, roof_type=fit.kind,
-                          extra={"cw_roof_levels": 2 if fit.two_level else 1,
+                          extra={"cw_roof_levels": 2 if fit.stepped else 1,
                                  "cw_roof_structure": structure(fit)})
             if result is None or result.bmqi >= self.options.bmqi_threshold:
                 return self._kept(out)
@@ -308,8 +308,9 @@ def rank(fit: RoofFit, pred: dict[str, Any], choice: RoofChoice = DEFAULT_CHOICE
     """A fit's rank: RMSE to the predicted heights plus the weighted -log probability of its
     kind, ridge axis (ridged kinds only) and levels under the model (plus
     :meth:`RoofChoice.class_penalty`); a two-wing roof, which the model's heads do not name
-    (it counts as one level of its main wing's kind), also pays WINGS_GAIN."""
-    return (fit.rmse + bound(fit.kind, fit.two_level, fit.across, pred, choice)
+    (it counts as its main wing's kind, two levels where both wings are flat:
+    :attr:`RoofFit.stepped`), also pays WINGS_GAIN."""
+    return (fit.rmse + bound(fit.kind, fit.stepped, fit.across, pred, choice)
             + (WINGS_GAIN if fit.wings else 0.0))
 
 
@@ -359,7 +360,7 @@ def ranked_fits(fp: Any, xy: np.ndarray, mask: np.ndarray, z: np.ndarray, top: f
         return bound(kind, two_level, rest.startswith("short"), pred, choice) + extra <= cutoff
 
     two = fitter.two_levels(keep)
-    wings = fitter.wings(lambda name: keep(name, False, WINGS_GAIN))
+    wings = fitter.wings(lambda name: keep(name, name == "flat", WINGS_GAIN))
     return sorted(one + two + wings, key=RoofFit.score)
 
 

@@ -61,6 +61,12 @@ class RoofFit:
         return self.name.startswith("wings-")
 
     @property
+    def stepped(self) -> bool:
+        """Two levels: a main on a base, or two flat wings (a stepped flat roof; two pitched
+        wings are one roof whose ridges cross)."""
+        return self.two_level or (self.wings and self.kind == "flat")
+
+    @property
     def main(self) -> Primitive:
         return self.prims[-1]
 
