@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cityweaver.generate import DEFAULT_ROOF_MODEL
@@ -62,6 +62,7 @@ def test_codes_are_one_key_whatever_their_type():
 
 
 @given(probabilities, st.sampled_from(["1000", "3100", "2100", "9999"]))
+@example(np.array([0.0625, 1, 1, 1, 1, 1]) / 5.0625, "1000")  # 6 decimals moved it by 2e-4
 @settings(max_examples=30)
 def test_the_config_round_trip_keeps_the_prior(kind, code):
     prior = AttributePrior.from_counts(COUNTS, RISE)
@@ -69,7 +70,7 @@ def test_the_config_round_trip_keeps_the_prior(kind, code):
     assert again is not None and again.rise == prior.rise
     a, da = prior.apply(kind, {"roofType": code})
     b, db = again.apply(kind, {"roofType": code})
-    assert da == db and np.allclose(a, b, atol=1e-4)  # stored to 6 decimals
+    assert da == db and np.allclose(a, b, atol=1e-5)  # stored to 6 significant digits
 
 
 @pytest.mark.parametrize(("raw", "message"), [

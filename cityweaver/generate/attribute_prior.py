@@ -94,7 +94,9 @@ class AttributePrior:
         return cls(tables, dict(rise))
 
     def to_json(self) -> dict[str, Any]:
-        """What ``choice.attributes`` holds (probabilities by kind name, to 6 decimals)."""
+        """What ``choice.attributes`` holds (probabilities by kind name, to 6 significant
+        digits: a small P(kind | code) divided by P(kind | given) keeps its precision, where
+        6 decimals moved a posterior by up to 2e-4)."""
         return {"tables": {name: {"buildings": t.buildings, "given": _by_kind(t.given),
                                   "values": {v: _by_kind(p) for v, p in sorted(t.values.items())}}
                            for name, t in self.tables.items()},
@@ -127,7 +129,7 @@ def attribute_value(value: Any) -> str:
 
 
 def _by_kind(p: np.ndarray) -> dict[str, float]:
-    return {k: round(float(x), 6) for k, x in zip(KINDS, p, strict=True)}
+    return {k: float(f"{float(x):.6g}") for k, x in zip(KINDS, p, strict=True)}
 
 
 def _table(name: str, spec: Any) -> AttributeTable:
