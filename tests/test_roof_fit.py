@@ -151,29 +151,40 @@ def test_otsu_splits_two_levels_and_not_one():
 NRW_TILE = "citygml-de/nrw/LoD2_32_280_5657_1_NW.gml"
 
 
-def _nrw_height_maps(corpus, size: int):
+def _height_maps(path, size: int, min_area: float, clean: bool = False,
+                 features: int | None = None):
     """(object, its LoD2 mesh, footprint, grid points, footprint mask, ground-truth height map
-    at ``size`` x ``size``) of every LoD2 object of the NRW tile with a footprint of 10 m² or
-    more."""
-    from cityweaver.geometry.footprint import footprint
+    at ``size`` x ``size``) of every LoD2 object of the file (its first ``features``
+    features) with a footprint of ``min_area`` m² or more; ``clean``: the footprint cleaned
+    as the generator cleans it."""
+    from itertools import islice
+
+    from cityweaver.geometry.footprint import clean_footprint, footprint
     from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
     from cityweaver.io.inputs import open_buildings
 
-    for feature in open_buildings([corpus / NRW_TILE]):
+    for feature in islice(open_buildings([path]), features):
         for obj in feature.city_objects.values():
             gi = pick_geometry(obj, 2)
             if gi is None:
                 continue
             mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
             fp = footprint(mesh)
-            if fp.is_empty or fp.area < 10:
+            if fp.is_empty or fp.area < min_area:
                 continue
+            if clean:
+                fp = clean_footprint(fp)
             win = window_of(fp)
             tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
             z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
                                 win.side / size, size)
             xy, mask = _grid(fp, size)
             yield obj, mesh, fp, xy, mask, z
+
+
+def _nrw_height_maps(corpus, size: int):
+    """:func:`_height_maps` of the NRW tile, footprints of 10 m² or more."""
+    return _height_maps(corpus / NRW_TILE, size, 10)
 
 
 def test_oracle_on_real_nrw_ground_truth(corpus):
@@ -291,47 +302,26 @@ def test_two_wings_lower_the_ceiling_on_real_plateau_plans_and_build_valid(corpu
     best structure's RMSE to each building's own height map), wins on a share of them, and
     every winning two-wing roof builds into a solid the validator passes; a flat main wing
     only ever has a flat wing beside it."""
-    from itertools import islice
-
-    import shapely
-
     from cityweaver.generate.roofs import build_roof
     from cityweaver.generate.scoring import safe_score
-    from cityweaver.geometry.footprint import clean_footprint, footprint
-    from cityweaver.geometry.mesh import mesh_from_geometry, pick_geometry
     from cityweaver.geometry.roof_fit import RoofFit
-    from cityweaver.io.inputs import open_buildings
 
     one, both, won, valid = [], [], 0, 0
-    for feature in islice(open_buildings([corpus / MATSUMOTO]), 300):
-        for obj in feature.city_objects.values():
-            gi = pick_geometry(obj, 2)
-            if gi is None:
-                continue
-            mesh = mesh_from_geometry(obj["geometry"][gi], feature.vertices)
-            fp = footprint(mesh)
-            if fp.is_empty or fp.area < 30:
-                continue
-            fp = clean_footprint(fp)
-            win = window_of(fp)
-            x, y = win.grid(48)
-            xy, mask = np.stack([x, y], -1), shapely.contains_xy(fp, x, y)
-            tris = mesh.vertices[mesh.faces[np.asarray(mesh.face_type) != SURFACE_GROUND]]
-            z = surface_heights(tris, win.cx - win.side / 2, win.cy + win.side / 2,
-                                win.side / 48, 48)
-            fitter = RoofFitter(fp, xy, mask, z)
-            fits = fit_roofs(fp, xy, mask, z)
-            if not fits or not wing_cuts(fp, np.array([fitter.rect0.ux, fitter.rect0.uy])):
-                continue
-            wings = fitter.wings()
-            assert all(f.prims[0].kind == "flat" for f in wings if f.kind == "flat")
-            best = min(fits + wings, key=RoofFit.score)
-            one.append(fits[0].rmse)
-            both.append(best.rmse)
-            if best.wings:
-                won += 1
-                shell = build_roof(fp, float(mesh.vertices[:, 2].min()), best)
-                valid += shell is not None and not safe_score(shell, fp, "w")[1]
+    for _obj, mesh, fp, xy, mask, z in _height_maps(corpus / MATSUMOTO, 48, 30, clean=True,
+                                                     features=300):
+        fitter = RoofFitter(fp, xy, mask, z)
+        fits = fit_roofs(fp, xy, mask, z)
+        if not fits or not wing_cuts(fp, np.array([fitter.rect0.ux, fitter.rect0.uy])):
+            continue
+        wings = fitter.wings()
+        assert all(f.prims[0].kind == "flat" for f in wings if f.kind == "flat")
+        best = min(fits + wings, key=RoofFit.score)
+        one.append(fits[0].rmse)
+        both.append(best.rmse)
+        if best.wings:
+            won += 1
+            shell = build_roof(fp, float(mesh.vertices[:, 2].min()), best)
+            valid += shell is not None and not safe_score(shell, fp, "w")[1]
     assert len(one) > 80
     assert np.mean(both) < np.mean(one) - 0.02
     assert won >= 10 and valid == won
