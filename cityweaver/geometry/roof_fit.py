@@ -315,6 +315,8 @@ class RoofFitter:
         """
         if not self.usable or self.rect0 is None or not isinstance(self.footprint, Polygon):
             return []
+        if keep is not None and not any(keep(name) for name, _ in shapes(self.rect0)):
+            return []  # no main shape could rank among the candidates: skip the cuts' work
         u = np.array([self.rect0.ux, self.rect0.uy])
         out = []
         for axis, at in wing_cuts(self.footprint, u):
