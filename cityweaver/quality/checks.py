@@ -8,7 +8,7 @@ polygon passed the others, and a shell with polygon errors is not tested as a sh
 Points merge, polygons triangulate (constrained Delaunay) and shells are judged as val3dity
 2.6.0's code does; the README lists where this module differs on purpose.
 
-Implemented: 101 102 104 201 202 203 204 205 206 207 208 301 302 303 305 307 405 902 (601 is
+Implemented: 101 102 104 201 202 203 204 205 206 207 208 301 302 303 305 306 307 405 902 (601 is
 per building, in quality.overlap). 103 RING_NOT_CLOSED is a GML notion: CityJSON rings are
 closed implicitly and the CityGML importer drops the repeated closing point, so an unclosed
 GML ring cannot be told apart after reading; it is reported as not checked. Not implemented

@@ -4,7 +4,8 @@ A shell is tested only when all its polygons passed the ring and polygon checks,
 val3dity, and gets its first error in val3dity 2.6.0's order: 301 too few polygons; 303
 non-manifold (an edge with more than two faces, or a vertex where a closed fan meets another
 fan) and/or 307 an edge used twice in one direction; else 305 several components; else 302
-open; else 405 a shell oriented the wrong way (signed volume).
+open; else 306 two of its faces intersect (:mod:`cityweaver.quality.self_intersection`); else
+405 a shell oriented the wrong way (signed volume).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from cityweaver.geometry.mesh import vertex_components
 from cityweaver.geometry.surfaces import MULTISOLID_TYPES, SOLID_TYPES
 from cityweaver.geometry.triangulate import cross
 from cityweaver.quality.records import GeometryCheck
+from cityweaver.quality.self_intersection import self_intersections
 
 _SHELL_KEY = 1 << 40  # batch entry * _SHELL_KEY + solid * 100000 + shell: one key per shell
 
@@ -44,14 +46,18 @@ def check_shells(entries: list[tuple[int, np.ndarray, np.ndarray, np.ndarray]],
     few = ~shell_bad & is_solid & (n_poly_sh < 4)
     active = ~shell_bad & ~few
     f = np.concatenate([e[1] for e in entries])
-    fs = shell_of_poly[np.concatenate([e[2] + o for e, o in zip(entries, p_off, strict=False)])]
+    fp = np.concatenate([e[2] + o for e, o in zip(entries, p_off, strict=False)])
+    fs = shell_of_poly[fp]
     keep = active[fs]
     t = _topology(pts, f[keep], fs[keep], n_sh)
     # exterior shells (index 0) must enclose a positive volume, interior ones a negative one
     t["wrong"] = np.where(pshell[p0] == 0, t["vol"] < 0, t["vol"] > 0)
     n_faces = np.bincount(fs[keep], minlength=n_sh)
-    report = few | (active & ((n_faces == 0) | (t["n_comp"] > 1) | (is_solid & (t["open"] > 0))
-                              | (t["many"] > 0) | t["pinch"] | (t["n307"] > 0) | t["wrong"]))
+    topo_bad = ((n_faces == 0) | (t["n_comp"] > 1) | (is_solid & (t["open"] > 0))
+                | (t["many"] > 0) | t["pinch"] | (t["n307"] > 0))
+    # 306 is tested, as in val3dity, on the shells that are 2-manifold, connected and closed
+    t["n306"], t["at306"] = _self_intersections(pts, f, fs, fp, active & ~topo_bad)
+    report = few | (active & (topo_bad | (t["n306"] > 0) | t["wrong"]))
     for s in np.flatnonzero(report).tolist():
         out, q = outs[entries[int(entry[s])][0]], int(p0[s])
         label = (f"solid={int(psolid[q])}|shell={int(pshell[q])}" if gt[s] in MULTISOLID_TYPES
@@ -69,8 +75,8 @@ def _shell_errors(out: GeometryCheck, label: str, t: dict[str, Any], is_solid: b
                   shell_index: int) -> None:
     """The first shell error of one shell, from its :func:`_topology` row, in val3dity's
     order: 303 and/or 307 (the faces do not make a 2-manifold; val3dity's construction of the
-    shell reports each face it cannot add, then stops), else 305, else 302 (solids), else 405
-    (solids)."""
+    shell reports each face it cannot add, then stops), else 305, else 302 (solids), else 306,
+    else 405 (solids)."""
     # a vertex where separate fans meet: in a solid's shell when one of them is closed
     # (val3dity's shell construction cannot add a face at a vertex whose disk is complete);
     # two open fans — where two holes touch — it accepts and reports the holes (302). In a
@@ -87,10 +93,26 @@ def _shell_errors(out: GeometryCheck, label: str, t: dict[str, Any], is_solid: b
         out.add(305, label, f"{int(t['n_comp'])} connected components")
     elif is_solid and t["open"] > 0:
         out.add(302, label, f"{int(t['open'])} edges with one face")
+    elif t["n306"] > 0:
+        x, y, z = (float(c) for c in t["at306"])
+        out.add(306, label, f"{int(t['n306'])} pairs of triangles intersect, one of them "
+                f"near ({x:.3f}, {y:.3f}, {z:.3f})")
     elif is_solid and t["wrong"]:
         vol = float(t["vol"])
         out.add(405, label, f"signed volume {vol:.3f}: normals point "
                 f"{'inwards' if shell_index == 0 else 'outwards'}")
+
+
+def _self_intersections(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, fp: np.ndarray,
+                        tested: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per shell, the pairs of intersecting triangles (306) among the ``tested`` shells, and
+    the centroid of one triangle of such a pair (as val3dity, an approximate location)."""
+    keep = tested[fs]
+    count, first = self_intersections(pts, f[keep], fs[keep], fp[keep], len(tested))
+    at = np.zeros((len(tested), 3))
+    has = first[:, 0] >= 0
+    at[has] = pts[f[keep][first[has, 0]]].mean(axis=1)
+    return count, at
 
 
 def _topology(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, n_sh: int) -> dict[str, Any]:
