@@ -18,7 +18,8 @@ checks is triangulated without overlaps, and its triangles are coplanar neighbou
 contacts are their shared edges and vertices.
 
 Candidate pairs come from one sweep over every shell of a batch at once (triangles sorted by
-shell, then by their lowest x), so the cost is a few numpy calls per batch, not per shell.
+shell, then by their low end on the axis where their boxes overlap least), so the cost is a
+few numpy calls per batch, not per shell.
 """
 
 from __future__ import annotations
@@ -47,12 +48,13 @@ def self_intersections(pts: np.ndarray, faces: np.ndarray, face_shell: np.ndarra
         return count, first
     t = _Triangles.of(pts, faces, face_shell, n_shells)
     # everything in sweep order, so that the pairs' gathers read nearby memory
-    order = _sweep_order(t.corners, face_shell)
+    axis, order = _sweep(t.corners, face_shell)
     t = t.take(order)
     faces, face_shell, face_poly = faces[order], face_shell[order], face_poly[order]
     # a zero-area triangle (collinear corners) has no plane to test against; CGAL's
     # predicates would call every segment through it touching
-    for i, j in _candidate_pairs(t.corners, face_shell, np.where(t.solid, face_poly, -1)):
+    for i, j in _candidate_pairs(t.corners, face_shell, np.where(t.solid, face_poly, -1),
+                                 axis):
         hit = _intersect(t, faces, i, j)
         if not hit.any():
             continue
@@ -103,31 +105,54 @@ class _Triangles:
                           self.inward[order], self.edge_off[order], self.solid[order])
 
 
-def _sweep_order(corners: np.ndarray, face_shell: np.ndarray) -> np.ndarray:
-    """Triangles sorted by shell, then by their lowest x (the sweep's order)."""
-    low_x = np.minimum(np.minimum(corners[:, 0, 0], corners[:, 1, 0]), corners[:, 2, 0])
-    return np.lexsort((low_x, face_shell))
+def _boxes(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each triangle's bounding box, grown by :data:`TOUCH`: (m, 3) lows and highs."""
+    c0, c1, c2 = corners[:, 0], corners[:, 1], corners[:, 2]
+    return (np.minimum(np.minimum(c0, c1), c2) - TOUCH,
+            np.maximum(np.maximum(c0, c1), c2) + TOUCH)
 
 
-def _candidate_pairs(tri: np.ndarray, face_shell: np.ndarray, face_poly: np.ndarray):
+def _sweep(corners: np.ndarray, face_shell: np.ndarray) -> tuple[int, np.ndarray]:
+    """The axis to sweep along and the triangles' order for it (by shell, then by their low
+    end on that axis): of x, y and z, the one whose intervals overlap least, counted. Along
+    a shell long in x whose triangles are long in x too (a cylinder lying along x), an x
+    sweep pairs nearly every triangle with every other."""
+    lo, hi = _boxes(corners)
+    best: tuple[int, int, np.ndarray] | None = None
+    for axis in range(3):
+        order = np.lexsort((lo[:, axis], face_shell))
+        n = int(_pairs_after(lo[order, axis], hi[order, axis], face_shell[order]).sum())
+        if best is None or n < best[0]:
+            best = (n, axis, order)
+    assert best is not None
+    return best[1], best[2]
+
+
+def _pairs_after(lo: np.ndarray, hi: np.ndarray, shell: np.ndarray) -> np.ndarray:
+    """For triangles sorted by (shell, lo), how many after each start before it ends (same
+    shell): the sweep's candidate count per triangle. Shells are kept apart by the key
+    shell × width + lo, width exceeding every shell's extent (the coordinates are local)."""
+    width = float(hi.max() - min(float(lo.min()), 0.0)) + 1.0
+    key = shell * width + lo
+    end = np.searchsorted(key, shell * width + hi, side="right")
+    return np.maximum(end - np.arange(len(key)) - 1, 0)
+
+
+def _candidate_pairs(tri: np.ndarray, face_shell: np.ndarray, face_poly: np.ndarray,
+                     axis: int):
     """Yield (i, j) arrays of triangle pairs of one shell, from different polygons, whose
     bounding boxes overlap (grown by :data:`TOUCH`); a triangle of polygon -1 is left out.
-    The triangles come in :func:`_sweep_order`.
+    The triangles come in :func:`_sweep`'s order for ``axis``.
 
-    Each test narrows the pairs before the next one gathers (y, then z, then polygons): the
-    sweep's pairs overlap in x only, and most of them go at the first test."""
-    c0, c1, c2 = tri[:, 0], tri[:, 1], tri[:, 2]
-    lo = np.minimum(np.minimum(c0, c1), c2) - TOUCH
-    hi = np.maximum(np.maximum(c0, c1), c2) + TOUCH
-    width = float(hi[:, 0].max()) + 1.0  # local x lies in [-TOUCH, width) for every shell
-    key = face_shell * width + lo[:, 0]
-    end = np.searchsorted(key, face_shell * width + hi[:, 0], side="right")
-    n_after = np.maximum(end - np.arange(len(key)) - 1, 0)
-    ylo, yhi, zlo, zhi = (np.ascontiguousarray(v) for v in
-                          (lo[:, 1], hi[:, 1], lo[:, 2], hi[:, 2]))
+    Each test narrows the pairs before the next one gathers (the two other axes, then
+    polygons): the sweep's pairs overlap on its axis only, and most go at the first test."""
+    lo, hi = _boxes(tri)
+    n_after = _pairs_after(lo[:, axis], hi[:, axis], face_shell)
+    (alo, ahi), (blo, bhi) = ((np.ascontiguousarray(lo[:, k]), np.ascontiguousarray(hi[:, k]))
+                              for k in range(3) if k != axis)
     total_after = np.cumsum(n_after)
     start = 0
-    while start < len(key):
+    while start < len(n_after):
         done = int(total_after[start - 1]) if start else 0
         stop = max(start + 1, int(np.searchsorted(total_after, done + _MAX_PAIRS)))
         cnt = n_after[start:stop]
@@ -135,9 +160,9 @@ def _candidate_pairs(tri: np.ndarray, face_shell: np.ndarray, face_poly: np.ndar
         if total:
             a = np.repeat(np.arange(start, stop), cnt)
             b = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt) + a + 1
-            k = (ylo[a] <= yhi[b]) & (ylo[b] <= yhi[a])
+            k = (alo[a] <= ahi[b]) & (alo[b] <= ahi[a])
             a, b = a[k], b[k]
-            k = (zlo[a] <= zhi[b]) & (zlo[b] <= zhi[a])
+            k = (blo[a] <= bhi[b]) & (blo[b] <= bhi[a])
             a, b = a[k], b[k]
             pa, pb = face_poly[a], face_poly[b]
             k = (pa != pb) & (pa >= 0) & (pb >= 0)
