@@ -203,3 +203,21 @@ def _inner_flat_rings(g: dict, vertices: np.ndarray) -> list[np.ndarray]:
     top, bottom = max(v.max() for v in z), min(v.min() for v in z)
     return [r for r, v in zip(rings, z, strict=True) if v.max() - v.min() < 1e-3
             and bottom + 0.5 < v.min() and v.max() < top - 0.5]
+
+
+def test_306_names_the_solid_and_shell_of_a_multisolid_and_a_composite_surface():
+    """The error's id says where: the second solid of a MultiSolid, and a CompositeSurface
+    (val3dity tests those for self-intersection too)."""
+    bad = CUBE.copy()
+    bad[7] = (0.5, 0.5, -1.0)
+    verts = np.concatenate([CUBE + (5.0, 0.0, 0.0), bad])
+    shell_good = [[list(t)] for t in CUBE_TRIS]
+    shell_bad = [[[v + 8 for v in t]] for t in CUBE_TRIS]
+    multi = {"type": "MultiSolid", "lod": "2", "boundaries": [[shell_good], [shell_bad]]}
+    errors = check_geometry(multi, verts).errors
+    assert [(e["code"], e["id"]) for e in errors] == [(306, "solid=1|shell=0")]
+    composite = {"type": "CompositeSurface", "lod": "2",
+                 "boundaries": [[[v + 8 for v in t]] for t in CUBE_TRIS]}
+    assert [e["code"] for e in check_geometry(composite, verts).errors] == [306]
+    composite["boundaries"] = shell_good
+    assert check_geometry(composite, verts).errors == []
