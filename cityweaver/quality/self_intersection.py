@@ -38,32 +38,31 @@ def self_intersections(pts: np.ndarray, faces: np.ndarray, face_shell: np.ndarra
                        face_poly: np.ndarray, n_shells: int
                        ) -> tuple[np.ndarray, np.ndarray]:
     """Per shell, how many pairs of its triangles intersect (see the module docstring), and
-    one intersecting pair per shell as face indices (-1 where none).
+    one triangle of such a pair as a face index (-1 where none).
 
     ``faces`` (m, 3) index ``pts``; ``face_shell`` and ``face_poly`` give each triangle's shell
     (0 .. n_shells-1) and polygon (any ids unique across shells)."""
     count = np.zeros(n_shells, np.int64)
-    first = np.full((n_shells, 2), -1, np.int64)
+    first = np.full(n_shells, -1, np.int64)
     if len(faces) < 2:
         return count, first
     t = _Triangles.of(pts, faces, face_shell, n_shells)
     # everything in sweep order, so that the pairs' gathers read nearby memory
-    axis, order = _sweep(t.corners, face_shell)
+    sweep = _sweep(t.corners, face_shell)
+    order = sweep.order
     t = t.take(order)
-    faces, face_shell, face_poly = faces[order], face_shell[order], face_poly[order]
+    faces, face_poly = faces[order], face_poly[order]
     # a zero-area triangle (collinear corners) has no plane to test against; CGAL's
     # predicates would call every segment through it touching
-    for i, j in _candidate_pairs(t.corners, face_shell, np.where(t.solid, face_poly, -1),
-                                 axis):
+    for i, j in _candidate_pairs(sweep, np.where(t.solid, face_poly, -1)):
         hit = _intersect(t, faces, i, j)
         if not hit.any():
             continue
-        i, j = i[hit], j[hit]
-        sh = face_shell[i]
+        sh = sweep.shell[i[hit]]
         count += np.bincount(sh, minlength=n_shells)
         new, at = np.unique(sh, return_index=True)
-        fresh = first[new, 0] < 0
-        first[new[fresh]] = np.stack([order[i[at[fresh]]], order[j[at[fresh]]]], axis=1)
+        fresh = first[new] < 0
+        first[new[fresh]] = order[i[hit][at[fresh]]]
     return count, first
 
 
@@ -112,20 +111,35 @@ def _boxes(corners: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             np.maximum(np.maximum(c0, c1), c2) + TOUCH)
 
 
-def _sweep(corners: np.ndarray, face_shell: np.ndarray) -> tuple[int, np.ndarray]:
-    """The axis to sweep along and the triangles' order for it (by shell, then by their low
-    end on that axis): of x, y and z, the one whose intervals overlap least, counted. Along
-    a shell long in x whose triangles are long in x too (a cylinder lying along x), an x
-    sweep pairs nearly every triangle with every other."""
+@dataclass
+class _Sweep:
+    """The sweep :func:`_candidate_pairs` walks: the triangles' order (by shell, then by the
+    low end of their boxes on ``axis``), and in that order their shells, boxes and how many
+    triangles after each start before it ends (:func:`_pairs_after`)."""
+
+    axis: int
+    order: np.ndarray
+    shell: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    n_after: np.ndarray
+
+
+def _sweep(corners: np.ndarray, face_shell: np.ndarray) -> _Sweep:
+    """The sweep along the axis, of x, y and z, whose intervals overlap least, counted.
+    Along a shell long in x whose triangles are long in x too (a cylinder lying along x), an
+    x sweep pairs nearly every triangle with every other."""
     lo, hi = _boxes(corners)
-    best: tuple[int, int, np.ndarray] | None = None
+    best: tuple[int, int, np.ndarray, np.ndarray] | None = None
     for axis in range(3):
         order = np.lexsort((lo[:, axis], face_shell))
-        n = int(_pairs_after(lo[order, axis], hi[order, axis], face_shell[order]).sum())
+        n_after = _pairs_after(lo[order, axis], hi[order, axis], face_shell[order])
+        n = int(n_after.sum())
         if best is None or n < best[0]:
-            best = (n, axis, order)
+            best = (n, axis, order, n_after)
     assert best is not None
-    return best[1], best[2]
+    _, axis, order, n_after = best
+    return _Sweep(axis, order, face_shell[order], lo[order], hi[order], n_after)
 
 
 def _pairs_after(lo: np.ndarray, hi: np.ndarray, shell: np.ndarray) -> np.ndarray:
@@ -138,18 +152,16 @@ def _pairs_after(lo: np.ndarray, hi: np.ndarray, shell: np.ndarray) -> np.ndarra
     return np.maximum(end - np.arange(len(key)) - 1, 0)
 
 
-def _candidate_pairs(tri: np.ndarray, face_shell: np.ndarray, face_poly: np.ndarray,
-                     axis: int):
+def _candidate_pairs(sweep: _Sweep, face_poly: np.ndarray):
     """Yield (i, j) arrays of triangle pairs of one shell, from different polygons, whose
-    bounding boxes overlap (grown by :data:`TOUCH`); a triangle of polygon -1 is left out.
-    The triangles come in :func:`_sweep`'s order for ``axis``.
+    bounding boxes overlap (grown by :data:`TOUCH`), as positions in the sweep's order
+    (``face_poly`` in that order too); a triangle of polygon -1 is left out.
 
     Each test narrows the pairs before the next one gathers (the two other axes, then
     polygons): the sweep's pairs overlap on its axis only, and most go at the first test."""
-    lo, hi = _boxes(tri)
-    n_after = _pairs_after(lo[:, axis], hi[:, axis], face_shell)
+    lo, hi, n_after = sweep.lo, sweep.hi, sweep.n_after
     (alo, ahi), (blo, bhi) = ((np.ascontiguousarray(lo[:, k]), np.ascontiguousarray(hi[:, k]))
-                              for k in range(3) if k != axis)
+                              for k in range(3) if k != sweep.axis)
     total_after = np.cumsum(n_after)
     start = 0
     while start < len(n_after):

@@ -108,10 +108,11 @@ def _self_intersections(pts: np.ndarray, f: np.ndarray, fs: np.ndarray, fp: np.n
     """Per shell, the pairs of intersecting triangles (306) among the ``tested`` shells, and
     the centroid of one triangle of such a pair (as val3dity, an approximate location)."""
     keep = tested[fs]
-    count, first = self_intersections(pts, f[keep], fs[keep], fp[keep], len(tested))
+    faces = f[keep]
+    count, first = self_intersections(pts, faces, fs[keep], fp[keep], len(tested))
     at = np.zeros((len(tested), 3))
-    has = first[:, 0] >= 0
-    at[has] = pts[f[keep][first[has, 0]]].mean(axis=1)
+    has = first >= 0
+    at[has] = pts[faces[first[has]]].mean(axis=1)
     return count, at
 
 
